@@ -17,7 +17,8 @@ use std::collections::HashMap;
 
 use candle_core::DType;
 use candle_radet::kernels::{
-    max_pool2d, set_band_pixels, set_fast_path, FusedGroupNorm, PackedConv,
+    max_pool2d, set_band_max, set_band_pixels, set_fast_path, set_kc, set_microkernel,
+    FusedGroupNorm, PackedConv,
 };
 use candle_radet::{Config, RadetModel, VarBuilder};
 
@@ -38,6 +39,19 @@ struct Args {
     /// Skip candle's conv2d (only time ours).
     #[arg(long)]
     no_candle: bool,
+
+    /// Largest K block of the microkernel (tuning; default the library's).
+    #[arg(long)]
+    kc: Option<usize>,
+
+    /// Most output pixels per microkernel work item (tuning).
+    #[arg(long)]
+    band_max: Option<usize>,
+
+    /// Also time the `gemm`-crate lowering (the path of CPUs without
+    /// AVX-512), interleaved with the microkernel.
+    #[arg(long)]
+    gemm: bool,
 
     /// Skip the 2048^3 sgemm calibration.
     #[arg(long)]
@@ -316,9 +330,15 @@ fn main() -> Result<()> {
         .and_then(|(a, b)| Some((a.parse::<usize>().ok()?, b.parse::<usize>().ok()?)))
         .context("--size must be WxH, e.g. 640x480")?;
     let iters = args.iters.max(1);
+    if let Some(kc) = args.kc {
+        set_kc(kc);
+    }
+    if let Some(b) = args.band_max {
+        set_band_max(b);
+    }
     let dev = Device::Cpu;
     if args.network {
-        return network(h, w, iters, args.classes, args.no_candle);
+        return network(h, w, iters, args.classes, args.no_candle, args.gemm);
     }
     let shapes = r50_shapes(h, w, args.classes);
     println!(
@@ -345,6 +365,9 @@ fn main() -> Result<()> {
     if let Some(b) = args.band {
         names.push(format!("ours band={b}"));
     }
+    if args.gemm {
+        names.push("gemm".into());
+    }
     if !args.no_candle {
         names.push("candle".into());
     }
@@ -370,6 +393,10 @@ fn main() -> Result<()> {
         let wt = Tensor::randn(0f32, 0.05, (s.co, s.ci, s.k, s.k), &dev)?;
         let b = Tensor::randn(0f32, 0.1, s.co, &dev)?;
         let conv = PackedConv::new(&wt, Some(&b), s.stride, s.k / 2)?;
+        set_microkernel(false);
+        let conv_gemm = PackedConv::new(&wt, Some(&b), s.stride, s.k / 2);
+        set_microkernel(true);
+        let conv_gemm = conv_gemm?;
         let mut fs: Vec<Box<dyn FnMut() -> Result<()>>> = vec![Box::new(|| {
             conv.forward(&x, true, None)?;
             Ok(())
@@ -381,6 +408,12 @@ fn main() -> Result<()> {
                 let r = conv.forward(x, true, None);
                 set_band_pixels(DEFAULT_BAND);
                 r?;
+                Ok(())
+            }));
+        }
+        if args.gemm {
+            fs.push(Box::new(|| {
+                conv_gemm.forward(&x, true, None)?;
                 Ok(())
             }));
         }
@@ -623,12 +656,24 @@ fn peak_rss_mb() -> Option<f64> {
 }
 
 /// The whole R50 network at `w × h`, per stage, fast kernels vs candle.
-fn network(h: usize, w: usize, iters: usize, classes: usize, no_candle: bool) -> Result<()> {
+fn network(
+    h: usize,
+    w: usize,
+    iters: usize,
+    classes: usize,
+    no_candle: bool,
+    gemm: bool,
+) -> Result<()> {
     let dev = Device::Cpu;
     let names: Vec<String> = (1..=classes).map(|i| format!("class_{i}")).collect();
     let cfg = Config::with_widths(50, 64, 256, names);
     let vb = VarBuilder::from_tensors(random_r50(classes, &dev)?, DType::F32, &dev);
-    let model = RadetModel::new(&cfg, vb).context("building the random R50 model")?;
+    let model = RadetModel::new(&cfg, vb.clone()).context("building the random R50 model")?;
+    // The same weights packed for the `gemm`-crate lowering.
+    set_microkernel(false);
+    let model_gemm = RadetModel::new(&cfg, vb);
+    set_microkernel(true);
+    let model_gemm = model_gemm.context("building the gemm-lowered model")?;
     let x = Tensor::randn(0f32, 1.0, (1, 3, h, w), &dev)?;
     // Results agree (a quick check that both paths compute the same).
     let ours = model.forward(&x)?;
@@ -652,12 +697,19 @@ fn network(h: usize, w: usize, iters: usize, classes: usize, no_candle: bool) ->
         );
     }
     let calib = calibrate(iters.min(3))?;
-    let variants: &[bool] = if no_candle { &[true] } else { &[true, false] };
+    // (name, model, fast path)
+    let mut variants = vec![("fast", &model, true)];
+    if gemm {
+        variants.push(("gemm", &model_gemm, true));
+    }
+    if !no_candle {
+        variants.push(("candle", &model, false));
+    }
     let mut cpu = vec![0.0; variants.len()];
     // [variant][stage] -> times
     let mut t = vec![vec![Vec::new(); 4]; variants.len()];
     for _ in 0..iters {
-        for (vi, &fast) in variants.iter().enumerate() {
+        for (vi, &(_, model, fast)) in variants.iter().enumerate() {
             set_fast_path(fast);
             let c0 = cpu_seconds();
             let s0 = Instant::now();
@@ -682,10 +734,11 @@ fn network(h: usize, w: usize, iters: usize, classes: usize, no_candle: bool) ->
     };
     let gflop = [50.05, 9.75, 61.16, 120.96];
     println!("R50 at {w}x{h}, {iters} interleaved runs (median / min, ms); shared machine: noisy");
-    println!(
-        "{:<10} {:>8} | {:>20} {:>8} | {:>20} {:>8}",
-        "stage", "GFLOP", "fast med/min", "GFLOP/s", "candle med/min", "GFLOP/s"
-    );
+    print!("{:<10} {:>8}", "stage", "GFLOP");
+    for (name, _, _) in &variants {
+        print!(" | {:>20} {:>8}", format!("{name} med/min"), "GFLOP/s");
+    }
+    println!();
     for (k, name) in ["backbone", "fpn", "head", "total"].iter().enumerate() {
         print!("{name:<10} {:>8.2}", gflop[k]);
         for tv in &t {
@@ -702,11 +755,11 @@ fn network(h: usize, w: usize, iters: usize, classes: usize, no_candle: bool) ->
         }
         println!();
     }
-    for (vi, &fast) in variants.iter().enumerate() {
+    for (vi, &(name, _, _)) in variants.iter().enumerate() {
         let eff = 120.96 / cpu[vi] / calib;
         println!(
             "{}: {:.2} CPU-s per forward = {:.0}% of the calibration sgemm's GFLOP per CPU-second",
-            if fast { "fast" } else { "candle" },
+            name,
             cpu[vi],
             eff * 100.0
         );

@@ -290,3 +290,27 @@ fn max_pool_matches_candle_with_neg_inf_padding() {
     let x = Tensor::zeros((1, 1, 1, 1), DType::F32, &dev).unwrap();
     assert!(max_pool2d(&x, 3, 2, 0).is_err());
 }
+
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn both_lowerings_match_candle() {
+    // On AVX-512 CPUs convolutions run on our microkernel; others (and this
+    // switch) use the `gemm`-crate lowering. Both must match candle on the
+    // same awkward shapes, including K split into several blocks (K > 192),
+    // a last tile of fewer than 48 pixels and fewer than 8 output channels.
+    let cases = [
+        case(1, 300, 13, 7, 9, (1, 1), 1, 0),
+        case(1, 70, 9, 5, 11, (3, 3), 1, 1),
+        case(2, 33, 5, 13, 17, (3, 3), 2, 1),
+        case(1, 3, 64, 19, 23, (7, 7), 2, 3),
+        case(1, 256, 1, 4, 5, (3, 3), 1, 1),
+        case(1, 8, 70, 1, 1, (1, 1), 1, 0),
+    ];
+    for on in [true, false] {
+        candle_radet::kernels::set_microkernel(on);
+        for c in &cases {
+            check(c);
+        }
+    }
+    candle_radet::kernels::set_microkernel(true);
+}

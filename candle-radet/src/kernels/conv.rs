@@ -74,13 +74,19 @@ enum Algo {
     Shifted,
     /// Anything else: im2col + one GEMM.
     Im2col,
+    /// Any shape: implicit GEMM on our own AVX-512 microkernel (`igemm`).
+    #[cfg(target_arch = "x86_64")]
+    Micro,
 }
 
 #[derive(Debug, Clone)]
 struct Packed {
     /// `Pointwise`/`Im2col`: `[Co, Ci·kh·kw]` (OIHW order);
-    /// `Shifted`: `[kh·kw, Co, Ci]`, one contiguous matrix per tap.
+    /// `Shifted`: `[kh·kw, Co, Ci]`, one contiguous matrix per tap;
+    /// `Micro`: empty (the weights are in `micro`).
     w: Vec<f32>,
+    #[cfg(target_arch = "x86_64")]
+    micro: Option<super::igemm::PackedA>,
     bias: Option<Vec<f32>>,
     algo: Algo,
 }
@@ -109,7 +115,18 @@ impl PackedConv {
             }
         }
         let packed = if weight.device().is_cpu() && weight.dtype() == DType::F32 {
-            let algo = if kh == 1 && kw == 1 && padding == 0 {
+            #[cfg(target_arch = "x86_64")]
+            let micro = super::igemm::available();
+            #[cfg(not(target_arch = "x86_64"))]
+            let micro = false;
+            let algo = if micro {
+                #[cfg(target_arch = "x86_64")]
+                {
+                    Algo::Micro
+                }
+                #[cfg(not(target_arch = "x86_64"))]
+                unreachable!()
+            } else if kh == 1 && kw == 1 && padding == 0 {
                 Algo::Pointwise
             } else if stride == 1 {
                 Algo::Shifted
@@ -130,13 +147,25 @@ impl PackedConv {
                     }
                     w
                 }
-                _ => oihw,
+                #[cfg(target_arch = "x86_64")]
+                Algo::Micro => Vec::new(),
+                _ => oihw.clone(),
             };
+            #[cfg(target_arch = "x86_64")]
+            let micro = (algo == Algo::Micro)
+                .then(|| super::igemm::PackedA::new(&oihw, c_out, c_in * kh * kw));
+            drop(oihw);
             let bias = match bias {
                 Some(b) => Some(b.to_dtype(DType::F32)?.to_vec1()?),
                 None => None,
             };
-            Some(Packed { w, bias, algo })
+            Some(Packed {
+                w,
+                #[cfg(target_arch = "x86_64")]
+                micro,
+                bias,
+                algo,
+            })
         } else {
             None
         };
@@ -251,6 +280,30 @@ impl PackedConv {
     ) {
         let n = ho * wo;
         if n == 0 || self.c_out == 0 {
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(a) = &p.micro {
+            let g = super::igemm::Geom {
+                ci: self.c_in,
+                co: self.c_out,
+                h,
+                w,
+                kh: self.kh,
+                kw: self.kw,
+                stride: self.stride,
+                pad: self.padding,
+                ho,
+                wo,
+            };
+            let epi = super::igemm::Epi {
+                bias: p.bias.as_deref(),
+                residual,
+                relu,
+            };
+            // SAFETY: the microkernel was chosen at pack time because the CPU
+            // has AVX-512F; `out` holds this image's `Co·Ho·Wo` outputs.
+            unsafe { super::igemm::conv_image(&g, a, x, out.get(), epi) };
             return;
         }
         let epi = Epilogue {
@@ -379,6 +432,9 @@ impl PackedConv {
                     });
                 });
             }
+            // Run by `run_image` before any band is cut.
+            #[cfg(target_arch = "x86_64")]
+            Algo::Micro => unreachable!("microkernel convolutions are not banded"),
             Algo::Shifted => {
                 let xp = xp.expect("padded input for the shifted GEMM");
                 let (hp, wp) = (img.h + 2 * self.padding, img.w + 2 * self.padding);
@@ -525,7 +581,13 @@ fn band_rows(ho: usize, wo: usize, threads: usize) -> Option<usize> {
 }
 
 /// Outputs `o < n_out` whose input `o·s + k − pad` lies in `[0, n_in)`.
-fn valid_range(n_out: usize, n_in: usize, k: usize, pad: usize, s: usize) -> (usize, usize) {
+pub(super) fn valid_range(
+    n_out: usize,
+    n_in: usize,
+    k: usize,
+    pad: usize,
+    s: usize,
+) -> (usize, usize) {
     let lo = if k >= pad { 0 } else { (pad - k).div_ceil(s) }.min(n_out);
     let hi = if n_in + pad <= k {
         0
@@ -716,7 +778,9 @@ unsafe fn sgemm(
 
 thread_local! {
     /// Per-thread scratch buffers, reused across calls (see the module docs).
-    static SCRATCH: [RefCell<Vec<f32>>; 2] = const { [RefCell::new(Vec::new()), RefCell::new(Vec::new())] };
+    static SCRATCH: [RefCell<Vec<f32>>; 3] = const {
+        [RefCell::new(Vec::new()), RefCell::new(Vec::new()), RefCell::new(Vec::new())]
+    };
 }
 
 /// Runs `f` on `len` elements of scratch buffer `slot` (stale contents).
@@ -724,7 +788,7 @@ thread_local! {
 /// The buffer is taken out of its slot for the duration, so a re-entrant call
 /// on the same thread (rayon work stealing) gets a fresh one instead of a
 /// `RefCell` panic.
-fn with_scratch<R>(slot: usize, len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+pub(super) fn with_scratch<R>(slot: usize, len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     let mut buf = SCRATCH.with(|s| s[slot].take());
     if buf.len() < len {
         buf.resize(len, 0.0);

@@ -6,6 +6,8 @@
 //! to candle's own ops, so other devices keep working.
 
 mod conv;
+#[cfg(target_arch = "x86_64")]
+mod igemm;
 mod norm;
 mod pool;
 
@@ -28,5 +30,8 @@ pub fn fast_path() -> bool {
 #[doc(hidden)]
 pub use conv::set_band_pixels;
 pub use conv::PackedConv;
+#[cfg(target_arch = "x86_64")]
+#[doc(hidden)]
+pub use igemm::{set_band_max, set_kc, set_microkernel};
 pub use norm::FusedGroupNorm;
 pub use pool::{max_pool2d, max_pool2d_candle};

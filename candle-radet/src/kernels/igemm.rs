@@ -1,0 +1,553 @@
+//! Implicit-GEMM convolution on our own AVX-512 microkernel (x86-64 only).
+//!
+//! The convolution of one NCHW image is the GEMM `Out[Co × N] = W[Co × K] ·
+//! B[K × N]` with `K = Ci·kh·kw` (OIHW order) and `N = Ho·Wo`, where `B` is the
+//! im2col matrix. `B` is never materialised whole: each thread packs the
+//! slice of it that it is about to use — `kc` rows × one band of output
+//! pixels — straight from the input (strides, padding and zeros included),
+//! into micro-panels of [`NR`] pixels that stay in L1. The weights are packed
+//! at load time into micro-panels of [`MR`] output channels. The microkernel
+//! keeps an `MR × NR` tile of the output in 24 zmm registers over `kc` steps
+//! of one broadcast-FMA per channel and vector, so the output is touched once
+//! per `kc` block; bias, residual add and ReLU are applied to the tile before
+//! its last store. Compared with per-tap GEMMs on the `gemm` crate this
+//! removes the per-call repacking and the nine read-modify-write passes over
+//! the output.
+//!
+//! Work is split over rayon into items of (pixel band, output-channel range)
+//! with roughly equal work per item and at least a few items per thread.
+
+use std::arch::x86_64::*;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::OnceLock;
+
+use rayon::prelude::*;
+
+/// Output channels per micro-panel (register rows of the tile).
+pub(crate) const MR: usize = 8;
+/// zmm vectors per tile row.
+const NV: usize = 3;
+/// Output pixels per micro-panel (register columns of the tile).
+pub(crate) const NR: usize = NV * 16;
+
+/// Largest `kc` (rows of `B` per packed block); see [`set_kc`].
+static KC_MAX: AtomicUsize = AtomicUsize::new(192);
+/// Target output pixels per band; see [`set_band_max`].
+static BAND_MAX: AtomicUsize = AtomicUsize::new(384);
+
+/// Tuning knob for benchmarks: the most output pixels per work item
+/// (default 384). Affects speed only.
+#[doc(hidden)]
+pub fn set_band_max(pixels: usize) {
+    BAND_MAX.store(pixels.max(1), Ordering::Relaxed);
+}
+
+/// Tuning knob for benchmarks: the largest number of `K` rows packed per
+/// block (default 192: a `kc × 48` micro-panel of 36 KB stays in L1).
+/// Affects speed only, never which values are summed.
+#[doc(hidden)]
+pub fn set_kc(kc: usize) {
+    KC_MAX.store(kc.max(1), Ordering::Relaxed);
+}
+
+static ENABLED: AtomicBool = AtomicBool::new(true);
+
+/// Testing and benchmarking knob: convolutions packed while this is off use
+/// the `gemm`-crate lowering instead of the microkernel (the path of CPUs
+/// without AVX-512). Read when a [`super::PackedConv`] is created.
+#[doc(hidden)]
+pub fn set_microkernel(on: bool) {
+    ENABLED.store(on, Ordering::Relaxed);
+}
+
+/// Whether new convolutions use the microkernel: the CPU has AVX-512F
+/// (detected once) and [`set_microkernel`] has not turned it off.
+pub(crate) fn available() -> bool {
+    static AVAIL: OnceLock<bool> = OnceLock::new();
+    ENABLED.load(Ordering::Relaxed) && *AVAIL.get_or_init(|| is_x86_feature_detected!("avx512f"))
+}
+
+/// Weights packed for the microkernel: block `b` holds output channels
+/// `b·MR .. b·MR+MR` (zero rows past `Co`) as `[K][MR]`.
+#[derive(Debug, Clone)]
+pub(crate) struct PackedA {
+    data: Vec<f32>,
+    k: usize,
+}
+
+impl PackedA {
+    /// From `[Co, K]` row-major weights.
+    pub(crate) fn new(w: &[f32], co: usize, k: usize) -> Self {
+        let blocks = co.div_ceil(MR);
+        let mut data = vec![0f32; blocks * k * MR];
+        for c in 0..co {
+            let (b, r) = (c / MR, c % MR);
+            for (kk, &v) in w[c * k..(c + 1) * k].iter().enumerate() {
+                data[(b * k + kk) * MR + r] = v;
+            }
+        }
+        Self { data, k }
+    }
+
+    /// The `[kc][MR]` micro-panel of block `b` starting at row `k0`.
+    fn panel(&self, b: usize, k0: usize) -> *const f32 {
+        self.data[(b * self.k + k0) * MR..].as_ptr()
+    }
+}
+
+/// Geometry of one convolution on one image.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Geom {
+    pub ci: usize,
+    pub co: usize,
+    pub h: usize,
+    pub w: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub ho: usize,
+    pub wo: usize,
+}
+
+/// What is applied to the tile before its final store.
+#[derive(Clone, Copy)]
+pub(crate) struct Epi<'a> {
+    pub bias: Option<&'a [f32]>,
+    /// `[Co × N]`, the output's layout.
+    pub residual: Option<&'a [f32]>,
+    pub relu: bool,
+}
+
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: items write disjoint tiles of the output and finish before it is read.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+impl OutPtr {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// `out[Co × Ho·Wo] = epi(conv(x))` for one image `x` (`[Ci, H, W]`).
+/// `out` may be uninitialised: every element is written.
+///
+/// # Safety
+/// `available()` must be true; `out` must hold `co · ho · wo` elements and
+/// not alias `x` or the residual.
+pub(crate) unsafe fn conv_image(g: &Geom, a: &PackedA, x: &[f32], out: *mut f32, epi: Epi) {
+    let n = g.ho * g.wo;
+    if n == 0 || g.co == 0 {
+        return;
+    }
+    let k = g.ci * g.kh * g.kw;
+    debug_assert_eq!(a.k, k);
+    debug_assert!(x.len() >= g.ci * g.h * g.w);
+    let threads = rayon::current_num_threads().max(1);
+    let (tiles, blocks) = (n.div_ceil(NR), g.co.div_ceil(MR));
+    let (n_bands, n_chunks) = plan(tiles, blocks, k, threads);
+    let dst = OutPtr(out);
+    let item = |i: usize| {
+        let (bi, ci) = (i / n_chunks, i % n_chunks);
+        let (t0, t1) = split(tiles, n_bands, bi);
+        let (b0, b1) = split(blocks, n_chunks, ci);
+        if t0 < t1 && b0 < b1 {
+            let (p0, p1) = (t0 * NR, (t1 * NR).min(n));
+            // SAFETY: this item writes output rows of blocks b0..b1 at
+            // columns p0..p1 only; items are disjoint.
+            unsafe { run_item(g, a, x, dst.get(), epi, (p0, p1), (b0, b1)) };
+        }
+    };
+    let items = n_bands * n_chunks;
+    if items > 1 && threads > 1 {
+        (0..items).into_par_iter().for_each(item);
+    } else {
+        (0..items).for_each(item);
+    }
+}
+
+/// How one image's work is cut: `(bands of pixel tiles, chunks of channel
+/// blocks)`.
+///
+/// Every chunk streams its weights once per band (`bands · Co · K`) and
+/// every band is gathered once per chunk (`chunks · N · K`), so
+/// the cut minimises `chunks · N + bands · Co / 4`, subject to: enough items
+/// for the threads (a multiple of their number, at least two each), a band's
+/// `kc × pixels` block of `B` within half of L2, and, when the output is
+/// revisited per `kc` block, the item's output within half of L2.
+fn plan(tiles: usize, blocks: usize, k: usize, threads: usize) -> (usize, usize) {
+    const HALF_L2: usize = 1 << 20;
+    let kc = k.div_ceil(k.div_ceil(KC_MAX.load(Ordering::Relaxed)));
+    let revisit = kc < k;
+    let band_max = (BAND_MAX.load(Ordering::Relaxed) / NR).max(1);
+    let want = if threads > 1 { 2 * threads } else { 1 };
+    let mut best = (f64::INFINITY, tiles.min(want), 1);
+    for nc in 1..=blocks.min(64) {
+        for nb in 1..=tiles {
+            let (bt, bb) = (tiles.div_ceil(nb), blocks.div_ceil(nc));
+            let fits = bt <= band_max
+                && bt * NR * kc * 4 <= HALF_L2
+                && (!revisit || bt * NR * bb * MR * 4 <= HALF_L2);
+            let items = nb * nc;
+            let balanced = items >= want && (threads == 1 || items % threads == 0);
+            if fits && balanced {
+                let cost = (nc * tiles * NR) as f64 + (nb * blocks * MR) as f64 / 4.0;
+                if cost < best.0 {
+                    best = (cost, nb, nc);
+                }
+                break; // more bands only add weight traffic
+            }
+        }
+    }
+    (best.1, best.2)
+}
+
+/// Part `i` of `0..len` cut into `parts` near-equal ranges.
+fn split(len: usize, parts: usize, i: usize) -> (usize, usize) {
+    (len * i / parts, len * (i + 1) / parts)
+}
+
+/// Output pixels `p0..p1` of output-channel blocks `b0..b1`.
+///
+/// # Safety
+/// As [`conv_image`]; the caller owns that part of `out`.
+unsafe fn run_item(
+    g: &Geom,
+    a: &PackedA,
+    x: &[f32],
+    out: *mut f32,
+    epi: Epi,
+    (p0, p1): (usize, usize),
+    (b0, b1): (usize, usize),
+) {
+    let n = g.ho * g.wo;
+    let k = a.k;
+    let k_blocks = k.div_ceil(KC_MAX.load(Ordering::Relaxed));
+    let kc_max = k.div_ceil(k_blocks);
+    let tiles = (p1 - p0).div_ceil(NR);
+    let (segs, srcs) = segments(g, (p0, p1));
+    // 64-byte aligned micro-panels: 16 spare floats for the alignment.
+    super::conv::with_scratch(1, tiles * kc_max * NR + 16, |buf| {
+        let off = buf.as_ptr().align_offset(64).min(16);
+        let bp = &mut buf[off..off + tiles * kc_max * NR];
+        for kb in 0..k_blocks {
+            let (k0, k1) = (kb * k / k_blocks, (kb + 1) * k / k_blocks);
+            let kc = k1 - k0;
+            pack_b(
+                g,
+                x,
+                (&segs, &srcs),
+                p1 - p0,
+                (k0, k1),
+                &mut bp[..tiles * kc * NR],
+            );
+            let (first, last) = (kb == 0, kb + 1 == k_blocks);
+            let tile = |t: usize, blk: usize| {
+                let pt = p0 + t * NR;
+                let c0 = blk * MR;
+                let tile_epi = last.then(|| TileEpi {
+                    bias: epi.bias.map(|v| v[c0..].as_ptr()),
+                    residual: epi.residual.map(|r| r[c0 * n + pt..].as_ptr()),
+                    relu: epi.relu,
+                });
+                micro(
+                    kc,
+                    a.panel(blk, k0),
+                    bp.as_ptr().add(t * kc * NR),
+                    out.add(c0 * n + pt),
+                    n,
+                    MR.min(g.co - c0),
+                    NR.min(p1 - pt),
+                    !first,
+                    tile_epi,
+                );
+            };
+            // Keep the smaller operand in L1 and stream the larger from L2:
+            // a B micro-panel across the weight blocks (the usual case), or,
+            // for few pixels and many channels, a weight micro-panel across
+            // the tiles.
+            if (b1 - b0) * MR <= tiles * NR {
+                for t in 0..tiles {
+                    for blk in b0..b1 {
+                        tile(t, blk);
+                    }
+                }
+            } else {
+                for blk in b0..b1 {
+                    for t in 0..tiles {
+                        tile(t, blk);
+                    }
+                }
+            }
+        }
+    });
+}
+
+/// A run of output pixels of one output row inside one micro-panel: lanes
+/// `lane..lane+len` of tile `tile`.
+#[derive(Clone, Copy)]
+struct Seg {
+    tile: u32,
+    lane: u32,
+    len: u32,
+}
+
+/// Where one segment reads for one kernel tap: lanes `lo..hi` come from the
+/// channel plane at `src`, `src + s`, … (the others are padding, zero).
+#[derive(Clone, Copy, Default)]
+struct Src {
+    lo: u32,
+    hi: u32,
+    src: u32,
+}
+
+/// The runs of output pixels `p0..p1` and, per run and kernel tap (`taps`
+/// entries per run), where they read. Computed once per work item, so the
+/// packing loop does no index arithmetic or bounds logic per element.
+fn segments(g: &Geom, (p0, p1): (usize, usize)) -> (Vec<Seg>, Vec<Src>) {
+    let pointwise = g.kh == 1 && g.kw == 1 && g.pad == 0 && g.stride == 1;
+    let taps = g.kh * g.kw;
+    let cols: Vec<(usize, usize)> = (0..g.kw)
+        .map(|kx| super::conv::valid_range(g.wo, g.w, kx, g.pad, g.stride))
+        .collect();
+    let (mut segs, mut srcs) = (Vec::new(), Vec::new());
+    let mut q = p0;
+    while q < p1 {
+        // A pointwise conv's input plane is the row of B itself: no row splits.
+        let (oy, ox, row_end) = if pointwise {
+            (0, q, p1)
+        } else {
+            (q / g.wo, q % g.wo, p1.min((q / g.wo + 1) * g.wo))
+        };
+        let mut r = q;
+        while r < row_end {
+            let (t, lane) = ((r - p0) / NR, (r - p0) % NR);
+            let len = (row_end - r).min(NR - lane);
+            segs.push(Seg {
+                tile: t as u32,
+                lane: lane as u32,
+                len: len as u32,
+            });
+            let ox0 = ox + (r - q);
+            for tap in 0..taps {
+                let (ky, kx) = (tap / g.kw, tap % g.kw);
+                let iy = (oy * g.stride + ky) as isize - g.pad as isize;
+                if pointwise {
+                    srcs.push(Src {
+                        lo: 0,
+                        hi: len as u32,
+                        src: ox0 as u32,
+                    });
+                } else if iy < 0 || iy as usize >= g.h {
+                    srcs.push(Src::default());
+                } else {
+                    let (x_lo, x_hi) = cols[kx];
+                    let lo = x_lo.clamp(ox0, ox0 + len) - ox0;
+                    let hi = (x_hi.clamp(ox0, ox0 + len) - ox0).max(lo);
+                    let src = if lo < hi {
+                        iy as usize * g.w + (ox0 + lo) * g.stride + kx - g.pad
+                    } else {
+                        0
+                    };
+                    srcs.push(Src {
+                        lo: lo as u32,
+                        hi: hi as u32,
+                        src: src as u32,
+                    });
+                }
+            }
+            r += len;
+        }
+        q = row_end;
+    }
+    (segs, srcs)
+}
+
+/// Packs rows `k0..k1` of the im2col matrix for the pixels of `segs` into
+/// `dst` as `[tile][kc][NR]` (lanes past the last pixel zero).
+///
+/// # Safety
+/// AVX-512F; `segs`/`srcs` from [`segments`] for this geometry, `dst` holds
+/// `tiles · kc · NR` floats.
+#[target_feature(enable = "avx512f")]
+unsafe fn pack_b(
+    g: &Geom,
+    x: &[f32],
+    (segs, srcs): (&[Seg], &[Src]),
+    n_pix: usize,
+    (k0, k1): (usize, usize),
+    dst: &mut [f32],
+) {
+    let kc = k1 - k0;
+    let plane = g.h * g.w;
+    let taps = g.kh * g.kw;
+    let tail = n_pix % NR;
+    if tail != 0 {
+        let last = n_pix / NR;
+        for kk in 0..kc {
+            dst[(last * kc + kk) * NR + tail..(last * kc + kk + 1) * NR].fill(0.0);
+        }
+    }
+    let s = g.stride;
+    let step = _mm512_mullo_epi32(
+        _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+        _mm512_set1_epi32(s as i32),
+    );
+    let (mut c, mut tap) = (k0 / taps, k0 % taps);
+    let d0 = dst.as_mut_ptr();
+    for kk in 0..kc {
+        let plane_ptr = x.as_ptr().add(c * plane);
+        for (sg, sr) in segs.iter().zip(srcs.iter().skip(tap).step_by(taps)) {
+            let d = d0.add((sg.tile as usize * kc + kk) * NR + sg.lane as usize);
+            let (len, lo, hi) = (sg.len as usize, sr.lo as usize, sr.hi as usize);
+            // Element i of the run reads plane[src + (i - lo)·s] for lo ≤ i < hi.
+            // The pointer for lane 0 may lie before the plane: it is only
+            // formed (wrapping), never read outside the valid lanes.
+            let base = plane_ptr.wrapping_add(sr.src as usize).wrapping_sub(lo * s);
+            if s == 1 && lo == 0 && hi == len {
+                // Interior run (the common case): a plain copy.
+                let src = base;
+                let mut i = 0;
+                while i + 16 <= len {
+                    _mm512_storeu_ps(d.add(i), _mm512_loadu_ps(src.add(i)));
+                    i += 16;
+                }
+                if i < len {
+                    let m = ((1u32 << (len - i)) - 1) as __mmask16;
+                    _mm512_mask_storeu_ps(d.add(i), m, _mm512_maskz_loadu_ps(m, src.add(i)));
+                }
+                continue;
+            }
+            let mut i = 0;
+            while i < len {
+                let lanes = (len - i).min(16);
+                let keep = lane_mask(i, lanes, lo, hi);
+                let out_mask = ((1u32 << lanes) - 1) as __mmask16;
+                let v = if keep == 0 {
+                    _mm512_setzero_ps()
+                } else if s == 1 {
+                    _mm512_maskz_loadu_ps(keep, base.wrapping_add(i))
+                } else {
+                    _mm512_mask_i32gather_ps::<4>(
+                        _mm512_setzero_ps(),
+                        keep,
+                        step,
+                        base.wrapping_add(i * s),
+                    )
+                };
+                _mm512_mask_storeu_ps(d.add(i), out_mask, v);
+                i += 16;
+            }
+        }
+        tap += 1;
+        if tap == taps {
+            tap = 0;
+            c += 1;
+        }
+    }
+}
+
+/// Bits of lanes `0..lanes` of the chunk starting at element `i` whose
+/// element index lies in `[lo, hi)`.
+#[inline(always)]
+fn lane_mask(i: usize, lanes: usize, lo: usize, hi: usize) -> __mmask16 {
+    let a = lo.saturating_sub(i).min(lanes);
+    let b = hi.saturating_sub(i).min(lanes);
+    if b <= a {
+        0
+    } else {
+        (((1u32 << b) - 1) & !((1u32 << a) - 1)) as __mmask16
+    }
+}
+
+/// Epilogue pointers of one tile (already offset to its first channel/pixel).
+#[derive(Clone, Copy)]
+struct TileEpi {
+    bias: Option<*const f32>,
+    /// Row stride: the output's.
+    residual: Option<*const f32>,
+    relu: bool,
+}
+
+/// `C[rows × cols] (+)= A[kc × MR]ᵀ · B[kc × NR]`, then the epilogue.
+///
+/// # Safety
+/// AVX-512F; `a` holds `kc·MR`, `b` `kc·NR` floats; `c` (row stride `ldc`)
+/// covers `rows × cols` (and so does the residual).
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f")]
+unsafe fn micro(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    accumulate: bool,
+    epi: Option<TileEpi>,
+) {
+    // The tile's rows are loaded at the end (accumulation, residual): start
+    // fetching them now so the loads do not stall after the FMA loop.
+    if accumulate || epi.is_some_and(|e| e.residual.is_some()) {
+        for i in 0..rows {
+            for p in [c.add(i * ldc)].into_iter().chain(
+                epi.and_then(|e| e.residual)
+                    .map(|r| r.add(i * ldc) as *mut f32),
+            ) {
+                let p = p as *const i8;
+                _mm_prefetch(p, _MM_HINT_T0);
+                _mm_prefetch(p.add(64), _MM_HINT_T0);
+                _mm_prefetch(p.add(128), _MM_HINT_T0);
+                _mm_prefetch(p.add(4 * NR - 4), _MM_HINT_T0);
+            }
+        }
+    }
+    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+    let (mut ap, mut bp) = (a, b);
+    for _ in 0..kc {
+        let bv = [
+            _mm512_loadu_ps(bp),
+            _mm512_loadu_ps(bp.add(16)),
+            _mm512_loadu_ps(bp.add(32)),
+        ];
+        for (i, row) in acc.iter_mut().enumerate() {
+            let av = _mm512_set1_ps(*ap.add(i));
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = _mm512_fmadd_ps(av, bv[j], *v);
+            }
+        }
+        ap = ap.add(MR);
+        bp = bp.add(NR);
+    }
+    let mut masks = [0 as __mmask16; NV];
+    for (j, m) in masks.iter_mut().enumerate() {
+        let lanes = cols.saturating_sub(16 * j).min(16);
+        *m = ((1u32 << lanes) - 1) as __mmask16;
+    }
+    let zero = _mm512_setzero_ps();
+    for (i, row) in acc.iter().enumerate().take(rows) {
+        let crow = c.add(i * ldc);
+        for (j, &v0) in row.iter().enumerate() {
+            let m = masks[j];
+            let p = crow.add(16 * j);
+            let mut v = v0;
+            if accumulate {
+                v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, p));
+            }
+            if let Some(e) = epi {
+                if let Some(bias) = e.bias {
+                    v = _mm512_add_ps(v, _mm512_set1_ps(*bias.add(i)));
+                }
+                if let Some(r) = e.residual {
+                    v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, r.add(i * ldc + 16 * j)));
+                }
+                if e.relu {
+                    v = _mm512_max_ps(v, zero);
+                }
+            }
+            _mm512_mask_storeu_ps(p, m, v);
+        }
+    }
+}
