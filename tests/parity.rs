@@ -162,11 +162,19 @@ fn end_to_end_matches_reference() {
     );
     assert!(worst <= 0.01, "fused boxes differ by {worst} px");
 
-    // The batched path gives the same detections.
-    let batch = det.detect_batch(&[img.clone(), img]).unwrap();
-    assert_eq!(batch.len(), 2);
-    assert_eq!(batch[0], dets);
-    assert_eq!(batch[1], dets);
+    // Both batched paths (one image per core; stacked forward passes) give
+    // the same detections.
+    let mut det = det;
+    for per_core in [true, false] {
+        det.set_per_core(per_core);
+        let batch = det
+            .detect_batch(&[img.clone(), img.clone(), img.clone()])
+            .unwrap();
+        assert_eq!(batch.len(), 3);
+        for b in &batch {
+            assert_eq!(b, &dets, "per_core={per_core}");
+        }
+    }
 }
 
 #[test]

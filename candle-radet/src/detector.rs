@@ -14,6 +14,8 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
 
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -47,6 +49,10 @@ pub struct Detector {
     model: RadetModel,
     device: Device,
     batch_size: usize,
+    /// One single-thread pool per core for [`Detector::detect_batch`] on
+    /// the CPU, created on first use.
+    workers: Arc<OnceLock<Vec<rayon::ThreadPool>>>,
+    per_core: bool,
 }
 
 impl Detector {
@@ -78,6 +84,8 @@ impl Detector {
             model,
             device: device.clone(),
             batch_size: 4,
+            workers: Arc::default(),
+            per_core: true,
         })
     }
 
@@ -128,9 +136,16 @@ impl Detector {
     pub fn set_score_thr(&mut self, thr: f32) {
         self.cfg.test.score_thr = thr;
     }
-    /// Images per forward pass in [`Detector::detect_batch`] (default 4).
+    /// Images per forward pass in [`Detector::detect_batch`] on devices other
+    /// than the CPU (default 4).
     pub fn set_batch_size(&mut self, n: usize) {
         self.batch_size = n.max(1);
+    }
+    /// Whether [`Detector::detect_batch`] on the CPU runs one image per core
+    /// (default `true`); off, it stacks images into forward passes as on
+    /// other devices.
+    pub fn set_per_core(&mut self, on: bool) {
+        self.per_core = on;
     }
 
     /// Preprocesses one image as the official pipeline does.
@@ -293,9 +308,16 @@ impl Detector {
         Ok(self.to_detections(&self.fuse(&c)))
     }
 
-    /// Detects in several images. Images whose padded sizes agree run
-    /// together, up to the batch size per forward pass; results are those of
-    /// [`Detector::detect`] on each image (no extra padding is introduced).
+    /// Detects in several images; results are those of [`Detector::detect`]
+    /// on each image.
+    ///
+    /// On the CPU (with more than one rayon thread) every core takes whole
+    /// images from a shared queue and runs each on its own single-threaded
+    /// pool: one image per core is faster than two cores on one image (no
+    /// fork-join per layer, each core's caches hold its own image). On other
+    /// devices, images whose padded sizes agree run together, up to
+    /// [`Detector::set_batch_size`] per forward pass (no extra padding is
+    /// introduced).
     ///
     /// ```no_run
     /// # let det = candle_radet::detector::Detector::load("w.safetensors", &candle_core::Device::Cpu)?;
@@ -305,6 +327,10 @@ impl Detector {
     /// # Ok::<(), candle_radet::Error>(())
     /// ```
     pub fn detect_batch(&self, imgs: &[DynamicImage]) -> Result<Vec<Vec<Detection>>> {
+        let cores = rayon::current_num_threads();
+        if self.per_core && self.device.is_cpu() && cores > 1 && imgs.len() > 1 {
+            return self.detect_per_core(imgs, cores);
+        }
         let pre = imgs
             .iter()
             .map(|i| self.preprocess(i))
@@ -326,6 +352,49 @@ impl Detector {
             }
         }
         Ok(results.into_iter().map(|r| r.unwrap_or_default()).collect())
+    }
+
+    /// [`Detector::detect_batch`] on the CPU: `cores` workers, one image each
+    /// at a time. The first error (in image order) is returned.
+    fn detect_per_core(&self, imgs: &[DynamicImage], cores: usize) -> Result<Vec<Vec<Detection>>> {
+        let pools = match self.workers.get() {
+            Some(p) => p,
+            None => {
+                let made = (0..cores)
+                    .map(|i| {
+                        rayon::ThreadPoolBuilder::new()
+                            .num_threads(1)
+                            .thread_name(move |_| format!("radet-worker-{i}"))
+                            .build()
+                            .map_err(|e| Error::ThreadPool(e.to_string()))
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                // Another thread may have won the race: use whichever is stored.
+                let _ = self.workers.set(made);
+                self.workers.get().expect("just set")
+            }
+        };
+        let next = AtomicUsize::new(0);
+        let results: Mutex<Vec<Option<Result<Vec<Detection>>>>> =
+            Mutex::new((0..imgs.len()).map(|_| None).collect());
+        std::thread::scope(|s| {
+            for pool in pools.iter().take(imgs.len()) {
+                s.spawn(|| {
+                    pool.install(|| loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(img) = imgs.get(i) else { break };
+                        let r = self.detect(img);
+                        results.lock().unwrap_or_else(|e| e.into_inner())[i] = Some(r);
+                    })
+                });
+            }
+        });
+        results
+            .into_inner()
+            .unwrap_or_else(|e| e.into_inner())
+            .into_iter()
+            .map(|r| r.unwrap_or_else(|| Ok(Vec::new())))
+            .collect()
     }
 }
 

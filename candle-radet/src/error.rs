@@ -23,6 +23,9 @@ pub enum Error {
 
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+
+    #[error("could not start the worker threads of detect_batch: {0}")]
+    ThreadPool(String),
     // --- weights / loading ----------------------------------------------
     /// The file is not a safetensors file (or its header is malformed).
     #[error("{path}: not a valid safetensors file: {reason}")]
