@@ -314,3 +314,36 @@ fn both_lowerings_match_candle() {
     }
     candle_radet::kernels::set_microkernel(true);
 }
+
+#[test]
+fn upsample_nearest_matches_candle() {
+    use candle_radet::kernels::{upsample_nearest, upsample_nearest_candle};
+    let dev = Device::Cpu;
+    // Exact 2x (the FPN at sizes divisible by 32), odd ratios (other
+    // sizes: 15 -> 30 and 8 -> 15 at 480 px), downsizing and batch 2.
+    for &(b, c, ih, iw, h, w) in &[
+        (1, 3, 4, 5, 8, 10),
+        (1, 2, 8, 10, 15, 20),
+        (2, 5, 7, 3, 13, 9),
+        (1, 1, 9, 9, 4, 5),
+        (1, 4, 1, 1, 3, 2),
+    ] {
+        let x = Tensor::randn(0f32, 1.0, (b, c, ih, iw), &dev).unwrap();
+        let ours = upsample_nearest(&x, h, w).unwrap();
+        let want = upsample_nearest_candle(&x, h, w).unwrap();
+        assert_eq!(ours.dims(), &[b, c, h, w]);
+        let d = (ours - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(d, 0.0, "{ih}x{iw} -> {h}x{w}");
+    }
+    let empty = Tensor::zeros((1, 1, 0, 3), DType::F32, &dev).unwrap();
+    assert!(upsample_nearest(&empty, 2, 2).is_err());
+}

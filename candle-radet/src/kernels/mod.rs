@@ -1,6 +1,7 @@
 //! Fast CPU kernels behind candle custom ops: the convolution every layer of
 //! the network runs through ([`PackedConv`]), GroupNorm fused with its
-//! ReLU ([`FusedGroupNorm`]) and the stem's padded max pool ([`max_pool2d`]).
+//! ReLU ([`FusedGroupNorm`]), the stem's padded max pool ([`max_pool2d`]) and
+//! the FPN's nearest upsampling ([`upsample_nearest`]).
 //!
 //! The fast paths cover f32 tensors on the CPU; everything else falls back
 //! to candle's own ops, so other devices keep working.
@@ -10,6 +11,7 @@ mod conv;
 mod igemm;
 mod norm;
 mod pool;
+mod resize;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -35,3 +37,4 @@ pub use conv::PackedConv;
 pub use igemm::{set_band_max, set_kc, set_microkernel};
 pub use norm::FusedGroupNorm;
 pub use pool::{max_pool2d, max_pool2d_candle};
+pub use resize::{upsample_nearest, upsample_nearest_candle};

@@ -3,11 +3,12 @@
 //!
 //! Keys: `lateral_convs.{i}.conv`, `fpn_convs.{i}.conv`.
 
-use candle_core::{Device, Module, Result, Tensor};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::conv::ConvLayer;
 use crate::config::FpnConfig;
+pub use crate::kernels::upsample_nearest;
 
 #[derive(Clone, Debug)]
 pub struct Fpn {
@@ -51,16 +52,20 @@ impl Fpn {
                 self.lateral_convs.len()
             );
         }
-        let mut lat = inputs
-            .iter()
-            .zip(&self.lateral_convs)
-            .map(|(x, l)| l.forward(x))
-            .collect::<Result<Vec<_>>>()?;
-        for i in (1..lat.len()).rev() {
-            let (_, _, h, w) = lat[i - 1].dims4()?;
-            let up = upsample_nearest(&lat[i], h, w)?;
-            lat[i - 1] = (&lat[i - 1] + up)?;
+        // Top-down: each lateral conv adds the upsampled coarser level in its
+        // epilogue (`conv(x) + bias + up`, the official order of the sums).
+        let n = inputs.len();
+        if n == 0 {
+            candle_core::bail!("FPN: no input levels");
         }
+        let mut lat: Vec<Tensor> = Vec::with_capacity(n);
+        lat.push(self.lateral_convs[n - 1].forward(&inputs[n - 1])?);
+        for i in (0..n - 1).rev() {
+            let (_, _, h, w) = inputs[i].dims4()?;
+            let up = upsample_nearest(lat.last().expect("coarser level"), h, w)?;
+            lat.push(self.lateral_convs[i].forward_with_residual(&inputs[i], &up)?);
+        }
+        lat.reverse();
         let n_in = lat.len();
         let mut outs = Vec::with_capacity(self.fpn_convs.len());
         for (x, f) in lat.iter().zip(&self.fpn_convs) {
@@ -73,24 +78,4 @@ impl Fpn {
         }
         Ok(outs)
     }
-}
-
-/// PyTorch `F.interpolate(mode='nearest', size=(h, w))`:
-/// `src = min(floor(dst · (in/out as f32)), in − 1)`, the scale in f32 as PyTorch
-/// computes it.
-pub fn upsample_nearest(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
-    let (_, _, ih, iw) = x.dims4()?;
-    if (ih, iw) == (h, w) {
-        return Ok(x.clone());
-    }
-    let idx = |out: usize, inp: usize, dev: &Device| {
-        let scale = inp as f32 / out as f32;
-        let v: Vec<u32> = (0..out)
-            .map(|d| (((d as f32) * scale).floor() as usize).min(inp - 1) as u32)
-            .collect();
-        Tensor::from_vec(v, out, dev)
-    };
-    let dev = x.device();
-    let x = x.index_select(&idx(h, ih, dev)?, 2)?;
-    x.index_select(&idx(w, iw, dev)?, 3)
 }
