@@ -406,16 +406,17 @@ unsafe fn pack_b(
             // formed (wrapping), never read outside the valid lanes.
             let base = plane_ptr.wrapping_add(sr.src as usize).wrapping_sub(lo * s);
             if s == 1 && lo == 0 && hi == len {
-                // Interior run (the common case): a plain copy.
-                let src = base;
-                let mut i = 0;
-                while i + 16 <= len {
-                    _mm512_storeu_ps(d.add(i), _mm512_loadu_ps(src.add(i)));
-                    i += 16;
-                }
-                if i < len {
-                    let m = ((1u32 << (len - i)) - 1) as __mmask16;
-                    _mm512_mask_storeu_ps(d.add(i), m, _mm512_maskz_loadu_ps(m, src.add(i)));
+                // Interior run (the common case): a plain copy of ≤ NR
+                // floats, as masked moves (a copy loop here would be turned
+                // into a `memmove` call, which costs more than the copy).
+                for j in 0..NV {
+                    let lanes = len.saturating_sub(16 * j).min(16);
+                    if lanes == 0 {
+                        break;
+                    }
+                    let m = ((1u32 << lanes) - 1) as __mmask16;
+                    let v = _mm512_maskz_loadu_ps(m, base.add(16 * j));
+                    _mm512_mask_storeu_ps(d.add(16 * j), m, v);
                 }
                 continue;
             }
