@@ -136,21 +136,30 @@ impl RadetHead {
             .scales
             .get(level)
             .ok_or_else(|| candle_core::Error::Msg(format!("head: no scale for level {level}")))?;
-        let mut c = x.clone();
-        for m in &self.cls_convs {
-            c = m.forward(&c)?;
-        }
-        let mut r = x.clone();
-        for m in &self.reg_convs {
-            r = m.forward(&r)?;
-        }
-        let cls = self.atss_cls.forward(&c)?;
-        let reg = self
-            .atss_reg
-            .forward(&r)?
-            .affine(scale as f64, 0.)?
-            .relu()?;
-        let iou = self.atss_centerness.forward(&r)?;
+        // The two towers are independent: run them side by side (rayon work
+        // stealing keeps both cores busy, each mostly on its own tower, with
+        // no fork-join barrier per layer between them).
+        let tower = |convs: &[ConvGnRelu], x: &Tensor| -> Result<Tensor> {
+            let mut y = x.clone();
+            for m in convs {
+                y = m.forward(&y)?;
+            }
+            Ok(y)
+        };
+        let (c, r) = rayon::join(|| tower(&self.cls_convs, x), || tower(&self.reg_convs, x));
+        let (c, r) = (c?, r?);
+        let (cls, rest) = rayon::join(
+            || self.atss_cls.forward(&c),
+            || -> Result<(Tensor, Tensor)> {
+                let reg = self
+                    .atss_reg
+                    .forward(&r)?
+                    .affine(scale as f64, 0.)?
+                    .relu()?;
+                Ok((reg, self.atss_centerness.forward(&r)?))
+            },
+        );
+        let (cls, (reg, iou)) = (cls?, rest?);
         Ok((cls, reg, iou))
     }
 
