@@ -120,24 +120,23 @@ impl CustomOp1 for GnOp<'_> {
         let hw: usize = dims[2..].iter().product();
         let cg = c / g;
         let group_len = cg * hw;
-        let mut out = vec![0f32; x.len()];
+        // Not zeroed: every element is written below (fresh pages are zeroed
+        // by the kernel already; a second pass is pure cost).
+        let mut out: Vec<f32> = Vec::with_capacity(x.len());
         let eps = self.gn.eps;
         let relu = self.relu;
         if group_len > 0 {
-            out.par_chunks_mut(group_len)
+            out.spare_capacity_mut()[..x.len()]
+                .par_chunks_mut(group_len)
                 .zip(x.par_chunks(group_len))
                 .enumerate()
                 .for_each(|(i, (o, xs))| {
                     let n = xs.len() as f64;
-                    let mean = xs.iter().map(|&v| v as f64).sum::<f64>() / n;
-                    let var = xs
-                        .iter()
-                        .map(|&v| {
-                            let d = v as f64 - mean;
-                            d * d
-                        })
-                        .sum::<f64>()
-                        / n;
+                    let mean = sum_f64(xs, |v| v as f64) / n;
+                    let var = sum_f64(xs, |v| {
+                        let d = v as f64 - mean;
+                        d * d
+                    }) / n;
                     let rstd = 1.0 / (var + eps).sqrt();
                     let c0 = (i % g) * cg;
                     // y = (x − μ)·a + β with a = γ/σ: subtracting first keeps
@@ -149,16 +148,36 @@ impl CustomOp1 for GnOp<'_> {
                         if relu {
                             for (d, &v) in orow.iter_mut().zip(xrow) {
                                 let y = (v - m) * a + b;
-                                *d = if y > 0.0 { y } else { 0.0 };
+                                d.write(if y > 0.0 { y } else { 0.0 });
                             }
                         } else {
                             for (d, &v) in orow.iter_mut().zip(xrow) {
-                                *d = (v - m) * a + b;
+                                d.write((v - m) * a + b);
                             }
                         }
                     }
                 });
         }
+        // SAFETY: the groups cover all `x.len()` elements, each written above
+        // (`group_len > 0` whenever there are elements: `x.len() = B·G·group_len`).
+        unsafe { out.set_len(x.len()) };
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
+}
+
+/// `Σ f(x)` in f64 over 16 independent partial sums: a single running f64
+/// sum is a chain of dependent adds (4 cycles each); independent lanes
+/// vectorise. The order differs from a sequential sum only in rounding.
+#[inline]
+fn sum_f64(xs: &[f32], f: impl Fn(f32) -> f64) -> f64 {
+    let mut acc = [0f64; 16];
+    let chunks = xs.chunks_exact(16);
+    let rest = chunks.remainder();
+    for ch in chunks {
+        for (a, &v) in acc.iter_mut().zip(ch) {
+            *a += f(v);
+        }
+    }
+    let tail: f64 = rest.iter().map(|&v| f(v)).sum();
+    acc.iter().sum::<f64>() + tail
 }
