@@ -25,7 +25,7 @@ fn nearest_index(out: usize, inp: usize) -> Vec<usize> {
 ///
 /// let x = Tensor::new(&[[[[1f32, 2.], [3., 4.]]]], &Device::Cpu)?;
 /// let y = upsample_nearest(&x, 3, 4)?;
-/// assert_eq!(y.to_vec3::<f32>()?[0], [[1., 1., 2., 2.], [1., 1., 2., 2.], [3., 3., 4., 4.]]);
+/// assert_eq!(y.squeeze(0)?.to_vec3::<f32>()?[0], [[1., 1., 2., 2.], [1., 1., 2., 2.], [3., 3., 4., 4.]]);
 /// # Ok::<(), candle_core::Error>(())
 /// ```
 pub fn upsample_nearest(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
