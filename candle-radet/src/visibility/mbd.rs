@@ -68,6 +68,39 @@ impl std::str::FromStr for MbdMode {
     }
 }
 
+/// Which implementation of the raster passes a workspace runs. All give
+/// the same f64 maps bit for bit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum MbdKernel {
+    /// The AVX-512 wavefront when the CPU has AVX-512F/BW (detected at run
+    /// time), else the scalar passes.
+    #[default]
+    Auto,
+    /// The scalar passes: one pixel at a time, four rows interleaved.
+    Scalar,
+    /// The AVX-512 wavefront (16 rows at once); solving fails where the CPU
+    /// lacks AVX-512F/BW or a side is 2^26 or more.
+    Avx512,
+}
+
+impl MbdKernel {
+    /// Whether this kernel can run on this CPU.
+    ///
+    /// ```
+    /// use candle_radet::visibility::mbd::MbdKernel;
+    /// assert!(MbdKernel::Scalar.is_available() && MbdKernel::Auto.is_available());
+    /// ```
+    pub fn is_available(self) -> bool {
+        match self {
+            Self::Auto | Self::Scalar => true,
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx512 => wave::available(),
+            #[cfg(not(target_arch = "x86_64"))]
+            Self::Avx512 => false,
+        }
+    }
+}
+
 /// The boundary seeds in label order, as `(y, x)`: top row then bottom row at
 /// x = 0, interval, 2·interval, … (plus w−1 if missing), then the left and right
 /// columns at y = 1, 1 + interval, … < h−1.
@@ -151,6 +184,9 @@ fn max_bytes(a: u64, b: u64) -> u64 {
 /// on every crop.
 #[derive(Default)]
 pub struct MbdWorkspace {
+    kernel: MbdKernel,
+    #[cfg(target_arch = "x86_64")]
+    bands: wave::Bands,
     cells: Vec<Cell>,
     pix: Vec<u64>,
     seeds: Vec<[i32; 2]>,
@@ -172,6 +208,20 @@ impl MbdWorkspace {
     /// An empty workspace; buffers grow on first use.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// An empty workspace that runs the given kernel (tests and benchmarks
+    /// compare them; [`MbdKernel::Auto`] is the right choice otherwise).
+    pub fn with_kernel(kernel: MbdKernel) -> Self {
+        Self {
+            kernel,
+            ..Self::default()
+        }
+    }
+
+    /// The kernel this workspace was created with.
+    pub fn kernel(&self) -> MbdKernel {
+        self.kernel
     }
 
     /// The raw solver on an `h`x`w`x3 u8 crop (row-major, interleaved
@@ -216,6 +266,13 @@ impl MbdWorkspace {
             )));
         }
         let seeds = seeds(h, w, cfg.interval);
+        if self.use_wave(h, w)? {
+            self.pix.clear();
+            self.pix.extend(img.chunks_exact(3).map(pack_pixel));
+            #[cfg(target_arch = "x86_64")]
+            wave::solve(&mut self.bands, &self.pix, h, w, &seeds, cfg, out);
+            return Ok(());
+        }
         if seeds.len() > MAX_SEEDS {
             out.copy_from_slice(&solve_plain(img, h, w, cfg));
             return Ok(());
@@ -277,6 +334,27 @@ impl MbdWorkspace {
             *o = c.d;
         }
         Ok(())
+    }
+}
+
+impl MbdWorkspace {
+    /// Whether this crop runs on the wavefront kernel.
+    fn use_wave(&self, h: usize, w: usize) -> Result<bool> {
+        #[cfg(target_arch = "x86_64")]
+        let fits = h < wave::MAX_SIDE && w < wave::MAX_SIDE;
+        #[cfg(not(target_arch = "x86_64"))]
+        let fits = false;
+        match self.kernel {
+            MbdKernel::Scalar => Ok(false),
+            MbdKernel::Auto => Ok(fits && MbdKernel::Avx512.is_available()),
+            MbdKernel::Avx512 if !MbdKernel::Avx512.is_available() => Err(Error::InvalidArgument(
+                "MBD kernel Avx512: this CPU lacks AVX-512F/BW".into(),
+            )),
+            MbdKernel::Avx512 if !fits => Err(Error::InvalidArgument(format!(
+                "MBD kernel Avx512: crop {h}x{w} has a side of 2^26 or more"
+            ))),
+            MbdKernel::Avx512 => Ok(true),
+        }
     }
 }
 
@@ -455,6 +533,358 @@ fn wavefront<const L: usize>(
                     edge(r, t - r);
                 }
             }
+        }
+    }
+}
+
+/// The raster passes as a skewed wavefront in AVX-512, 8 f64 lanes per
+/// vector and `G` vectors per band of `R = 8·G` rows.
+///
+/// Pixel (x, y) of a pass needs only its own state from the previous pass
+/// and the final states of (x, y∓1) and (x∓1, y) in this pass (up then left
+/// forward, down then right backward). Storing row `r` of a band shifted
+/// right by `r` ("slot" k = x + r) puts one anti-diagonal in each slot: at
+/// slot k every row's up neighbour and left neighbour lie in slot k−1, so
+/// all R rows relax at once and the per-pixel order of the official loop
+/// (strict `<`, up before left, in place) is kept exactly. The vector of
+/// `G` vectors per band are independent chains, which hides latency.
+///
+/// Labels are not needed: only the seed's coordinates enter the cost, so
+/// each cell keeps them (as f64, exact below 2^26) and "labelled" is
+/// `d < 255` (a cell gets a label exactly when its distance drops below the
+/// initial 255). Cells outside the crop (the skew's triangles, rows past h,
+/// one band above and below) hold d = NaN: never updated (`cost < NaN` is
+/// false) and never relaxed from (`NaN < 255` is false), so there are no
+/// edge cases in the loops.
+#[cfg(target_arch = "x86_64")]
+mod wave {
+    use std::arch::x86_64::*;
+
+    /// Vectors per band.
+    const G: usize = 2;
+    /// Rows per band.
+    const R: usize = 8 * G;
+    /// Largest side the f64 distance term is exact for (|dx|² + |dy|² < 2^53).
+    pub(super) const MAX_SIDE: usize = 1 << 26;
+
+    #[derive(Clone, Copy)]
+    #[repr(C, align(64))]
+    pub(super) struct F8([f64; 8]);
+    #[derive(Clone, Copy)]
+    #[repr(C, align(64))]
+    pub(super) struct U8([u64; 8]);
+
+    /// The cells in skewed band layout, one plane per field.
+    #[derive(Default)]
+    pub(super) struct Bands {
+        d: Vec<F8>,
+        sy: Vec<F8>,
+        sx: Vec<F8>,
+        aux: Vec<U8>,
+        pix: Vec<U8>,
+    }
+
+    pub(super) fn available() -> bool {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+    }
+
+    /// Band `b` (0 and nb+1 are the padding bands), slot `s`: vector index
+    /// of the first of its `G` vectors.
+    #[derive(Clone, Copy)]
+    struct Geo {
+        w: usize,
+        nb: usize,
+        slots: usize,
+    }
+
+    impl Geo {
+        fn new(h: usize, w: usize) -> Self {
+            // Slots k ∈ [−(R−1), w + 2R − 3]: the passes run k ∈ [0, w+R−2]
+            // and read one slot before/after and the neighbouring band's
+            // slot k ± (R−1).
+            Self {
+                w,
+                nb: h.div_ceil(R),
+                slots: w + 3 * R - 3,
+            }
+        }
+        fn vec(&self, band: usize, slot: usize) -> usize {
+            (band * self.slots + slot) * G
+        }
+        /// Slot of column x in row r (x may be "negative" via wrapping).
+        fn slot(x: usize, r: usize) -> usize {
+            x + r + R - 1
+        }
+    }
+
+    /// Solve on packed pixels (`super::pack_pixel`), writing the f64 map.
+    /// Callers check `h, w < MAX_SIDE` and `available()`.
+    pub(super) fn solve(
+        b: &mut Bands,
+        pix: &[u64],
+        h: usize,
+        w: usize,
+        seeds: &[(usize, usize)],
+        cfg: &super::MbdConfig,
+        out: &mut [f64],
+    ) {
+        let factor = super::distance_factor(h, w, cfg);
+        debug_assert!(available() && h < MAX_SIDE && w < MAX_SIDE);
+        let geo = Geo::new(h, w);
+        let nv = (geo.nb + 2) * geo.slots * G;
+        let resize = |v: &mut Vec<F8>| {
+            v.clear();
+            v.resize(nv, F8([0.0; 8]));
+        };
+        resize(&mut b.d);
+        resize(&mut b.sy);
+        resize(&mut b.sx);
+        b.aux.clear();
+        b.aux.resize(nv, U8([0; 8]));
+        b.pix.clear();
+        b.pix.resize(nv, U8([0; 8]));
+        // One sequential sweep over the planes: every lane is either a crop
+        // pixel or padding.
+        for band in 0..geo.nb + 2 {
+            for s in 0..geo.slots {
+                let v0 = geo.vec(band, s);
+                for r in 0..R {
+                    let (v, l) = (v0 + r / 8, r % 8);
+                    let y = (band * R + r).wrapping_sub(R);
+                    let x = (s + 1).wrapping_sub(R + r);
+                    if band >= 1 && band <= geo.nb && y < h && x < w {
+                        let p = pix[y * w + x];
+                        b.d[v].0[l] = 255.0;
+                        b.pix[v].0[l] = p;
+                        b.aux[v].0[l] = p;
+                    } else {
+                        b.d[v].0[l] = f64::NAN;
+                    }
+                }
+            }
+        }
+        for &(y, x) in seeds {
+            let r = y % R;
+            let (v, l) = (geo.vec(y / R + 1, Geo::slot(x, r)) + r / 8, r % 8);
+            b.d[v].0[l] = 0.0;
+            b.sy[v].0[l] = y as f64;
+            b.sx[v].0[l] = x as f64;
+        }
+        for i in 0..cfg.niter {
+            // SAFETY: available() was checked by the caller; every index the
+            // passes touch lies inside the planes (see Geo::new).
+            unsafe {
+                if i % 2 == 0 {
+                    for band in 1..=geo.nb {
+                        forward(b, &geo, band, factor);
+                    }
+                } else {
+                    for band in (1..=geo.nb).rev() {
+                        backward(b, &geo, band, factor);
+                    }
+                }
+            }
+        }
+        for y in 0..h {
+            let (band, r) = (y / R + 1, y % R);
+            for x in 0..w {
+                let v = geo.vec(band, Geo::slot(x, r)) + r / 8;
+                out[y * w + x] = b.d[v].0[r % 8];
+            }
+        }
+    }
+
+    /// One vector of cells.
+    #[derive(Clone, Copy)]
+    struct St {
+        d: __m512d,
+        sy: __m512d,
+        sx: __m512d,
+        aux: __m512i,
+    }
+
+    struct Planes {
+        d: *mut f64,
+        sy: *mut f64,
+        sx: *mut f64,
+        aux: *mut i64,
+        pix: *const i64,
+    }
+
+    impl Planes {
+        fn of(b: &mut Bands) -> Self {
+            Self {
+                d: b.d.as_mut_ptr().cast(),
+                sy: b.sy.as_mut_ptr().cast(),
+                sx: b.sx.as_mut_ptr().cast(),
+                aux: b.aux.as_mut_ptr().cast(),
+                pix: b.pix.as_ptr().cast(),
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw")]
+    #[inline]
+    unsafe fn load(p: &Planes, v: usize) -> St {
+        St {
+            d: _mm512_load_pd(p.d.add(v * 8)),
+            sy: _mm512_load_pd(p.sy.add(v * 8)),
+            sx: _mm512_load_pd(p.sx.add(v * 8)),
+            aux: _mm512_load_si512(p.aux.add(v * 8).cast()),
+        }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw")]
+    #[inline]
+    unsafe fn store(p: &Planes, v: usize, c: &St) {
+        _mm512_store_pd(p.d.add(v * 8), c.d);
+        _mm512_store_pd(p.sy.add(v * 8), c.sy);
+        _mm512_store_pd(p.sx.add(v * 8), c.sx);
+        _mm512_store_si512(p.aux.add(v * 8).cast(), c.aux);
+    }
+
+    /// Lanes `[b[I], …, b[7], a[0], …, a[I−1]]`: `a` shifted up by 8−I lanes
+    /// with the top lanes of `b` entering below.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    #[inline]
+    unsafe fn align<const I: i32>(a: &St, b: &St) -> St {
+        let f = |x: __m512d, y: __m512d| {
+            _mm512_castsi512_pd(_mm512_alignr_epi64::<I>(
+                _mm512_castpd_si512(x),
+                _mm512_castpd_si512(y),
+            ))
+        };
+        St {
+            d: f(a.d, b.d),
+            sy: f(a.sy, b.sy),
+            sx: f(a.sx, b.sx),
+            aux: _mm512_alignr_epi64::<I>(a.aux, b.aux),
+        }
+    }
+
+    /// The official relaxation of the cells `c` from their neighbours `n`,
+    /// lane by lane: cost = (max_c(hi − lo)/255)² + f·|p − seed(n)|² in f64;
+    /// if n is labelled and cost < d, take it.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    #[inline]
+    unsafe fn relax(c: &mut St, n: &St, pix: __m512i, x: __m512d, y: __m512d, f: __m512d) {
+        // Bytes 0-2 hi, 3-5 255−lo: one unsigned max updates both bounds.
+        let v = _mm512_max_epu8(n.aux, pix);
+        let lo = _mm512_xor_si512(_mm512_srli_epi64::<24>(v), _mm512_set1_epi64(0xFF_FFFF));
+        let r = _mm512_sub_epi8(v, lo); // bytes 0-2: hi − lo ≥ 0
+        let t = _mm512_max_epu8(r, _mm512_srli_epi64::<8>(r));
+        let t = _mm512_max_epu8(t, _mm512_srli_epi64::<16>(r));
+        // (t & 0xFF) | bits(2^52), minus 2^52: the byte as an exact f64.
+        let mb = _mm512_ternarylogic_epi64::<0xEA>(
+            t,
+            _mm512_set1_epi64(0xFF),
+            _mm512_set1_epi64(0x4330_0000_0000_0000),
+        );
+        let m = _mm512_sub_pd(
+            _mm512_castsi512_pd(mb),
+            _mm512_set1_pd(4_503_599_627_370_496.0),
+        );
+        let b = _mm512_div_pd(m, _mm512_set1_pd(255.0));
+        let dy = _mm512_sub_pd(n.sy, y);
+        let dx = _mm512_sub_pd(n.sx, x);
+        // Integers below 2^53: exact, as the C++ int64 sum.
+        let dist = _mm512_add_pd(_mm512_mul_pd(dy, dy), _mm512_mul_pd(dx, dx));
+        let cost = _mm512_add_pd(_mm512_mul_pd(b, b), _mm512_mul_pd(f, dist));
+        let labelled = _mm512_cmp_pd_mask::<_CMP_LT_OQ>(n.d, _mm512_set1_pd(255.0));
+        let take = _mm512_mask_cmp_pd_mask::<_CMP_LT_OQ>(labelled, cost, c.d);
+        c.d = _mm512_mask_mov_pd(c.d, take, cost);
+        c.sy = _mm512_mask_mov_pd(c.sy, take, n.sy);
+        c.sx = _mm512_mask_mov_pd(c.sx, take, n.sx);
+        c.aux = _mm512_mask_mov_epi64(c.aux, take, v);
+    }
+
+    /// Lane r of vector g holds row 8g + r: its offset in the band.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    #[inline]
+    unsafe fn rows(g: usize) -> __m512d {
+        _mm512_add_pd(
+            _mm512_set_pd(7.0, 6.0, 5.0, 4.0, 3.0, 2.0, 1.0, 0.0),
+            _mm512_set1_pd((8 * g) as f64),
+        )
+    }
+
+    /// Forward pass over one band (top-left to bottom-right; up, then left).
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn forward(b: &mut Bands, geo: &Geo, band: usize, factor: f64) {
+        let p = Planes::of(b);
+        let f = _mm512_set1_pd(factor);
+        let one = _mm512_set1_pd(1.0);
+        let y0 = _mm512_set1_pd(((band - 1) * R) as f64);
+        let mut yv = [_mm512_setzero_pd(); G];
+        let mut xv = [_mm512_setzero_pd(); G];
+        for g in 0..G {
+            yv[g] = _mm512_add_pd(y0, rows(g));
+            xv[g] = _mm512_sub_pd(_mm512_setzero_pd(), rows(g)); // slot k = 0
+        }
+        // Slot k = −1 is all padding.
+        let mut prev = [load(&p, geo.vec(band, R - 2)); G];
+        for (g, pr) in prev.iter_mut().enumerate() {
+            *pr = load(&p, geo.vec(band, R - 2) + g);
+        }
+        for k in 0..geo.w + R - 1 {
+            let s = k + R - 1;
+            let cur = geo.vec(band, s);
+            // Row R−1 of the band above, column x = k.
+            let above = load(&p, geo.vec(band - 1, s + R - 1) + G - 1);
+            let mut next = prev;
+            for g in 0..G {
+                let up = align::<7>(&prev[g], if g == 0 { &above } else { &prev[g - 1] });
+                let mut c = load(&p, cur + g);
+                let px = _mm512_load_si512(p.pix.add((cur + g) * 8).cast());
+                relax(&mut c, &up, px, xv[g], yv[g], f);
+                relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                store(&p, cur + g, &c);
+                next[g] = c;
+                xv[g] = _mm512_add_pd(xv[g], one);
+            }
+            prev = next;
+        }
+    }
+
+    /// Backward pass over one band (bottom-right to top-left; down, then right).
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn backward(b: &mut Bands, geo: &Geo, band: usize, factor: f64) {
+        let p = Planes::of(b);
+        let f = _mm512_set1_pd(factor);
+        let one = _mm512_set1_pd(1.0);
+        let y0 = _mm512_set1_pd(((band - 1) * R) as f64);
+        let steps = geo.w + R - 1;
+        let k0 = _mm512_set1_pd((steps - 1) as f64);
+        let mut yv = [_mm512_setzero_pd(); G];
+        let mut xv = [_mm512_setzero_pd(); G];
+        for g in 0..G {
+            yv[g] = _mm512_add_pd(y0, rows(g));
+            xv[g] = _mm512_sub_pd(k0, rows(g));
+        }
+        // Slot k = steps is all padding.
+        let last = geo.vec(band, steps + R - 1);
+        let mut prev = [load(&p, last); G];
+        for (g, pr) in prev.iter_mut().enumerate() {
+            *pr = load(&p, last + g);
+        }
+        for k in (0..steps).rev() {
+            let s = k + R - 1;
+            let cur = geo.vec(band, s);
+            // Row 0 of the band below, column x = k − (R−1).
+            let below = load(&p, geo.vec(band + 1, s + 1 - R));
+            let mut next = prev;
+            for g in 0..G {
+                let down = align::<1>(if g == G - 1 { &below } else { &prev[g + 1] }, &prev[g]);
+                let mut c = load(&p, cur + g);
+                let px = _mm512_load_si512(p.pix.add((cur + g) * 8).cast());
+                relax(&mut c, &down, px, xv[g], yv[g], f);
+                relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                store(&p, cur + g, &c);
+                next[g] = c;
+                xv[g] = _mm512_sub_pd(xv[g], one);
+            }
+            prev = next;
         }
     }
 }
@@ -652,6 +1082,65 @@ mod tests {
             MbdWorkspace::new().solve(&img, 310, 300, &cfg2).unwrap(),
             solve_plain(&img, 310, 300, &cfg2)
         );
+    }
+
+    #[test]
+    fn kernels_agree_with_plain_algorithm() {
+        let cfg = MbdConfig::default();
+        let kernels = [MbdKernel::Scalar, MbdKernel::Avx512, MbdKernel::Auto];
+        let mut sizes = vec![(1, 1), (1, 2), (2, 1), (2, 2), (1, 37), (37, 1), (3, 3)];
+        sizes.extend([
+            (15, 9),
+            (16, 16),
+            (17, 33),
+            (31, 2),
+            (33, 17),
+            (48, 5),
+            (5, 48),
+        ]);
+        sizes.extend([(47, 61), (64, 64), (97, 13), (150, 200)]);
+        for (k, &(h, w)) in sizes.iter().enumerate() {
+            let img = noise(h * w * 3, 100 + k as u64);
+            let want = solve_plain(&img, h, w, &cfg);
+            for kernel in kernels.into_iter().filter(|k| k.is_available()) {
+                let got = MbdWorkspace::with_kernel(kernel)
+                    .solve(&img, h, w, &cfg)
+                    .unwrap();
+                assert!(
+                    got.iter()
+                        .zip(&want)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{kernel:?} {h}x{w}"
+                );
+            }
+        }
+        // Smooth content (long paths, many ties), other settings, and one
+        // workspace reused across sizes.
+        let mut ws = MbdWorkspace::with_kernel(MbdKernel::Auto);
+        for (k, &(h, w, niter, interval)) in [
+            (40, 50, 1, 3),
+            (40, 50, 5, 1),
+            (23, 90, 2, 7),
+            (90, 23, 6, 4),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let mut img = noise(h * w * 3, 7 + k as u64);
+            for (i, v) in img.iter_mut().enumerate() {
+                *v = (*v / 64) * 20 + ((i / 3) % w) as u8 / 4;
+            }
+            let cfg = MbdConfig {
+                niter,
+                interval,
+                ..MbdConfig::default()
+            };
+            assert_eq!(
+                ws.solve(&img, h, w, &cfg).unwrap(),
+                solve_plain(&img, h, w, &cfg),
+                "{h}x{w} niter {niter} interval {interval}"
+            );
+        }
     }
 
     #[test]
