@@ -551,7 +551,8 @@ pub struct TensorView<'a> {
 ///
 /// Test hook: with `RADET_WRITE_FAILPOINT=abort` in the environment the
 /// process aborts half-way through the data (used to show that an
-/// interrupted conversion leaves no output).
+/// interrupted conversion leaves no output); with `=stall` it waits there
+/// until killed (to test signal handling mid-write).
 pub fn write_safetensors(
     path: &Path,
     tensors: &[TensorView<'_>],
@@ -604,12 +605,17 @@ pub fn write_safetensors(
         let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
         w.write_all(&(json.len() as u64).to_le_bytes())?;
         w.write_all(json.as_bytes())?;
-        let abort = std::env::var("RADET_WRITE_FAILPOINT").is_ok_and(|v| v == "abort");
+        let failpoint = std::env::var("RADET_WRITE_FAILPOINT").unwrap_or_default();
         let mut chunk = Vec::with_capacity(1 << 16);
         for (i, t) in tensors.iter().enumerate() {
-            if abort && i == tensors.len() / 2 {
+            if i == tensors.len() / 2 && matches!(failpoint.as_str(), "abort" | "stall") {
                 w.flush()?;
-                std::process::abort();
+                if failpoint == "abort" {
+                    std::process::abort();
+                }
+                loop {
+                    std::thread::sleep(std::time::Duration::from_secs(1));
+                }
             }
             write_converted(&mut w, t, out, &mut chunk)?;
         }

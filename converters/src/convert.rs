@@ -42,6 +42,9 @@ pub struct Summary {
     pub dropped: usize,
     pub half: bool,
     pub config: Config,
+    /// Temporary files of earlier, killed runs for the same output that this
+    /// run removed (see [`remove_stale_temp_files`]).
+    pub removed_temps: Vec<PathBuf>,
 }
 
 impl fmt::Display for Summary {
@@ -69,7 +72,11 @@ impl fmt::Display for Summary {
             c.neck.num_outs,
             c.head.feat_channels,
             c.head.stacked_convs,
-        )
+        )?;
+        for p in &self.removed_temps {
+            write!(f, "\nremoved {} (left by an interrupted run)", p.display())?;
+        }
+        Ok(())
     }
 }
 
@@ -532,6 +539,7 @@ pub fn convert(
         concat!("radet-convert ", env!("CARGO_PKG_VERSION")).to_string(),
     );
     let out_dtype = if opts.half { Dtype::F16 } else { Dtype::F32 };
+    let removed_temps = remove_stale_temp_files(output);
     weights::write_safetensors(output, &views, out_dtype, &meta)?;
     Ok(Summary {
         input: input.to_path_buf(),
@@ -543,7 +551,95 @@ pub fn convert(
         dropped: ck.dropped,
         half: opts.half,
         config: cfg,
+        removed_temps,
     })
+}
+
+/// The temporary file that process `pid` writes `output` through before the
+/// rename: `.<name>.tmp-<pid>` next to it (the naming of
+/// [`candle_radet::weights::write_safetensors`]). A run killed mid-write
+/// (SIGKILL, power loss) leaves it behind; the CLI removes it itself on
+/// SIGINT/SIGTERM/SIGHUP.
+pub fn temp_path(output: &Path, pid: u32) -> PathBuf {
+    let name = output
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
+    output.with_file_name(format!(".{name}.tmp-{pid}"))
+}
+
+/// Removes temporary files for `output` (see [`temp_path`]) whose process
+/// is gone, i.e. the debris of killed conversions, and returns their paths.
+/// Files of live processes (a conversion running now), our own and anything
+/// not of exactly that naming are left alone; errors are ignored (the
+/// cleanup is best-effort and never blocks a conversion). A pid that has
+/// been reused by an unrelated live process keeps its file until that
+/// process exits: the safe direction.
+///
+/// ```no_run
+/// let removed = radet_convert::remove_stale_temp_files("out/ycbv.safetensors".as_ref());
+/// for p in removed {
+///     eprintln!("removed {}", p.display());
+/// }
+/// ```
+pub fn remove_stale_temp_files(output: &Path) -> Vec<PathBuf> {
+    let Some(name) = output.file_name().map(|n| n.to_string_lossy().into_owned()) else {
+        return Vec::new();
+    };
+    let prefix = format!(".{name}.tmp-");
+    let dir = match output.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Vec::new();
+    };
+    let me = std::process::id();
+    let mut removed = Vec::new();
+    for e in entries.flatten() {
+        let file_name = e.file_name();
+        let Some(pid) = file_name
+            .to_str()
+            .and_then(|f| f.strip_prefix(&prefix))
+            .filter(|p| !p.is_empty() && p.bytes().all(|b| b.is_ascii_digit()))
+            .and_then(|p| p.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid == me || process_alive(pid) {
+            continue;
+        }
+        // Only regular files: never follow or delete a directory or symlink.
+        let path = e.path();
+        if e.file_type().is_ok_and(|t| t.is_file()) && std::fs::remove_file(&path).is_ok() {
+            removed.push(path);
+        }
+    }
+    removed
+}
+
+/// Whether process `pid` exists (unknown counts as alive, so nothing of a
+/// possibly running conversion is removed).
+fn process_alive(pid: u32) -> bool {
+    #[cfg(unix)]
+    {
+        let Ok(p) = libc::pid_t::try_from(pid) else {
+            return true;
+        };
+        if p <= 0 {
+            return true;
+        }
+        // SAFETY: signal 0 only checks that the process exists.
+        if unsafe { libc::kill(p, 0) } == 0 {
+            return true;
+        }
+        std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = pid;
+        true
+    }
 }
 
 /// `num_groups=N` of the head's GroupNorm in the mmcv config text, if any
