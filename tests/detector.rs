@@ -316,45 +316,131 @@ fn status_mb(key: &str) -> f64 {
 }
 
 /// Issue 5's load test: 1,000 detections on one shared `Detector` from four
-/// threads, peak RSS after 10 and after 1,000 images. Slow (minutes on a
-/// loaded 2-core machine), so not in the default suite:
+/// threads with stable memory. The network is the full-size official R50
+/// (316 tensors, 32.2 M parameters, seeded random weights, 21 classes) so the
+/// weights and activations are those of a real model; the test input is
+/// resized to 320x240 (half the official 640x480) and the candidate threshold
+/// lowered to 0.005 so that every image goes through a full top-k, decode and
+/// fusion, to keep 1,000 forwards within minutes on 2 cores. Four images of
+/// different sizes and aspect ratios (three padded shapes) are detected in
+/// rotation; every result must equal that image's first, single-threaded
+/// result. Memory: VmRSS/VmHWM after the first 10 detections (warm-up: every
+/// thread has run) and after 1,000, plus VmRSS sampled every 250 ms; fails if
+/// the peak grows by more than 150 MB after warm-up or the resident size
+/// trends upwards (the highest sample of the last 500 images above the highest
+/// of images 10-500 by more than 64 MB): a leak of ~150 KB per image fails.
+/// Slow (10-30 min on a shared 2-core machine), so not in the default suite:
 /// `cargo test --release --test detector -- --ignored --nocapture load_`.
 #[test]
 #[ignore]
 fn load_1000_detections_from_threads() {
-    use std::sync::atomic::{AtomicUsize, Ordering};
-    use std::sync::Arc;
-    let det = Arc::new(Detector::load(weights(), &Device::Cpu).unwrap());
-    let img = Arc::new(candle_radet::preprocess::load_image(tiny("image.png")).unwrap());
-    let want = det.detect(&img).unwrap();
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    use std::sync::{Arc, Mutex};
+    use std::time::{Duration, Instant};
+
+    const THREADS: usize = 4;
+    let classes = (0..21).map(|i| format!("obj_{i:02}")).collect();
+    let mut det = Detector::random(candle_radet::Config::r50(classes), 5, &Device::Cpu).unwrap();
+    det.test_config_mut().input_size = (320, 240);
+    det.set_score_thr(0.005);
+    let det = Arc::new(det);
+    let photo = candle_radet::preprocess::load_image(tiny("image.png")).unwrap();
+    let pattern = |w: u32, h: u32| {
+        image::DynamicImage::ImageRgb8(image::RgbImage::from_fn(w, h, |x, y| {
+            let v = (x * 7 + y * 13) ^ (x * y);
+            image::Rgb([(v % 251) as u8, (x % 256) as u8, (y * 3 % 256) as u8])
+        }))
+    };
+    let imgs = Arc::new(vec![
+        photo,
+        pattern(640, 480),
+        pattern(480, 640),
+        pattern(1280, 720),
+    ]);
+    let t = Instant::now();
+    let want: Arc<Vec<_>> = Arc::new(imgs.iter().map(|i| det.detect(i).unwrap()).collect());
+    let per_image: Vec<usize> = want.iter().map(Vec::len).collect();
+    assert!(per_image.iter().all(|&n| n > 0), "{per_image:?}");
+    eprintln!(
+        "reference detections {per_image:?} in {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
+
     let done = Arc::new(AtomicUsize::new(0));
+    let samples = Arc::new(Mutex::new(Vec::<(usize, f64)>::new()));
     let run_until = |target: usize| {
-        let hs: Vec<_> = (0..4)
+        let stop = Arc::new(AtomicBool::new(false));
+        let sampler = {
+            let (done, samples, stop) = (done.clone(), samples.clone(), stop.clone());
+            std::thread::spawn(move || {
+                while !stop.load(Ordering::SeqCst) {
+                    let n = done.load(Ordering::SeqCst).min(target);
+                    samples.lock().unwrap().push((n, status_mb("VmRSS:")));
+                    std::thread::sleep(Duration::from_millis(250));
+                }
+            })
+        };
+        let hs: Vec<_> = (0..THREADS)
             .map(|_| {
-                let (det, img, done, want) = (det.clone(), img.clone(), done.clone(), want.clone());
-                std::thread::spawn(move || {
-                    while done.fetch_add(1, Ordering::SeqCst) < target {
-                        assert_eq!(det.detect(&img).unwrap(), want);
+                let (det, imgs, want, done) =
+                    (det.clone(), imgs.clone(), want.clone(), done.clone());
+                std::thread::spawn(move || loop {
+                    let i = done.fetch_add(1, Ordering::SeqCst);
+                    if i >= target {
+                        break;
                     }
+                    let k = i % imgs.len();
+                    assert_eq!(det.detect(&imgs[k]).unwrap(), want[k], "detection {i}");
                 })
             })
             .collect();
         for h in hs {
             h.join().unwrap();
         }
+        stop.store(true, Ordering::SeqCst);
+        sampler.join().unwrap();
         done.store(target, Ordering::SeqCst);
     };
-    let t = std::time::Instant::now();
+    let t = Instant::now();
     run_until(10);
     let (hwm10, rss10) = (status_mb("VmHWM:"), status_mb("VmRSS:"));
-    run_until(1000);
-    let (hwm1000, rss1000) = (status_mb("VmHWM:"), status_mb("VmRSS:"));
     eprintln!(
-        "1000 detections in {:.1} s: peak RSS {hwm10:.0} MB after 10, {hwm1000:.0} MB after 1000 (current {rss10:.0} / {rss1000:.0} MB)",
+        "10 detections in {:.1} s: VmHWM {hwm10:.0} MB, VmRSS {rss10:.0} MB",
         t.elapsed().as_secs_f64()
     );
+    run_until(1000);
+    let (hwm1000, rss1000) = (status_mb("VmHWM:"), status_mb("VmRSS:"));
+    let secs = t.elapsed().as_secs_f64();
+    let samples = samples.lock().unwrap();
+    let max_in = |lo: usize, hi: usize| {
+        samples
+            .iter()
+            .filter(|(n, _)| (lo..hi).contains(n))
+            .map(|&(_, r)| r)
+            .fold(0.0f64, f64::max)
+    };
+    let (early, late) = (max_in(10, 500), max_in(500, 1001));
+    let curve: Vec<String> = (1..=10)
+        .map(|k| {
+            format!(
+                "{}",
+                max_in((k - 1) * 100, k * 100 + usize::from(k == 10)).round()
+            )
+        })
+        .collect();
+    eprintln!(
+        "1000 detections ({THREADS} threads) in {secs:.1} s ({:.2} images/s): VmHWM {hwm10:.0} MB after 10, {hwm1000:.0} MB after 1000; VmRSS {rss10:.0} / {rss1000:.0} MB; max VmRSS per 100 images [{}] MB; images 10-500 max {early:.0} MB, 500-1000 max {late:.0} MB ({} samples)",
+        1000.0 / secs,
+        curve.join(", "),
+        samples.len()
+    );
+    assert!(samples.len() >= 10, "too few RSS samples");
     assert!(
-        hwm1000 < hwm10 * 1.5 + 50.0,
-        "memory grew: {hwm10:.0} → {hwm1000:.0} MB"
+        hwm1000 <= hwm10 + 150.0,
+        "peak memory grew after warm-up: {hwm10:.0} → {hwm1000:.0} MB"
+    );
+    assert!(
+        late <= early + 64.0,
+        "resident memory trends upwards: max {early:.0} MB over images 10-500, {late:.0} MB over 500-1000"
     );
 }
