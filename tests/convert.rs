@@ -347,6 +347,19 @@ broken!(
     ConvertError::Layout { .. }
 );
 broken!(
+    corpus_dup_append_bomb_zip,
+    "dup-append-bomb.zip.pth",
+    ConvertError::Pickle { .. },
+    "copied",
+    "quadratically"
+);
+broken!(
+    corpus_dup_append_bomb_legacy,
+    "dup-append-bomb.legacy.pth",
+    ConvertError::Pickle { .. },
+    "copied"
+);
+broken!(
     corpus_deep_nesting,
     "deep-nesting.zip.pth",
     ConvertError::Pickle { .. },

@@ -7,6 +7,11 @@
 //! stream is checked against the bytes that remain before allocating, and
 //! containers share their contents (`Rc`) so memo references cannot blow up
 //! memory; nesting is bounded so drops and walks cannot overflow the stack.
+//! Work that copies values the stream did not spell out (modifying a list or
+//! dict that is also on the stack or in the memo, which copies it; building
+//! an OrderedDict or bytes from an existing value) is bounded by
+//! [`MAX_COPIED`], so a few kilobytes of `DUP`/`GET` + `APPEND` cannot take
+//! quadratic time and memory.
 
 use std::collections::HashMap;
 use std::rc::Rc;
@@ -15,6 +20,11 @@ use crate::ConvertError;
 
 /// Deepest container nesting we accept (torch checkpoints need < 10).
 pub const MAX_DEPTH: u32 = 200;
+
+/// Most values (or bytes) one pickle may copy out of values it already
+/// holds (about 100 MB). Real checkpoints copy almost nothing: the only copy
+/// is of a container that was memoized while still empty.
+pub const MAX_COPIED: usize = 1 << 21;
 
 /// Element type of a torch storage class (`torch.FloatStorage`, …).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -228,6 +238,7 @@ pub fn unpickle(data: &[u8], pl: &mut dyn PersistentLoad) -> Result<(Value, usiz
         stack: Vec::new(),
         marks: Vec::new(),
         memo: HashMap::new(),
+        copied: 0,
         pl,
     }
     .run()
@@ -239,6 +250,8 @@ struct Machine<'a, 'p> {
     stack: Vec<Value>,
     marks: Vec<usize>,
     memo: HashMap<u32, Value>,
+    /// Values copied so far (see [`MAX_COPIED`]).
+    copied: usize,
     pl: &'p mut dyn PersistentLoad,
 }
 
@@ -250,6 +263,19 @@ fn bad(at: usize, reason: impl Into<String>) -> ConvertError {
 }
 
 impl Machine<'_, '_> {
+    /// Accounts for copying `n` values; refuses past [`MAX_COPIED`].
+    fn charge(&mut self, at: usize, n: usize) -> Result<(), ConvertError> {
+        self.copied = self.copied.saturating_add(n);
+        if self.copied > MAX_COPIED {
+            return Err(bad(
+                at,
+                format!(
+                    "more than {MAX_COPIED} values copied (a list, dict or string that is shared via DUP/GET and then modified or rebuilt over and over); refusing a pickle whose size would grow quadratically"
+                ),
+            ));
+        }
+        Ok(())
+    }
     fn take(&mut self, n: usize) -> Result<&[u8], ConvertError> {
         if n > self.data.len() - self.pos {
             return Err(ConvertError::Truncated {
@@ -355,6 +381,12 @@ impl Machine<'_, '_> {
         self.push(at, Value::Global(g))
     }
     fn append(&mut self, at: usize, items: Vec<Value>) -> Result<(), ConvertError> {
+        // `Rc::make_mut` below copies a list that is shared.
+        let copy = match self.stack.last() {
+            Some(Value::List(l)) if Rc::strong_count(l) > 1 => l.items.len(),
+            _ => 0,
+        };
+        self.charge(at, copy)?;
         let top = self.top(at)?;
         let Value::List(l) = top else {
             return Err(bad(at, format!("APPEND to a {}", top.kind())));
@@ -376,6 +408,11 @@ impl Machine<'_, '_> {
         if !items.len().is_multiple_of(2) {
             return Err(bad(at, "SETITEMS with an odd number of items"));
         }
+        let copy = match self.stack.last() {
+            Some(Value::Dict(d)) if Rc::strong_count(d) > 1 => d.items.len(),
+            _ => 0,
+        };
+        self.charge(at, copy)?;
         let top = self.top(at)?;
         let Value::Dict(d) = top else {
             return Err(bad(at, format!("SETITEM on a {}", top.kind())));
@@ -701,10 +738,11 @@ impl Machine<'_, '_> {
             Global::OrderedDict => {
                 let mut items = Vec::new();
                 if let Some(init) = a.first() {
-                    for pair in init
+                    let init = init
                         .as_seq()
-                        .ok_or_else(|| bad(at, "OrderedDict of a non-sequence"))?
-                    {
+                        .ok_or_else(|| bad(at, "OrderedDict of a non-sequence"))?;
+                    self.charge(at, init.len())?;
+                    for pair in init {
                         match pair.as_seq() {
                             Some([k, v]) => items.push((k.clone(), v.clone())),
                             _ => return Err(bad(at, "OrderedDict item is not a pair")),
@@ -739,6 +777,7 @@ impl Machine<'_, '_> {
                 let offset = int(arg(1)?)?;
                 let shape = ints(arg(2)?)?;
                 let stride = ints(arg(3)?)?;
+                self.charge(at, shape.len() + stride.len())?;
                 if shape.len() != stride.len() {
                     return Err(bad(
                         at,
@@ -772,6 +811,7 @@ impl Machine<'_, '_> {
                 let s = arg(0)?
                     .as_str()
                     .ok_or_else(|| bad(at, "_codecs.encode of a non-string"))?;
+                self.charge(at, s.len())?;
                 // latin-1: each char is one byte.
                 let b = s
                     .chars()
@@ -853,6 +893,83 @@ mod tests {
         b.push(b'.');
         let v = load(&b).unwrap();
         assert_eq!(v.depth(), 65);
+    }
+
+    /// Refused as too much copying, before time or memory grow.
+    fn assert_copy_bomb(b: &[u8]) {
+        match load(b) {
+            Err(ConvertError::Pickle { reason, .. }) => {
+                assert!(reason.contains("copied"), "{reason}")
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn dup_then_append_stays_linear() {
+        // l = []; repeat: keep l on the stack and append to a copy of it —
+        // n lists of sizes 1..n (quadratic memory) if copies were free.
+        let mut b = b"\x80\x02]".to_vec();
+        for _ in 0..5000 {
+            b.extend_from_slice(b"2K\x01a");
+        }
+        b.push(b'.');
+        assert_copy_bomb(&b);
+        // The same through the memo (PUT after every APPEND), and for dicts.
+        let mut b = b"\x80\x02]q\x00".to_vec();
+        for _ in 0..5000 {
+            b.extend_from_slice(b"K\x01aq\x00h\x00");
+        }
+        b.push(b'.');
+        assert_copy_bomb(&b);
+        let mut b = b"\x80\x02}".to_vec();
+        for i in 0..5000u32 {
+            b.push(b'2');
+            b.push(b'J');
+            b.extend_from_slice(&i.to_le_bytes());
+            b.extend_from_slice(b"K\x01s");
+        }
+        b.push(b'.');
+        assert_copy_bomb(&b);
+    }
+
+    #[test]
+    fn rebuilding_shared_values_stays_linear() {
+        // OrderedDict(pairs) over and over from one memoized list of pairs.
+        let mut b = b"\x80\x02](".to_vec();
+        for _ in 0..2000 {
+            b.extend_from_slice(b"K\x01K\x02\x86");
+        }
+        b.extend_from_slice(b"eq\x00ccollections\nOrderedDict\nq\x01");
+        for _ in 0..2000 {
+            b.extend_from_slice(b"h\x01h\x00\x85R");
+        }
+        b.push(b'.');
+        assert_copy_bomb(&b);
+        // _codecs.encode of one memoized 64 KiB string, over and over.
+        let mut b = b"\x80\x02c_codecs\nencode\nq\x00X\x00\x00\x01\x00".to_vec();
+        b.extend(std::iter::repeat_n(b'a', 1 << 16));
+        b.extend_from_slice(b"q\x01");
+        for _ in 0..100 {
+            b.extend_from_slice(b"h\x00h\x01\x85R");
+        }
+        b.push(b'.');
+        assert_copy_bomb(&b);
+    }
+
+    #[test]
+    fn memoized_empty_containers_cost_nothing() {
+        // What pickle writes for every list and dict: PUT while empty, then
+        // fill in batches — far more items than MAX_COPIED would allow to copy.
+        let n = MAX_COPIED + 10;
+        let mut b = b"\x80\x02]q\x00".to_vec();
+        for chunk in 0..n.div_ceil(1000) {
+            b.push(b'(');
+            b.extend(std::iter::repeat_n(b'N', 1000.min(n - chunk * 1000)));
+            b.push(b'e');
+        }
+        b.push(b'.');
+        assert_eq!(load(&b).unwrap().as_seq().unwrap().len(), n);
     }
 
     #[test]

@@ -284,6 +284,13 @@ def main():
     laughs = b"\x80\x02]q\x00" + b"".join(bytes([0x68, i, 0x68, i, 0x86, 0x71, i + 1]) for i in range(60)) + b"."
     write("billion-laughs.zip.pth", zip_bytes({}, pkl=laughs))
     write("deep-nesting.zip.pth", zip_bytes({}, pkl=b"\x80\x02" + b"]" * 5000 + b"a" * 4999 + b"."))
+    # DUP + APPEND: each APPEND modifies a list that is also on the stack, so
+    # n appends would hold lists of 1..n items (quadratic memory) if the copies
+    # were free (found by reading the unpickler while fuzzing: 60 KB -> 1 GB).
+    bomb = b"\x80\x02]" + b"2K\x01a" * 5000 + b"."
+    write("dup-append-bomb.zip.pth", zip_bytes({}, pkl=bomb))
+    # The legacy form: the bomb is the protocol-version pickle after the magic.
+    write("dup-append-bomb.legacy.pth", dumps(MAGIC) + bomb)
 
     # Tensor layouts.
     sd = state_dict()
