@@ -567,11 +567,11 @@ fn fuzz_corpus_replays_without_panic() {
         "fuzz/corpus/safetensors",
         "tests/data/broken",
     ] {
-        if let Ok(rd) = std::fs::read_dir(root.join(d)) {
-            files.extend(rd.map(|e| e.unwrap().path()));
-        }
+        let rd = std::fs::read_dir(root.join(d)).unwrap_or_else(|e| panic!("{d}: {e}"));
+        let before = files.len();
+        files.extend(rd.map(|e| e.unwrap().path()).filter(|p| p.is_file()));
+        assert!(files.len() - before >= 20, "{d}: corpus missing");
     }
-    assert!(files.len() >= 30, "corpus missing: {} files", files.len());
     for f in &files {
         let data = std::fs::read(f).unwrap();
         let r = std::panic::catch_unwind(|| {
