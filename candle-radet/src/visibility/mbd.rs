@@ -267,10 +267,8 @@ impl MbdWorkspace {
         }
         let seeds = seeds(h, w, cfg.interval);
         if self.use_wave(h, w)? {
-            self.pix.clear();
-            self.pix.extend(img.chunks_exact(3).map(pack_pixel));
             #[cfg(target_arch = "x86_64")]
-            wave::solve(&mut self.bands, &self.pix, h, w, &seeds, cfg, out);
+            wave::solve(&mut self.bands, img, h, w, &seeds, cfg, out);
             return Ok(());
         }
         if seeds.len() > MAX_SEEDS {
@@ -618,11 +616,28 @@ mod wave {
         }
     }
 
-    /// Solve on packed pixels (`super::pack_pixel`), writing the f64 map.
-    /// Callers check `h, w < MAX_SIDE` and `available()`.
+    /// A vector type of 8 lanes.
+    trait Lanes: Sized {
+        type T;
+    }
+    impl Lanes for F8 {
+        type T = f64;
+    }
+    impl Lanes for U8 {
+        type T = u64;
+    }
+
+    /// A plane as flat lanes.
+    fn lanes<V: Lanes>(v: &mut [V]) -> &mut [V::T] {
+        // SAFETY: F8 and U8 are repr(C) [T; 8] with T = V::T.
+        unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr().cast(), v.len() * 8) }
+    }
+
+    /// Solve an `h`x`w`x3 crop, writing the f64 map. Callers check
+    /// `h, w < MAX_SIDE` and `available()`.
     pub(super) fn solve(
         b: &mut Bands,
-        pix: &[u64],
+        img: &[u8],
         h: usize,
         w: usize,
         seeds: &[(usize, usize)],
@@ -633,43 +648,45 @@ mod wave {
         debug_assert!(available() && h < MAX_SIDE && w < MAX_SIDE);
         let geo = Geo::new(h, w);
         let nv = (geo.nb + 2) * geo.slots * G;
-        let resize = |v: &mut Vec<F8>| {
-            v.clear();
-            v.resize(nv, F8([0.0; 8]));
-        };
-        resize(&mut b.d);
-        resize(&mut b.sy);
-        resize(&mut b.sx);
-        b.aux.clear();
-        b.aux.resize(nv, U8([0; 8]));
-        b.pix.clear();
-        b.pix.resize(nv, U8([0; 8]));
-        // One sequential sweep over the planes: every lane is either a crop
-        // pixel or padding.
-        for band in 0..geo.nb + 2 {
-            for s in 0..geo.slots {
-                let v0 = geo.vec(band, s);
-                for r in 0..R {
-                    let (v, l) = (v0 + r / 8, r % 8);
-                    let y = (band * R + r).wrapping_sub(R);
-                    let x = (s + 1).wrapping_sub(R + r);
-                    if band >= 1 && band <= geo.nb && y < h && x < w {
-                        let p = pix[y * w + x];
-                        b.d[v].0[l] = 255.0;
-                        b.pix[v].0[l] = p;
-                        b.aux[v].0[l] = p;
-                    } else {
-                        b.d[v].0[l] = f64::NAN;
-                    }
+        // Only d must be reset: padding is NaN, crop pixels 255, seeds 0.
+        // Stale seed coordinates and bounds elsewhere are never read
+        // (unlabelled or padding) or are overwritten below.
+        fn grow<V: Copy>(v: &mut Vec<V>, n: usize, z: V) {
+            if v.len() != n {
+                v.clear();
+                v.resize(n, z);
+            }
+        }
+        grow(&mut b.d, nv, F8([0.0; 8]));
+        grow(&mut b.sy, nv, F8([0.0; 8]));
+        grow(&mut b.sx, nv, F8([0.0; 8]));
+        grow(&mut b.aux, nv, U8([0; 8]));
+        grow(&mut b.pix, nv, U8([0; 8]));
+        let d: &mut [f64] = lanes(&mut b.d);
+        d.fill(f64::NAN);
+        {
+            let pix: &mut [u64] = lanes(&mut b.pix);
+            let aux: &mut [u64] = lanes(&mut b.aux);
+            for (y, row) in img.chunks_exact(w * 3).enumerate() {
+                let r = y % R;
+                // Lane of (x, y) = e0 + x·R.
+                let e0 = geo.vec(y / R + 1, Geo::slot(0, r)) * 8 + r;
+                for (x, px) in row.chunks_exact(3).enumerate() {
+                    let e = e0 + x * R;
+                    let v = super::pack_pixel(px);
+                    d[e] = 255.0;
+                    pix[e] = v;
+                    aux[e] = v;
                 }
             }
         }
+        let sy: &mut [f64] = lanes(&mut b.sy);
+        let sx: &mut [f64] = lanes(&mut b.sx);
         for &(y, x) in seeds {
-            let r = y % R;
-            let (v, l) = (geo.vec(y / R + 1, Geo::slot(x, r)) + r / 8, r % 8);
-            b.d[v].0[l] = 0.0;
-            b.sy[v].0[l] = y as f64;
-            b.sx[v].0[l] = x as f64;
+            let e = geo.vec(y / R + 1, Geo::slot(x, y % R)) * 8 + y % R;
+            d[e] = 0.0;
+            sy[e] = y as f64;
+            sx[e] = x as f64;
         }
         for i in 0..cfg.niter {
             // SAFETY: available() was checked by the caller; every index the
@@ -686,11 +703,12 @@ mod wave {
                 }
             }
         }
-        for y in 0..h {
-            let (band, r) = (y / R + 1, y % R);
-            for x in 0..w {
-                let v = geo.vec(band, Geo::slot(x, r)) + r / 8;
-                out[y * w + x] = b.d[v].0[r % 8];
+        let d: &mut [f64] = lanes(&mut b.d);
+        for (y, row) in out.chunks_exact_mut(w).enumerate() {
+            let r = y % R;
+            let e0 = geo.vec(y / R + 1, Geo::slot(0, r)) * 8 + r;
+            for (x, o) in row.iter_mut().enumerate() {
+                *o = d[e0 + x * R];
             }
         }
     }
@@ -785,7 +803,13 @@ mod wave {
             _mm512_castsi512_pd(mb),
             _mm512_set1_pd(4_503_599_627_370_496.0),
         );
-        let b = _mm512_div_pd(m, _mm512_set1_pd(255.0));
+        // m / 255 correctly rounded without a division (see
+        // `reciprocal_division_is_exact`): q0 ≈ m/255, then one Newton
+        // step on the exact residual m − 255·q0.
+        let inv = _mm512_set1_pd(1.0 / 255.0);
+        let q0 = _mm512_mul_pd(m, inv);
+        let res = _mm512_fnmadd_pd(q0, _mm512_set1_pd(255.0), m);
+        let b = _mm512_fmadd_pd(res, inv, q0);
         let dy = _mm512_sub_pd(n.sy, y);
         let dx = _mm512_sub_pd(n.sx, x);
         // Integers below 2^53: exact, as the C++ int64 sum.
@@ -1140,6 +1164,20 @@ mod tests {
                 solve_plain(&img, h, w, &cfg),
                 "{h}x{w} niter {niter} interval {interval}"
             );
+        }
+    }
+
+    /// The AVX-512 kernel computes m/255 for the 256 possible byte ranges
+    /// as q0 = m·(1/255), q = q0 + (m − 255·q0)·(1/255) with fused
+    /// multiply-adds; this must equal the C++ `m / 255.` exactly.
+    #[test]
+    fn reciprocal_division_is_exact() {
+        let inv = 1.0f64 / 255.0;
+        for m in 0..=255u32 {
+            let m = m as f64;
+            let q0 = m * inv;
+            let q = (-q0).mul_add(255.0, m).mul_add(inv, q0);
+            assert_eq!(q.to_bits(), (m / 255.0).to_bits(), "m = {m}");
         }
     }
 
