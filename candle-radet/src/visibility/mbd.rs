@@ -755,11 +755,13 @@ mod wave {
 
     #[target_feature(enable = "avx512f,avx512bw")]
     #[inline]
-    unsafe fn store(p: &Planes, v: usize, c: &St) {
-        _mm512_store_pd(p.d.add(v * 8), c.d);
-        _mm512_store_pd(p.sy.add(v * 8), c.sy);
-        _mm512_store_pd(p.sx.add(v * 8), c.sx);
-        _mm512_store_si512(p.aux.add(v * 8).cast(), c.aux);
+    unsafe fn store(p: &Planes, v: usize, c: &St, changed: __mmask8) {
+        // Only changed lanes: after the first pass most vectors do not
+        // change, and their cache lines then stay clean (no write-back).
+        _mm512_mask_store_pd(p.d.add(v * 8), changed, c.d);
+        _mm512_mask_store_pd(p.sy.add(v * 8), changed, c.sy);
+        _mm512_mask_store_pd(p.sx.add(v * 8), changed, c.sx);
+        _mm512_mask_store_epi64(p.aux.add(v * 8).cast(), changed, c.aux);
     }
 
     /// Lanes `[b[I], …, b[7], a[0], …, a[I−1]]`: `a` shifted up by 8−I lanes
@@ -783,10 +785,17 @@ mod wave {
 
     /// The official relaxation of the cells `c` from their neighbours `n`,
     /// lane by lane: cost = (max_c(hi − lo)/255)² + f·|p − seed(n)|² in f64;
-    /// if n is labelled and cost < d, take it.
+    /// if n is labelled and cost < d, take it. Returns the lanes that took it.
     #[target_feature(enable = "avx512f,avx512bw")]
     #[inline]
-    unsafe fn relax(c: &mut St, n: &St, pix: __m512i, x: __m512d, y: __m512d, f: __m512d) {
+    unsafe fn relax(
+        c: &mut St,
+        n: &St,
+        pix: __m512i,
+        x: __m512d,
+        y: __m512d,
+        f: __m512d,
+    ) -> __mmask8 {
         // Bytes 0-2 hi, 3-5 255−lo: one unsigned max updates both bounds.
         let v = _mm512_max_epu8(n.aux, pix);
         let lo = _mm512_xor_si512(_mm512_srli_epi64::<24>(v), _mm512_set1_epi64(0xFF_FFFF));
@@ -821,6 +830,7 @@ mod wave {
         c.sy = _mm512_mask_mov_pd(c.sy, take, n.sy);
         c.sx = _mm512_mask_mov_pd(c.sx, take, n.sx);
         c.aux = _mm512_mask_mov_epi64(c.aux, take, v);
+        take
     }
 
     /// Lane r of vector g holds row 8g + r: its offset in the band.
@@ -861,9 +871,9 @@ mod wave {
                 let up = align::<7>(&prev[g], if g == 0 { &above } else { &prev[g - 1] });
                 let mut c = load(&p, cur + g);
                 let px = _mm512_load_si512(p.pix.add((cur + g) * 8).cast());
-                relax(&mut c, &up, px, xv[g], yv[g], f);
-                relax(&mut c, &prev[g], px, xv[g], yv[g], f);
-                store(&p, cur + g, &c);
+                let k1 = relax(&mut c, &up, px, xv[g], yv[g], f);
+                let k2 = relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                store(&p, cur + g, &c, k1 | k2);
                 next[g] = c;
                 xv[g] = _mm512_add_pd(xv[g], one);
             }
@@ -902,9 +912,9 @@ mod wave {
                 let down = align::<1>(if g == G - 1 { &below } else { &prev[g + 1] }, &prev[g]);
                 let mut c = load(&p, cur + g);
                 let px = _mm512_load_si512(p.pix.add((cur + g) * 8).cast());
-                relax(&mut c, &down, px, xv[g], yv[g], f);
-                relax(&mut c, &prev[g], px, xv[g], yv[g], f);
-                store(&p, cur + g, &c);
+                let k1 = relax(&mut c, &down, px, xv[g], yv[g], f);
+                let k2 = relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                store(&p, cur + g, &c, k1 | k2);
                 next[g] = c;
                 xv[g] = _mm512_sub_pd(xv[g], one);
             }
