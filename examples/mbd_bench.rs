@@ -351,10 +351,19 @@ fn main() -> Result<()> {
         let (cc, cw) = rate(&cpp_t);
         let (sc, sw) = rate(&sc_t);
         let (fc, fw) = rate(&fa_t);
+        let num = |v: f64, prec: usize| {
+            if v.is_nan() {
+                "-".to_string()
+            } else {
+                format!("{v:.prec$}")
+            }
+        };
         println!(
-            "{:>8} | {cc:>7.1} {cw:>7.1} | {sc:>7.1} {sw:>7.1} | {fc:>7.1} {fw:>7.1} | {:>9.2}x | {}",
+            "{:>8} | {:>7} {:>7} | {sc:>7.1} {sw:>7.1} | {fc:>7.1} {fw:>7.1} | {:>9}x | {}",
             format!("{h}x{w}"),
-            fc / cc,
+            num(cc, 1),
+            num(cw, 1),
+            num(fc / cc, 2),
             if cpp.is_none() {
                 "-"
             } else if exact {

@@ -375,3 +375,107 @@ fn example_bad_inputs_fail_clearly() {
     let e = run(&["--box", "10,10,50,50", "--mode", "fast"]);
     assert!(e.contains("unknown MBD mode"), "{e}");
 }
+
+/// Every kernel on this CPU reproduces the official raw maps bit for bit.
+#[test]
+fn every_kernel_is_bit_exact_on_fixture_crops() {
+    use candle_radet::visibility::mbd::MbdKernel;
+    let f = fixture();
+    let st = SafeTensors::deserialize(&f.tensors).unwrap();
+    for kernel in [MbdKernel::Scalar, MbdKernel::Avx512, MbdKernel::Auto] {
+        if !kernel.is_available() {
+            eprintln!("{kernel:?} not available on this CPU; skipped");
+            continue;
+        }
+        let mut ws = MbdWorkspace::with_kernel(kernel);
+        assert_eq!(ws.kernel(), kernel);
+        for i in 0..f.boxes.len() {
+            let (crop, h, w) = crop_of(&st, i);
+            let (want, _) = f64s(&st, &format!("box{i}.mbd_raw"));
+            let got = ws.solve(&crop, h, w, &MbdConfig::default()).unwrap();
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{kernel:?} box {i}"
+            );
+        }
+    }
+}
+
+/// The AVX-512 wavefront and the scalar passes agree bit for bit on random
+/// crops of awkward sizes (1xN, Nx1, 2x2, odd sizes around the 16-row band
+/// height), including reusing one workspace across sizes, and `mbd_many`
+/// equals the serial solver.
+#[test]
+fn avx512_kernel_equals_scalar_on_random_crops() {
+    use candle_radet::visibility::mbd::{Crop, MbdKernel};
+    let mut rng = Rng::new(2024);
+    let mut sizes = vec![
+        (1, 1),
+        (1, 2),
+        (2, 1),
+        (2, 2),
+        (1, 301),
+        (301, 1),
+        (2, 77),
+        (77, 2),
+    ];
+    sizes.extend([
+        (15, 15),
+        (16, 31),
+        (17, 16),
+        (33, 47),
+        (129, 65),
+        (63, 200),
+        (151, 199),
+    ]);
+    for _ in 0..6 {
+        sizes.push((
+            1 + (rng.next_u64() % 90) as usize,
+            1 + (rng.next_u64() % 90) as usize,
+        ));
+    }
+    let mut scalar = MbdWorkspace::with_kernel(MbdKernel::Scalar);
+    let mut fast = MbdWorkspace::with_kernel(MbdKernel::Auto);
+    let avx = MbdKernel::Avx512.is_available();
+    let mut avx_ws = avx.then(|| MbdWorkspace::with_kernel(MbdKernel::Avx512));
+    let cfg = MbdConfig::default();
+    let mut crops = Vec::new();
+    for &(h, w) in &sizes {
+        // Blocky noise: long flat runs (ties) and sharp edges.
+        let img: Vec<u8> = (0..h * w * 3)
+            .map(|i| {
+                let (x, y) = ((i / 3) % w, (i / 3) / w);
+                if (x / 5 + y / 7) % 3 == 0 {
+                    (rng.next_u64() >> 56) as u8
+                } else {
+                    (40 * ((x / 9 + y / 4 + i % 3) % 5)) as u8
+                }
+            })
+            .collect();
+        let want = scalar.solve(&img, h, w, &cfg).unwrap();
+        let got = fast.solve(&img, h, w, &cfg).unwrap();
+        let same = |a: &[f64]| a.iter().zip(&want).all(|(x, y)| x.to_bits() == y.to_bits());
+        assert!(same(&got), "Auto vs Scalar on {h}x{w}");
+        if let Some(ws) = avx_ws.as_mut() {
+            assert!(
+                same(&ws.solve(&img, h, w, &cfg).unwrap()),
+                "Avx512 vs Scalar on {h}x{w}"
+            );
+        }
+        crops.push((img, h, w, want));
+    }
+    let refs: Vec<Crop> = crops
+        .iter()
+        .map(|(d, h, w, _)| Crop {
+            data: d,
+            h: *h,
+            w: *w,
+        })
+        .collect();
+    let many = mbd::mbd_many(&refs, MbdMode::Raw, &cfg).unwrap();
+    for (m, c) in many.iter().zip(&crops) {
+        assert_eq!(m, &c.3, "mbd_many on {}x{}", c.1, c.2);
+    }
+}

@@ -1055,14 +1055,24 @@ pub struct Crop<'a> {
     pub w: usize,
 }
 
-/// Maps of many crops, spread over rayon's threads (one workspace per task
-/// chunk). Results are in input order and identical to the serial solver.
+thread_local! {
+    /// One workspace per thread for [`mbd_many`]: fresh planes would cost
+    /// page faults on every crop. Keeps the largest crop's buffers alive.
+    static WORKSPACE: std::cell::RefCell<MbdWorkspace> =
+        std::cell::RefCell::new(MbdWorkspace::new());
+}
+
+/// Maps of many crops, spread over rayon's threads (one reused workspace
+/// per thread). Results are in input order and identical to the serial
+/// solver.
 pub fn mbd_many(crops: &[Crop<'_>], mode: MbdMode, cfg: &MbdConfig) -> Result<Vec<Vec<f64>>> {
     crops
         .par_iter()
-        .map_init(MbdWorkspace::new, |ws, c| match mode {
-            MbdMode::Raw => ws.solve(c.data, c.h, c.w, cfg),
-            MbdMode::Center => mbd_center_with(ws, c.data, c.h, c.w, cfg),
+        .map(|c| {
+            WORKSPACE.with_borrow_mut(|ws| match mode {
+                MbdMode::Raw => ws.solve(c.data, c.h, c.w, cfg),
+                MbdMode::Center => mbd_center_with(ws, c.data, c.h, c.w, cfg),
+            })
         })
         .collect()
 }
