@@ -10,6 +10,8 @@
 //! the C++ loop and our kernels (`--iters` timed runs each, medians), so
 //! load from other processes hits all of them alike; "cpu" is the thread's
 //! on-CPU time, which excludes time the core spent on other processes.
+//! The threaded run reports how many cores it kept busy (process CPU time
+//! over wall time): below 2 with 2 threads means other processes held a core.
 //!
 //! The C++ reference is `official_loop.cpp` written out at run time: the
 //! official `FastMBD` loop structure (label map, f64 distances, colour
@@ -274,6 +276,21 @@ fn time(iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, f64)> {
     Ok((median(wall), median(cpu)))
 }
 
+/// On-CPU time of the whole process (all threads) in seconds.
+fn process_cpu() -> f64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes into the timespec we own.
+    let r = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut t) };
+    if r == 0 {
+        t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+    } else {
+        f64::NAN
+    }
+}
+
 /// Load average over the last minute, for the record.
 fn loadavg() -> String {
     std::fs::read_to_string("/proc/loadavg")
@@ -416,21 +433,24 @@ fn main() -> Result<()> {
             .num_threads(threads)
             .build()
             .context("building a thread pool")?;
-        let t = pool.install(|| -> Result<f64> {
+        let (t, busy) = pool.install(|| -> Result<(f64, f64)> {
             mbd::mbd_many(&refs, MbdMode::Raw, &cfg)?; // warm-up
-            let mut v = Vec::new();
+            let (mut v, mut cores) = (Vec::new(), Vec::new());
             for _ in 0..7 {
+                let c = process_cpu();
                 let t = Instant::now();
                 std::hint::black_box(mbd::mbd_many(&refs, MbdMode::Raw, &cfg)?);
-                v.push(t.elapsed().as_secs_f64());
+                let wall = t.elapsed().as_secs_f64();
+                v.push(wall);
+                cores.push((process_cpu() - c) / wall);
             }
-            Ok(median(v))
+            Ok((median(v), median(cores)))
         })?;
         if threads == 1 {
             one = t;
         }
         println!(
-            "{} boxes ({pix:.2} Mpix), {threads} thread(s): {:.1} ms = {:.0} boxes/s = {:.1} Mpix/s wall ({:.2}x)",
+            "{} boxes ({pix:.2} Mpix), {threads} thread(s): {:.1} ms = {:.0} boxes/s = {:.1} Mpix/s wall ({:.2}x), {busy:.2} cores busy",
             args.boxes,
             t * 1e3,
             args.boxes as f64 / t,
