@@ -9,9 +9,10 @@
 //! from. All arithmetic follows the C++ exactly (f64 costs, α² in f32, integer
 //! size rule, strict `<`, in-place updates), so the f64 maps are identical.
 //!
-//! Memory layout: one 24-byte cell per pixel (distance, seed, colour bounds)
-//! so that a relaxation touches one cache line of the neighbour; the
-//! previous pixel of the scan is carried in registers.
+//! Two kernels, chosen at run time ([`MbdKernel`]): an AVX-512 skewed
+//! wavefront that relaxes 16 rows at once (structure-of-arrays planes, see
+//! `wave`), and scalar passes (one 16-byte cell per pixel, four rows
+//! interleaved) for other CPUs. Both give the official maps bit for bit.
 
 use rayon::prelude::*;
 
