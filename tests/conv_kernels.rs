@@ -290,3 +290,60 @@ fn max_pool_matches_candle_with_neg_inf_padding() {
     let x = Tensor::zeros((1, 1, 1, 1), DType::F32, &dev).unwrap();
     assert!(max_pool2d(&x, 3, 2, 0).is_err());
 }
+
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn both_lowerings_match_candle() {
+    // On AVX-512 CPUs convolutions run on our microkernel; others (and this
+    // switch) use the `gemm`-crate lowering. Both must match candle on the
+    // same awkward shapes, including K split into several blocks (K > 192),
+    // a last tile of fewer than 48 pixels and fewer than 8 output channels.
+    let cases = [
+        case(1, 300, 13, 7, 9, (1, 1), 1, 0),
+        case(1, 70, 9, 5, 11, (3, 3), 1, 1),
+        case(2, 33, 5, 13, 17, (3, 3), 2, 1),
+        case(1, 3, 64, 19, 23, (7, 7), 2, 3),
+        case(1, 256, 1, 4, 5, (3, 3), 1, 1),
+        case(1, 8, 70, 1, 1, (1, 1), 1, 0),
+    ];
+    for on in [true, false] {
+        candle_radet::kernels::set_microkernel(on);
+        for c in &cases {
+            check(c);
+        }
+    }
+    candle_radet::kernels::set_microkernel(true);
+}
+
+#[test]
+fn upsample_nearest_matches_candle() {
+    use candle_radet::kernels::{upsample_nearest, upsample_nearest_candle};
+    let dev = Device::Cpu;
+    // Exact 2x (the FPN at sizes divisible by 32), odd ratios (other
+    // sizes: 15 -> 30 and 8 -> 15 at 480 px), downsizing and batch 2.
+    for &(b, c, ih, iw, h, w) in &[
+        (1, 3, 4, 5, 8, 10),
+        (1, 2, 8, 10, 15, 20),
+        (2, 5, 7, 3, 13, 9),
+        (1, 1, 9, 9, 4, 5),
+        (1, 4, 1, 1, 3, 2),
+    ] {
+        let x = Tensor::randn(0f32, 1.0, (b, c, ih, iw), &dev).unwrap();
+        let ours = upsample_nearest(&x, h, w).unwrap();
+        let want = upsample_nearest_candle(&x, h, w).unwrap();
+        assert_eq!(ours.dims(), &[b, c, h, w]);
+        let d = (ours - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(d, 0.0, "{ih}x{iw} -> {h}x{w}");
+    }
+    let empty = Tensor::zeros((1, 1, 0, 3), DType::F32, &dev).unwrap();
+    assert!(upsample_nearest(&empty, 2, 2).is_err());
+}
