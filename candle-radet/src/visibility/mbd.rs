@@ -74,7 +74,7 @@ impl std::str::FromStr for MbdMode {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum MbdKernel {
     /// The AVX-512 wavefront when the CPU has AVX-512F/BW (detected at run
-    /// time), else the scalar passes.
+    /// time) and the crop is not extremely thin, else the scalar passes.
     #[default]
     Auto,
     /// The scalar passes: one pixel at a time, four rows interleaved.
@@ -340,12 +340,16 @@ impl MbdWorkspace {
     /// Whether this crop runs on the wavefront kernel.
     fn use_wave(&self, h: usize, w: usize) -> Result<bool> {
         #[cfg(target_arch = "x86_64")]
-        let fits = h < wave::MAX_SIDE && w < wave::MAX_SIDE;
+        let (fits, compact) = (
+            h < wave::MAX_SIDE && w < wave::MAX_SIDE,
+            // Very thin crops (1 x 10^5, 10^5 x 1) would be mostly padding.
+            wave::padded_cells(h, w) <= 8 * h * w + 65536,
+        );
         #[cfg(not(target_arch = "x86_64"))]
-        let fits = false;
+        let (fits, compact) = (false, false);
         match self.kernel {
             MbdKernel::Scalar => Ok(false),
-            MbdKernel::Auto => Ok(fits && MbdKernel::Avx512.is_available()),
+            MbdKernel::Auto => Ok(fits && compact && MbdKernel::Avx512.is_available()),
             MbdKernel::Avx512 if !MbdKernel::Avx512.is_available() => Err(Error::InvalidArgument(
                 "MBD kernel Avx512: this CPU lacks AVX-512F/BW".into(),
             )),
@@ -565,6 +569,12 @@ mod wave {
     const R: usize = 8 * G;
     /// Largest side the f64 distance term is exact for (|dx|² + |dy|² < 2^53).
     pub(super) const MAX_SIDE: usize = 1 << 26;
+
+    /// Cells (crop and padding) the planes hold for an `h`x`w` crop.
+    pub(super) fn padded_cells(h: usize, w: usize) -> usize {
+        let g = Geo::new(h, w);
+        (g.nb + 2) * g.slots * R
+    }
 
     #[derive(Clone, Copy)]
     #[repr(C, align(64))]
