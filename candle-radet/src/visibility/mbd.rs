@@ -9,9 +9,10 @@
 //! from. All arithmetic follows the C++ exactly (f64 costs, α² in f32, integer
 //! size rule, strict `<`, in-place updates), so the f64 maps are identical.
 //!
-//! Memory layout: one 24-byte cell per pixel (distance, seed, colour bounds)
-//! so that a relaxation touches one cache line of the neighbour; the
-//! previous pixel of the scan is carried in registers.
+//! Two kernels, chosen at run time ([`MbdKernel`]): an AVX-512 skewed
+//! wavefront that relaxes 16 rows at once (structure-of-arrays planes, see
+//! `wave`), and scalar passes (one 16-byte cell per pixel, four rows
+//! interleaved) for other CPUs. Both give the official maps bit for bit.
 
 use rayon::prelude::*;
 
@@ -73,7 +74,7 @@ impl std::str::FromStr for MbdMode {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum MbdKernel {
     /// The AVX-512 wavefront when the CPU has AVX-512F/BW (detected at run
-    /// time), else the scalar passes.
+    /// time) and the crop is not extremely thin, else the scalar passes.
     #[default]
     Auto,
     /// The scalar passes: one pixel at a time, four rows interleaved.
@@ -267,10 +268,8 @@ impl MbdWorkspace {
         }
         let seeds = seeds(h, w, cfg.interval);
         if self.use_wave(h, w)? {
-            self.pix.clear();
-            self.pix.extend(img.chunks_exact(3).map(pack_pixel));
             #[cfg(target_arch = "x86_64")]
-            wave::solve(&mut self.bands, &self.pix, h, w, &seeds, cfg, out);
+            wave::solve(&mut self.bands, img, h, w, &seeds, cfg, out);
             return Ok(());
         }
         if seeds.len() > MAX_SEEDS {
@@ -341,12 +340,16 @@ impl MbdWorkspace {
     /// Whether this crop runs on the wavefront kernel.
     fn use_wave(&self, h: usize, w: usize) -> Result<bool> {
         #[cfg(target_arch = "x86_64")]
-        let fits = h < wave::MAX_SIDE && w < wave::MAX_SIDE;
+        let (fits, compact) = (
+            h < wave::MAX_SIDE && w < wave::MAX_SIDE,
+            // Very thin crops (1 x 10^5, 10^5 x 1) would be mostly padding.
+            wave::padded_cells(h, w) <= 8 * h * w + 65536,
+        );
         #[cfg(not(target_arch = "x86_64"))]
-        let fits = false;
+        let (fits, compact) = (false, false);
         match self.kernel {
             MbdKernel::Scalar => Ok(false),
-            MbdKernel::Auto => Ok(fits && MbdKernel::Avx512.is_available()),
+            MbdKernel::Auto => Ok(fits && compact && MbdKernel::Avx512.is_available()),
             MbdKernel::Avx512 if !MbdKernel::Avx512.is_available() => Err(Error::InvalidArgument(
                 "MBD kernel Avx512: this CPU lacks AVX-512F/BW".into(),
             )),
@@ -567,6 +570,12 @@ mod wave {
     /// Largest side the f64 distance term is exact for (|dx|² + |dy|² < 2^53).
     pub(super) const MAX_SIDE: usize = 1 << 26;
 
+    /// Cells (crop and padding) the planes hold for an `h`x`w` crop.
+    pub(super) fn padded_cells(h: usize, w: usize) -> usize {
+        let g = Geo::new(h, w);
+        (g.nb + 2) * g.slots * R
+    }
+
     #[derive(Clone, Copy)]
     #[repr(C, align(64))]
     pub(super) struct F8([f64; 8]);
@@ -618,11 +627,28 @@ mod wave {
         }
     }
 
-    /// Solve on packed pixels (`super::pack_pixel`), writing the f64 map.
-    /// Callers check `h, w < MAX_SIDE` and `available()`.
+    /// A vector type of 8 lanes.
+    trait Lanes: Sized {
+        type T;
+    }
+    impl Lanes for F8 {
+        type T = f64;
+    }
+    impl Lanes for U8 {
+        type T = u64;
+    }
+
+    /// A plane as flat lanes.
+    fn lanes<V: Lanes>(v: &mut [V]) -> &mut [V::T] {
+        // SAFETY: F8 and U8 are repr(C) [T; 8] with T = V::T.
+        unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr().cast(), v.len() * 8) }
+    }
+
+    /// Solve an `h`x`w`x3 crop, writing the f64 map. Callers check
+    /// `h, w < MAX_SIDE` and `available()`.
     pub(super) fn solve(
         b: &mut Bands,
-        pix: &[u64],
+        img: &[u8],
         h: usize,
         w: usize,
         seeds: &[(usize, usize)],
@@ -633,43 +659,45 @@ mod wave {
         debug_assert!(available() && h < MAX_SIDE && w < MAX_SIDE);
         let geo = Geo::new(h, w);
         let nv = (geo.nb + 2) * geo.slots * G;
-        let resize = |v: &mut Vec<F8>| {
-            v.clear();
-            v.resize(nv, F8([0.0; 8]));
-        };
-        resize(&mut b.d);
-        resize(&mut b.sy);
-        resize(&mut b.sx);
-        b.aux.clear();
-        b.aux.resize(nv, U8([0; 8]));
-        b.pix.clear();
-        b.pix.resize(nv, U8([0; 8]));
-        // One sequential sweep over the planes: every lane is either a crop
-        // pixel or padding.
-        for band in 0..geo.nb + 2 {
-            for s in 0..geo.slots {
-                let v0 = geo.vec(band, s);
-                for r in 0..R {
-                    let (v, l) = (v0 + r / 8, r % 8);
-                    let y = (band * R + r).wrapping_sub(R);
-                    let x = (s + 1).wrapping_sub(R + r);
-                    if band >= 1 && band <= geo.nb && y < h && x < w {
-                        let p = pix[y * w + x];
-                        b.d[v].0[l] = 255.0;
-                        b.pix[v].0[l] = p;
-                        b.aux[v].0[l] = p;
-                    } else {
-                        b.d[v].0[l] = f64::NAN;
-                    }
+        // Only d must be reset: padding is NaN, crop pixels 255, seeds 0.
+        // Stale seed coordinates and bounds elsewhere are never read
+        // (unlabelled or padding) or are overwritten below.
+        fn grow<V: Copy>(v: &mut Vec<V>, n: usize, z: V) {
+            if v.len() != n {
+                v.clear();
+                v.resize(n, z);
+            }
+        }
+        grow(&mut b.d, nv, F8([0.0; 8]));
+        grow(&mut b.sy, nv, F8([0.0; 8]));
+        grow(&mut b.sx, nv, F8([0.0; 8]));
+        grow(&mut b.aux, nv, U8([0; 8]));
+        grow(&mut b.pix, nv, U8([0; 8]));
+        let d: &mut [f64] = lanes(&mut b.d);
+        d.fill(f64::NAN);
+        {
+            let pix: &mut [u64] = lanes(&mut b.pix);
+            let aux: &mut [u64] = lanes(&mut b.aux);
+            for (y, row) in img.chunks_exact(w * 3).enumerate() {
+                let r = y % R;
+                // Lane of (x, y) = e0 + x·R.
+                let e0 = geo.vec(y / R + 1, Geo::slot(0, r)) * 8 + r;
+                for (x, px) in row.chunks_exact(3).enumerate() {
+                    let e = e0 + x * R;
+                    let v = super::pack_pixel(px);
+                    d[e] = 255.0;
+                    pix[e] = v;
+                    aux[e] = v;
                 }
             }
         }
+        let sy: &mut [f64] = lanes(&mut b.sy);
+        let sx: &mut [f64] = lanes(&mut b.sx);
         for &(y, x) in seeds {
-            let r = y % R;
-            let (v, l) = (geo.vec(y / R + 1, Geo::slot(x, r)) + r / 8, r % 8);
-            b.d[v].0[l] = 0.0;
-            b.sy[v].0[l] = y as f64;
-            b.sx[v].0[l] = x as f64;
+            let e = geo.vec(y / R + 1, Geo::slot(x, y % R)) * 8 + y % R;
+            d[e] = 0.0;
+            sy[e] = y as f64;
+            sx[e] = x as f64;
         }
         for i in 0..cfg.niter {
             // SAFETY: available() was checked by the caller; every index the
@@ -686,11 +714,12 @@ mod wave {
                 }
             }
         }
-        for y in 0..h {
-            let (band, r) = (y / R + 1, y % R);
-            for x in 0..w {
-                let v = geo.vec(band, Geo::slot(x, r)) + r / 8;
-                out[y * w + x] = b.d[v].0[r % 8];
+        let d: &mut [f64] = lanes(&mut b.d);
+        for (y, row) in out.chunks_exact_mut(w).enumerate() {
+            let r = y % R;
+            let e0 = geo.vec(y / R + 1, Geo::slot(0, r)) * 8 + r;
+            for (x, o) in row.iter_mut().enumerate() {
+                *o = d[e0 + x * R];
             }
         }
     }
@@ -737,11 +766,13 @@ mod wave {
 
     #[target_feature(enable = "avx512f,avx512bw")]
     #[inline]
-    unsafe fn store(p: &Planes, v: usize, c: &St) {
-        _mm512_store_pd(p.d.add(v * 8), c.d);
-        _mm512_store_pd(p.sy.add(v * 8), c.sy);
-        _mm512_store_pd(p.sx.add(v * 8), c.sx);
-        _mm512_store_si512(p.aux.add(v * 8).cast(), c.aux);
+    unsafe fn store(p: &Planes, v: usize, c: &St, changed: __mmask8) {
+        // Only changed lanes: after the first pass most vectors do not
+        // change, and their cache lines then stay clean (no write-back).
+        _mm512_mask_store_pd(p.d.add(v * 8), changed, c.d);
+        _mm512_mask_store_pd(p.sy.add(v * 8), changed, c.sy);
+        _mm512_mask_store_pd(p.sx.add(v * 8), changed, c.sx);
+        _mm512_mask_store_epi64(p.aux.add(v * 8).cast(), changed, c.aux);
     }
 
     /// Lanes `[b[I], …, b[7], a[0], …, a[I−1]]`: `a` shifted up by 8−I lanes
@@ -765,10 +796,17 @@ mod wave {
 
     /// The official relaxation of the cells `c` from their neighbours `n`,
     /// lane by lane: cost = (max_c(hi − lo)/255)² + f·|p − seed(n)|² in f64;
-    /// if n is labelled and cost < d, take it.
+    /// if n is labelled and cost < d, take it. Returns the lanes that took it.
     #[target_feature(enable = "avx512f,avx512bw")]
     #[inline]
-    unsafe fn relax(c: &mut St, n: &St, pix: __m512i, x: __m512d, y: __m512d, f: __m512d) {
+    unsafe fn relax(
+        c: &mut St,
+        n: &St,
+        pix: __m512i,
+        x: __m512d,
+        y: __m512d,
+        f: __m512d,
+    ) -> __mmask8 {
         // Bytes 0-2 hi, 3-5 255−lo: one unsigned max updates both bounds.
         let v = _mm512_max_epu8(n.aux, pix);
         let lo = _mm512_xor_si512(_mm512_srli_epi64::<24>(v), _mm512_set1_epi64(0xFF_FFFF));
@@ -785,7 +823,13 @@ mod wave {
             _mm512_castsi512_pd(mb),
             _mm512_set1_pd(4_503_599_627_370_496.0),
         );
-        let b = _mm512_div_pd(m, _mm512_set1_pd(255.0));
+        // m / 255 correctly rounded without a division (see
+        // `reciprocal_division_is_exact`): q0 ≈ m/255, then one Newton
+        // step on the exact residual m − 255·q0.
+        let inv = _mm512_set1_pd(1.0 / 255.0);
+        let q0 = _mm512_mul_pd(m, inv);
+        let res = _mm512_fnmadd_pd(q0, _mm512_set1_pd(255.0), m);
+        let b = _mm512_fmadd_pd(res, inv, q0);
         let dy = _mm512_sub_pd(n.sy, y);
         let dx = _mm512_sub_pd(n.sx, x);
         // Integers below 2^53: exact, as the C++ int64 sum.
@@ -797,6 +841,7 @@ mod wave {
         c.sy = _mm512_mask_mov_pd(c.sy, take, n.sy);
         c.sx = _mm512_mask_mov_pd(c.sx, take, n.sx);
         c.aux = _mm512_mask_mov_epi64(c.aux, take, v);
+        take
     }
 
     /// Lane r of vector g holds row 8g + r: its offset in the band.
@@ -837,9 +882,9 @@ mod wave {
                 let up = align::<7>(&prev[g], if g == 0 { &above } else { &prev[g - 1] });
                 let mut c = load(&p, cur + g);
                 let px = _mm512_load_si512(p.pix.add((cur + g) * 8).cast());
-                relax(&mut c, &up, px, xv[g], yv[g], f);
-                relax(&mut c, &prev[g], px, xv[g], yv[g], f);
-                store(&p, cur + g, &c);
+                let k1 = relax(&mut c, &up, px, xv[g], yv[g], f);
+                let k2 = relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                store(&p, cur + g, &c, k1 | k2);
                 next[g] = c;
                 xv[g] = _mm512_add_pd(xv[g], one);
             }
@@ -878,9 +923,9 @@ mod wave {
                 let down = align::<1>(if g == G - 1 { &below } else { &prev[g + 1] }, &prev[g]);
                 let mut c = load(&p, cur + g);
                 let px = _mm512_load_si512(p.pix.add((cur + g) * 8).cast());
-                relax(&mut c, &down, px, xv[g], yv[g], f);
-                relax(&mut c, &prev[g], px, xv[g], yv[g], f);
-                store(&p, cur + g, &c);
+                let k1 = relax(&mut c, &down, px, xv[g], yv[g], f);
+                let k2 = relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                store(&p, cur + g, &c, k1 | k2);
                 next[g] = c;
                 xv[g] = _mm512_sub_pd(xv[g], one);
             }
@@ -1021,14 +1066,24 @@ pub struct Crop<'a> {
     pub w: usize,
 }
 
-/// Maps of many crops, spread over rayon's threads (one workspace per task
-/// chunk). Results are in input order and identical to the serial solver.
+thread_local! {
+    /// One workspace per thread for [`mbd_many`]: fresh planes would cost
+    /// page faults on every crop. Keeps the largest crop's buffers alive.
+    static WORKSPACE: std::cell::RefCell<MbdWorkspace> =
+        std::cell::RefCell::new(MbdWorkspace::new());
+}
+
+/// Maps of many crops, spread over rayon's threads (one reused workspace
+/// per thread). Results are in input order and identical to the serial
+/// solver.
 pub fn mbd_many(crops: &[Crop<'_>], mode: MbdMode, cfg: &MbdConfig) -> Result<Vec<Vec<f64>>> {
     crops
         .par_iter()
-        .map_init(MbdWorkspace::new, |ws, c| match mode {
-            MbdMode::Raw => ws.solve(c.data, c.h, c.w, cfg),
-            MbdMode::Center => mbd_center_with(ws, c.data, c.h, c.w, cfg),
+        .map(|c| {
+            WORKSPACE.with_borrow_mut(|ws| match mode {
+                MbdMode::Raw => ws.solve(c.data, c.h, c.w, cfg),
+                MbdMode::Center => mbd_center_with(ws, c.data, c.h, c.w, cfg),
+            })
         })
         .collect()
 }
@@ -1140,6 +1195,20 @@ mod tests {
                 solve_plain(&img, h, w, &cfg),
                 "{h}x{w} niter {niter} interval {interval}"
             );
+        }
+    }
+
+    /// The AVX-512 kernel computes m/255 for the 256 possible byte ranges
+    /// as q0 = m·(1/255), q = q0 + (m − 255·q0)·(1/255) with fused
+    /// multiply-adds; this must equal the C++ `m / 255.` exactly.
+    #[test]
+    fn reciprocal_division_is_exact() {
+        let inv = 1.0f64 / 255.0;
+        for m in 0..=255u32 {
+            let m = m as f64;
+            let q0 = m * inv;
+            let q = (-q0).mul_add(255.0, m).mul_add(inv, q0);
+            assert_eq!(q.to_bits(), (m / 255.0).to_bits(), "m = {m}");
         }
     }
 
