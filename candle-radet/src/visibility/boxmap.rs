@@ -263,8 +263,8 @@ pub fn box_maps(
         jobs.push((b, region, fill));
     }
     jobs.par_iter()
-        .map_init(MbdWorkspace::new, |ws, &(b, region, fill)| {
-            solve_box(ws, img, h, w, b, region, fill, cfg)
+        .map(|&(b, region, fill)| {
+            super::mbd::with_workspace(|ws| solve_box(ws, img, h, w, b, region, fill, cfg))
         })
         .collect()
 }

@@ -1067,10 +1067,20 @@ pub struct Crop<'a> {
 }
 
 thread_local! {
-    /// One workspace per thread for [`mbd_many`]: fresh planes would cost
-    /// page faults on every crop. Keeps the largest crop's buffers alive.
-    static WORKSPACE: std::cell::RefCell<MbdWorkspace> =
-        std::cell::RefCell::new(MbdWorkspace::new());
+    /// One workspace per thread for [`mbd_many`] and the per-box maps:
+    /// fresh planes would cost page faults on every crop. Keeps the largest
+    /// crop's buffers alive.
+    static WORKSPACE: std::cell::Cell<Option<MbdWorkspace>> = const { std::cell::Cell::new(None) };
+}
+
+/// Runs `f` on this thread's reused workspace. The workspace is taken out
+/// for the duration, so a nested call (rayon work stealing) gets a fresh one
+/// instead of a borrow panic.
+pub(crate) fn with_workspace<R>(f: impl FnOnce(&mut MbdWorkspace) -> R) -> R {
+    let mut ws = WORKSPACE.take().unwrap_or_default();
+    let r = f(&mut ws);
+    WORKSPACE.set(Some(ws));
+    r
 }
 
 /// Maps of many crops, spread over rayon's threads (one reused workspace
@@ -1080,7 +1090,7 @@ pub fn mbd_many(crops: &[Crop<'_>], mode: MbdMode, cfg: &MbdConfig) -> Result<Ve
     crops
         .par_iter()
         .map(|c| {
-            WORKSPACE.with_borrow_mut(|ws| match mode {
+            with_workspace(|ws| match mode {
                 MbdMode::Raw => ws.solve(c.data, c.h, c.w, cfg),
                 MbdMode::Center => mbd_center_with(ws, c.data, c.h, c.w, cfg),
             })
