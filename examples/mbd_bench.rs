@@ -243,19 +243,24 @@ fn crop(img: &image::RgbImage, h: usize, w: usize, x0: usize, y0: usize) -> Vec<
     out
 }
 
-/// On-CPU time of this thread in seconds.
-fn thread_cpu() -> f64 {
+/// On-CPU seconds of `clock` (a `libc::CLOCK_*_CPUTIME_ID`), NaN on error.
+fn cpu_clock(clock: libc::clockid_t) -> f64 {
     let mut t = libc::timespec {
         tv_sec: 0,
         tv_nsec: 0,
     };
     // SAFETY: clock_gettime writes into the timespec we own.
-    let r = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    let r = unsafe { libc::clock_gettime(clock, &mut t) };
     if r == 0 {
         t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
     } else {
         f64::NAN
     }
+}
+
+/// On-CPU time of this thread in seconds.
+fn thread_cpu() -> f64 {
+    cpu_clock(libc::CLOCK_THREAD_CPUTIME_ID)
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -278,17 +283,7 @@ fn time(iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, f64)> {
 
 /// On-CPU time of the whole process (all threads) in seconds.
 fn process_cpu() -> f64 {
-    let mut t = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes into the timespec we own.
-    let r = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut t) };
-    if r == 0 {
-        t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
-    } else {
-        f64::NAN
-    }
+    cpu_clock(libc::CLOCK_PROCESS_CPUTIME_ID)
 }
 
 /// Load average over the last minute, for the record.

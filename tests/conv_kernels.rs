@@ -332,16 +332,7 @@ fn upsample_nearest_matches_candle() {
         let ours = upsample_nearest(&x, h, w).unwrap();
         let want = upsample_nearest_candle(&x, h, w).unwrap();
         assert_eq!(ours.dims(), &[b, c, h, w]);
-        let d = (ours - want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = rel_diff(&ours, &want);
         assert_eq!(d, 0.0, "{ih}x{iw} -> {h}x{w}");
     }
     let empty = Tensor::zeros((1, 1, 0, 3), DType::F32, &dev).unwrap();

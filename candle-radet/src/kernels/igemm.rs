@@ -119,17 +119,6 @@ pub(crate) struct Epi<'a> {
     pub relu: bool,
 }
 
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: items write disjoint tiles of the output and finish before it is read.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-impl OutPtr {
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-
 /// `out[Co × Ho·Wo] = epi(conv(x))` for one image `x` (`[Ci, H, W]`).
 /// `out` may be uninitialised: every element is written.
 ///
@@ -147,7 +136,7 @@ pub(crate) unsafe fn conv_image(g: &Geom, a: &PackedA, x: &[f32], out: *mut f32,
     let threads = rayon::current_num_threads().max(1);
     let (tiles, blocks) = (n.div_ceil(NR), g.co.div_ceil(MR));
     let (n_bands, n_chunks) = plan(tiles, blocks, k, threads);
-    let dst = OutPtr(out);
+    let dst = super::conv::SendPtr(out);
     let item = |i: usize| {
         let (bi, ci) = (i / n_chunks, i % n_chunks);
         let (t0, t1) = split(tiles, n_bands, bi);
