@@ -15,7 +15,7 @@
 //!   `{scene_id, image_id, category_id, score, bbox: [x, y, w, h], time}`.
 //!
 //! COCO annotation files such as the official `tools/bop_to_coco.py` output
-//! load with [`CocoGt::from_file`]; [`annotate_scene_ids`] recovers scene and
+//! load with [`CocoGt::from_file`](crate::eval::CocoGt::from_file); [`annotate_scene_ids`] recovers scene and
 //! image ids from their file names so BOP results can be scored against them.
 
 mod results;
