@@ -172,6 +172,16 @@ fn tudl_categories() -> Vec<(u32, String)> {
     p.category_ids.into_iter().zip(p.classes).collect()
 }
 
+/// Toolkit-style ground truth of `images` with the TUD-L categories and
+/// default options.
+fn tudl_gt(ds: &BopDataset, images: &[(u32, u32)]) -> CocoGt {
+    let opts = GtOptions {
+        categories: tudl_categories(),
+        ..Default::default()
+    };
+    ds.coco_gt(images, &opts).unwrap()
+}
+
 fn gt_as_results(ds: &BopDataset, images: &[(u32, u32)], gt_box: GtBox) -> Vec<BopResult> {
     let mut out = Vec::new();
     for &(s, i) in images {
@@ -404,15 +414,7 @@ fn eval_only_command_on_fixture_and_bop_to_coco_files() {
     let syn = write_dataset("bop-eval-only-ds");
     let ds = BopDataset::open(&syn.root, "test").unwrap();
     let images = bop::target_images(&ds.read_targets(None).unwrap());
-    let mut gt = ds
-        .coco_gt(
-            &images,
-            &GtOptions {
-                categories: tudl_categories(),
-                ..Default::default()
-            },
-        )
-        .unwrap();
+    let mut gt = tudl_gt(&ds, &images);
     for im in &mut gt.images {
         im.scene_id = None;
         im.im_id = None;
@@ -524,15 +526,7 @@ fn detect_write_results_and_evaluate_end_to_end() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("results_eval.json")).unwrap())
             .unwrap();
     let ds = BopDataset::open(&syn.root, "test").unwrap();
-    let gt = ds
-        .coco_gt(
-            &images,
-            &GtOptions {
-                categories: tudl_categories(),
-                ..Default::default()
-            },
-        )
-        .unwrap();
+    let gt = tudl_gt(&ds, &images);
     let mut dets = bop::to_coco_detections(&res);
     gt.resolve_detections(&mut dets).unwrap();
     let e = eval::evaluate(

@@ -5,30 +5,13 @@
 use candle_core::{DType, Device, Tensor};
 use candle_radet::kernels::PackedConv;
 
+mod common;
+
 /// Max |a − b| relative to max |b|.
 fn rel_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    let d = (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
-    let m = b
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let m = common::max_abs(b);
     assert!(m > 0.0, "reference is all zeros");
-    d / m
+    common::max_abs_diff(a, b) / m
 }
 
 struct Case {
@@ -269,17 +252,8 @@ fn max_pool_matches_candle_with_neg_inf_padding() {
         let x = (Tensor::randn(0f32, 1.0, (b, c, h, w), &dev).unwrap() - 2.0).unwrap();
         let ours = max_pool2d(&x, k, s, p).unwrap();
         let want = max_pool2d_candle(&x, k, s, p).unwrap();
-        assert_eq!(ours.dims(), want.dims());
-        let d = (&ours - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap();
         assert_eq!(
-            d.to_scalar::<f32>().unwrap(),
+            common::max_abs_diff(&ours, &want),
             0.0,
             "{b}x{c}x{h}x{w} k{k} s{s} p{p}"
         );

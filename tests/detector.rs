@@ -44,14 +44,19 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-#[test]
-fn detect_example_writes_json_png_and_dump() {
-    let dir = common::tmpdir("detect-ok");
-    let (json, png, dump) = (
+/// The JSON, picture and dump paths `detect` is asked to write in `dir`.
+fn outputs(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    (
         dir.join("d.json"),
         dir.join("d.png"),
         dir.join("t.safetensors"),
-    );
+    )
+}
+
+#[test]
+fn detect_example_writes_json_png_and_dump() {
+    let dir = common::tmpdir("detect-ok");
+    let (json, png, dump) = outputs(&dir);
     let img = tiny("image.png");
     let o = run(
         &[
@@ -186,11 +191,7 @@ fn assert_fails(args: &[&str], dir: &Path, needle: &str, outputs: &[&Path]) {
 #[test]
 fn bad_inputs_give_clear_errors_and_no_output() {
     let dir = common::tmpdir("detect-bad");
-    let (json, png, dump) = (
-        dir.join("d.json"),
-        dir.join("d.png"),
-        dir.join("t.safetensors"),
-    );
+    let (json, png, dump) = outputs(&dir);
     let outs = ["--json", s(&json), "--out", s(&png), "--dump", s(&dump)];
     let all = [json.as_path(), png.as_path(), dump.as_path()];
     let w = s(weights());

@@ -7,7 +7,7 @@ mod common;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use candle_radet::detector::Detector;
 use candle_radet::model::RadetModel;
 use candle_radet::preprocess::load_image;
@@ -31,12 +31,7 @@ fn converted(ckpt: &str, dir: &Path) -> Detector {
 
 /// Largest |a − b| over the largest |b|.
 fn rel_err(got: &Tensor, want: &Tensor) -> f32 {
-    assert_eq!(got.dims(), want.dims(), "shape");
-    let got = got.to_dtype(DType::F32).unwrap();
-    let d = (&got - want).unwrap().abs().unwrap().flatten_all().unwrap();
-    let d = d.max(0).unwrap().to_scalar::<f32>().unwrap();
-    let m = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
-    d / m.to_scalar::<f32>().unwrap().max(f32::MIN_POSITIVE)
+    common::max_abs_diff(got, want) / common::max_abs(want).max(f32::MIN_POSITIVE)
 }
 
 /// Every intermediate tensor within 1e-4 of its largest magnitude; returns the worst ratio.
@@ -192,15 +187,7 @@ fn legacy_checkpoint_gives_identical_outputs() {
             (&a.reg[l], &b.reg[l]),
             (&a.iou[l], &b.iou[l]),
         ] {
-            let d = (u - v)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap();
-            assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "level {l}");
+            assert_eq!(common::max_abs_diff(u, v), 0.0, "level {l}");
         }
     }
 }

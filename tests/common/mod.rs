@@ -57,3 +57,17 @@ pub fn run_example<S: AsRef<std::ffi::OsStr>>(name: &str, args: &[S]) -> std::pr
         .output()
         .unwrap_or_else(|e| panic!("running {}: {e}", bin.display()))
 }
+
+/// Largest |x| of a tensor (as f32).
+pub fn max_abs(t: &candle_core::Tensor) -> f32 {
+    t.to_dtype(candle_core::DType::F32)
+        .and_then(|t| t.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
+        .expect("max |x|")
+}
+
+/// Largest |a − b| of two tensors of the same shape (as f32).
+pub fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims(), "shape");
+    let f = |t: &candle_core::Tensor| t.to_dtype(candle_core::DType::F32).expect("to f32");
+    max_abs(&(f(a) - f(b)).expect("a - b"))
+}

@@ -79,6 +79,25 @@ enum Algo {
     Micro,
 }
 
+/// Whether new convolutions run on the microkernel (x86-64 with AVX-512F,
+/// unless switched off for tests).
+fn micro_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return super::igemm::available();
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+impl Algo {
+    /// [`Algo::Micro`]; only called when [`micro_available`] said so.
+    fn micro() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        return Algo::Micro;
+        #[cfg(not(target_arch = "x86_64"))]
+        unreachable!("no microkernel on this architecture")
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Packed {
     /// `Pointwise`/`Im2col`: `[Co, Ci·kh·kw]` (OIHW order);
@@ -115,17 +134,8 @@ impl PackedConv {
             }
         }
         let packed = if weight.device().is_cpu() && weight.dtype() == DType::F32 {
-            #[cfg(target_arch = "x86_64")]
-            let micro = super::igemm::available();
-            #[cfg(not(target_arch = "x86_64"))]
-            let micro = false;
-            let algo = if micro {
-                #[cfg(target_arch = "x86_64")]
-                {
-                    Algo::Micro
-                }
-                #[cfg(not(target_arch = "x86_64"))]
-                unreachable!()
+            let algo = if micro_available() {
+                Algo::micro()
             } else if kh == 1 && kw == 1 && padding == 0 {
                 Algo::Pointwise
             } else if stride == 1 {
@@ -134,6 +144,9 @@ impl PackedConv {
                 Algo::Im2col
             };
             let oihw: Vec<f32> = weight.flatten_all()?.to_vec1()?;
+            #[cfg(target_arch = "x86_64")]
+            let micro = (algo == Algo::Micro)
+                .then(|| super::igemm::PackedA::new(&oihw, c_out, c_in * kh * kw));
             let w = match algo {
                 Algo::Shifted => {
                     let taps = kh * kw;
@@ -149,12 +162,8 @@ impl PackedConv {
                 }
                 #[cfg(target_arch = "x86_64")]
                 Algo::Micro => Vec::new(),
-                _ => oihw.clone(),
+                _ => oihw,
             };
-            #[cfg(target_arch = "x86_64")]
-            let micro = (algo == Algo::Micro)
-                .then(|| super::igemm::PackedA::new(&oihw, c_out, c_in * kh * kw));
-            drop(oihw);
             let bias = match bias {
                 Some(b) => Some(b.to_dtype(DType::F32)?.to_vec1()?),
                 None => None,
