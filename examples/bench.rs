@@ -46,6 +46,10 @@ struct Args {
     batch: usize,
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Also print every convolution's median wall time inside the network
+    /// (x86-64 microkernel path only).
+    #[arg(long)]
+    layers: bool,
 }
 
 fn parse_size(s: &str) -> Result<(u32, u32)> {
@@ -157,6 +161,9 @@ fn main() -> Result<()> {
     let mut n_cands = 0;
     let mut n_dets = 0;
     let mut first_ms = f64::NAN;
+    let mut layer_ns: Vec<(String, Vec<u64>)> = Vec::new();
+    #[cfg(target_arch = "x86_64")]
+    candle_radet::kernels::set_profile(args.layers);
     for it in 0..args.warmup + args.iters.max(1) {
         let mut t = [0f64; 6];
         let start = Instant::now();
@@ -195,6 +202,30 @@ fn main() -> Result<()> {
             times.push(t);
             totals.push(total);
         }
+        #[cfg(target_arch = "x86_64")]
+        if args.layers {
+            let rec = candle_radet::kernels::take_layer_times();
+            if it >= args.warmup {
+                if layer_ns.is_empty() {
+                    layer_ns = rec.into_iter().map(|(d, ns)| (d, vec![ns])).collect();
+                } else {
+                    for (slot, (_, ns)) in layer_ns.iter_mut().zip(rec) {
+                        slot.1.push(ns);
+                    }
+                }
+            }
+        }
+    }
+    if !layer_ns.is_empty() {
+        println!("{:<4} {:<28} {:>9}", "#", "conv (in-network)", "median ms");
+        let mut sum = 0.0;
+        for (i, (d, ns)) in layer_ns.iter().enumerate() {
+            let ms: Vec<f64> = ns.iter().map(|&n| n as f64 * 1e-6).collect();
+            let m = median(&ms);
+            sum += m;
+            println!("{i:<4} {d:<28} {m:>9.2}");
+        }
+        println!("sum of conv medians {sum:.1} ms");
     }
     let stage_med: Vec<f64> = (0..6)
         .map(|i| median(&times.iter().map(|t| t[i]).collect::<Vec<_>>()))

@@ -126,6 +126,50 @@ pub(crate) struct Epi<'a> {
 /// `available()` must be true; `out` must hold `co · ho · wo` elements and
 /// not alias `x` or the residual.
 pub(crate) unsafe fn conv_image(g: &Geom, a: &PackedA, x: &[f32], out: *mut f32, epi: Epi) {
+    if PROFILE.load(Ordering::Relaxed) {
+        let t = std::time::Instant::now();
+        conv_image_inner(g, a, x, out, epi);
+        let ns = t.elapsed().as_nanos() as u64;
+        if let Ok(mut v) = LAYER_TIMES.lock() {
+            v.push((*g, ns));
+        }
+        return;
+    }
+    conv_image_inner(g, a, x, out, epi)
+}
+
+static PROFILE: AtomicBool = AtomicBool::new(false);
+static LAYER_TIMES: std::sync::Mutex<Vec<(Geom, u64)>> = std::sync::Mutex::new(Vec::new());
+
+/// Benchmarking knob: while on, every microkernel convolution records its
+/// geometry and wall time; [`take_layer_times`] drains the record.
+#[doc(hidden)]
+pub fn set_profile(on: bool) {
+    PROFILE.store(on, Ordering::Relaxed);
+}
+
+/// The recorded `(description, nanoseconds)` of each convolution since the
+/// last call, in call order (see [`set_profile`]).
+#[doc(hidden)]
+pub fn take_layer_times() -> Vec<(String, u64)> {
+    let v = LAYER_TIMES
+        .lock()
+        .map(|mut v| std::mem::take(&mut *v))
+        .unwrap_or_default();
+    v.into_iter()
+        .map(|(g, ns)| {
+            (
+                format!(
+                    "{}x{}/{} {}->{} @{}x{}",
+                    g.kh, g.kw, g.stride, g.ci, g.co, g.ho, g.wo
+                ),
+                ns,
+            )
+        })
+        .collect()
+}
+
+unsafe fn conv_image_inner(g: &Geom, a: &PackedA, x: &[f32], out: *mut f32, epi: Epi) {
     let n = g.ho * g.wo;
     if n == 0 || g.co == 0 {
         return;

@@ -34,7 +34,7 @@ pub use conv::set_band_pixels;
 pub use conv::PackedConv;
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
-pub use igemm::{set_band_max, set_kc, set_microkernel};
+pub use igemm::{set_band_max, set_kc, set_microkernel, set_profile, take_layer_times};
 pub use norm::FusedGroupNorm;
 pub use pool::{max_pool2d, max_pool2d_candle};
 pub use resize::{upsample_nearest, upsample_nearest_candle};
