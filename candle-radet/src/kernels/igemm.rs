@@ -326,17 +326,17 @@ struct Seg {
     len: u32,
 }
 
-/// Where one segment reads for one kernel tap: lanes `lo..hi` come from the
-/// channel plane at `src`, `src + s`, … (the others are padding, zero).
+/// Where one segment reads for one kernel tap: lane `i` of the run reads
+/// element `off + i·stride` of the channel plane if bit `i` of `keep` is
+/// set, and is zero (padding) otherwise.
 #[derive(Clone, Copy, Default)]
 struct Src {
-    lo: u32,
-    hi: u32,
-    src: u32,
+    keep: u64,
+    off: i64,
 }
 
-/// The runs of output pixels `p0..p1` and, per run and kernel tap (`taps`
-/// entries per run), where they read. Computed once per work item, so the
+/// The runs of output pixels `p0..p1` and, per kernel tap and run (laid out
+/// `[tap][run]`), where they read. Computed once per work item, so the
 /// packing loop does no index arithmetic or bounds logic per element.
 fn segments(g: &Geom, (p0, p1): (usize, usize)) -> (Vec<Seg>, Vec<Src>) {
     let pointwise = g.kh == 1 && g.kw == 1 && g.pad == 0 && g.stride == 1;
@@ -344,7 +344,8 @@ fn segments(g: &Geom, (p0, p1): (usize, usize)) -> (Vec<Seg>, Vec<Src>) {
     let cols: Vec<(usize, usize)> = (0..g.kw)
         .map(|kx| super::conv::valid_range(g.wo, g.w, kx, g.pad, g.stride))
         .collect();
-    let (mut segs, mut srcs) = (Vec::new(), Vec::new());
+    // (segment, output row, first output column)
+    let mut runs = Vec::new();
     let mut q = p0;
     while q < p1 {
         // A pointwise conv's input plane is the row of B itself: no row splits.
@@ -357,44 +358,54 @@ fn segments(g: &Geom, (p0, p1): (usize, usize)) -> (Vec<Seg>, Vec<Src>) {
         while r < row_end {
             let (t, lane) = ((r - p0) / NR, (r - p0) % NR);
             let len = (row_end - r).min(NR - lane);
-            segs.push(Seg {
+            let seg = Seg {
                 tile: t as u32,
                 lane: lane as u32,
                 len: len as u32,
-            });
-            let ox0 = ox + (r - q);
-            for tap in 0..taps {
-                let (ky, kx) = (tap / g.kw, tap % g.kw);
-                let iy = (oy * g.stride + ky) as isize - g.pad as isize;
-                if pointwise {
-                    srcs.push(Src {
-                        lo: 0,
-                        hi: len as u32,
-                        src: ox0 as u32,
-                    });
-                } else if iy < 0 || iy as usize >= g.h {
-                    srcs.push(Src::default());
-                } else {
-                    let (x_lo, x_hi) = cols[kx];
-                    let lo = x_lo.clamp(ox0, ox0 + len) - ox0;
-                    let hi = (x_hi.clamp(ox0, ox0 + len) - ox0).max(lo);
-                    let src = if lo < hi {
-                        iy as usize * g.w + (ox0 + lo) * g.stride + kx - g.pad
-                    } else {
-                        0
-                    };
-                    srcs.push(Src {
-                        lo: lo as u32,
-                        hi: hi as u32,
-                        src: src as u32,
-                    });
-                }
-            }
+            };
+            runs.push((seg, oy, ox + (r - q)));
             r += len;
         }
         q = row_end;
     }
-    (segs, srcs)
+    let bits = |lo: usize, hi: usize| -> u64 {
+        if hi <= lo {
+            0
+        } else {
+            (u64::MAX >> (64 - (hi - lo))) << lo
+        }
+    };
+    let mut srcs = Vec::with_capacity(taps * runs.len());
+    for tap in 0..taps {
+        let (ky, kx) = (tap / g.kw, tap % g.kw);
+        for &(sg, oy, ox0) in &runs {
+            let len = sg.len as usize;
+            let iy = (oy * g.stride + ky) as isize - g.pad as isize;
+            srcs.push(if pointwise {
+                Src {
+                    keep: bits(0, len),
+                    off: ox0 as i64,
+                }
+            } else if iy < 0 || iy as usize >= g.h {
+                Src::default()
+            } else {
+                let (x_lo, x_hi) = cols[kx];
+                let lo = x_lo.clamp(ox0, ox0 + len) - ox0;
+                let hi = x_hi.clamp(ox0, ox0 + len) - ox0;
+                Src {
+                    keep: bits(lo, hi),
+                    off: iy as i64 * g.w as i64 + (ox0 * g.stride + kx) as i64 - g.pad as i64,
+                }
+            });
+        }
+    }
+    (runs.into_iter().map(|r| r.0).collect(), srcs)
+}
+
+/// The low `n` bits (n ≤ 16) as a lane mask.
+#[inline(always)]
+fn low_lanes(n: usize) -> __mmask16 {
+    ((1u32 << n.min(16)) - 1) as __mmask16
 }
 
 /// Packs rows `k0..k1` of the im2col matrix for the pixels of `segs` into
@@ -415,63 +426,46 @@ unsafe fn pack_b(
     let kc = k1 - k0;
     let plane = g.h * g.w;
     let taps = g.kh * g.kw;
+    let nseg = segs.len();
+    debug_assert_eq!(srcs.len(), nseg * taps);
+    debug_assert!(dst.len() >= n_pix.div_ceil(NR) * kc * NR);
     let tail = n_pix % NR;
-    if tail != 0 {
-        let last = n_pix / NR;
-        for kk in 0..kc {
-            dst[(last * kc + kk) * NR + tail..(last * kc + kk + 1) * NR].fill(0.0);
-        }
-    }
+    let last = n_pix / NR;
     let s = g.stride;
     let step = _mm512_mullo_epi32(
         _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
         _mm512_set1_epi32(s as i32),
     );
+    let zero = _mm512_setzero_ps();
     let (mut c, mut tap) = (k0 / taps, k0 % taps);
     let d0 = dst.as_mut_ptr();
     for kk in 0..kc {
         let plane_ptr = x.as_ptr().add(c * plane);
-        for (sg, sr) in segs.iter().zip(srcs.iter().skip(tap).step_by(taps)) {
+        let ops = &srcs[tap * nseg..(tap + 1) * nseg];
+        for (sg, op) in segs.iter().zip(ops) {
             let d = d0.add((sg.tile as usize * kc + kk) * NR + sg.lane as usize);
-            let (len, lo, hi) = (sg.len as usize, sr.lo as usize, sr.hi as usize);
-            // Element i of the run reads plane[src + (i - lo)·s] for lo ≤ i < hi.
-            // The pointer for lane 0 may lie before the plane: it is only
-            // formed (wrapping), never read outside the valid lanes.
-            let base = plane_ptr.wrapping_add(sr.src as usize).wrapping_sub(lo * s);
-            if s == 1 && lo == 0 && hi == len {
-                // Interior run (the common case): a plain copy of ≤ NR
-                // floats, as masked moves (a copy loop here would be turned
-                // into a `memmove` call, which costs more than the copy).
-                for j in 0..NV {
-                    let lanes = len.saturating_sub(16 * j).min(16);
-                    if lanes == 0 {
-                        break;
-                    }
-                    let m = ((1u32 << lanes) - 1) as __mmask16;
-                    let v = _mm512_maskz_loadu_ps(m, base.add(16 * j));
-                    _mm512_mask_storeu_ps(d.add(16 * j), m, v);
-                }
-                continue;
-            }
-            let mut i = 0;
-            while i < len {
-                let lanes = (len - i).min(16);
-                let keep = lane_mask(i, lanes, lo, hi);
-                let out_mask = ((1u32 << lanes) - 1) as __mmask16;
+            let len = sg.len as usize;
+            // Lane 0's address may lie outside the plane; it is only formed
+            // (wrapping), and masked-off lanes are never read.
+            let base = plane_ptr.wrapping_offset(op.off as isize);
+            for j in 0..len.div_ceil(16) {
+                let keep = (op.keep >> (16 * j)) as __mmask16;
                 let v = if keep == 0 {
-                    _mm512_setzero_ps()
+                    zero
                 } else if s == 1 {
-                    _mm512_maskz_loadu_ps(keep, base.wrapping_add(i))
+                    _mm512_maskz_loadu_ps(keep, base.wrapping_add(16 * j))
                 } else {
-                    _mm512_mask_i32gather_ps::<4>(
-                        _mm512_setzero_ps(),
-                        keep,
-                        step,
-                        base.wrapping_add(i * s),
-                    )
+                    _mm512_mask_i32gather_ps::<4>(zero, keep, step, base.wrapping_add(16 * j * s))
                 };
-                _mm512_mask_storeu_ps(d.add(i), out_mask, v);
-                i += 16;
+                _mm512_mask_storeu_ps(d.add(16 * j), low_lanes(len - 16 * j), v);
+            }
+        }
+        if tail != 0 {
+            // Lanes past the last pixel: zero (masked stores, not a memset call).
+            let d = d0.add((last * kc + kk) * NR);
+            for j in 0..NV {
+                let m = !low_lanes(tail.saturating_sub(16 * j));
+                _mm512_mask_storeu_ps(d.add(16 * j), m, zero);
             }
         }
         tap += 1;
@@ -479,19 +473,6 @@ unsafe fn pack_b(
             tap = 0;
             c += 1;
         }
-    }
-}
-
-/// Bits of lanes `0..lanes` of the chunk starting at element `i` whose
-/// element index lies in `[lo, hi)`.
-#[inline(always)]
-fn lane_mask(i: usize, lanes: usize, lo: usize, hi: usize) -> __mmask16 {
-    let a = lo.saturating_sub(i).min(lanes);
-    let b = hi.saturating_sub(i).min(lanes);
-    if b <= a {
-        0
-    } else {
-        (((1u32 << b) - 1) & !((1u32 << a) - 1)) as __mmask16
     }
 }
 
