@@ -312,3 +312,71 @@ fn upsample_nearest_matches_candle() {
     let empty = Tensor::zeros((1, 1, 0, 3), DType::F32, &dev).unwrap();
     assert!(upsample_nearest(&empty, 2, 2).is_err());
 }
+
+/// `PackedConvSum` (one GEMM over two inputs) against candle's
+/// `conv2d(x1) + conv2d(x2) + biases`, then ReLU: the ResNet block tails
+/// (1x1 + strided 1x1 shortcut, 3x3 + 1x1 shortcut) on awkward sizes, K
+/// spans that cross the microkernel's K blocks, and batch 2.
+#[test]
+fn summed_convs_match_candle() {
+    use candle_radet::kernels::PackedConvSum;
+    let dev = Device::Cpu;
+    // (batch, (ci1, k1, pad1), (ci2, stride2), co, output h, w)
+    let cases = [
+        (1, (4, 1, 0), (8, 2), 16, 5, 6),
+        (2, (64, 1, 0), (64, 1), 256, 7, 13),
+        (1, (128, 1, 0), (256, 2), 512, 3, 1),
+        (1, (200, 1, 0), (300, 2), 21, 1, 9),
+        (1, (19, 3, 1), (7, 2), 37, 9, 4),
+        (1, (64, 3, 1), (32, 1), 64, 11, 17),
+    ];
+    for (b, (ci1, k1, p1), (ci2, s2), co, h, w) in cases {
+        let x1 = Tensor::randn(0f32, 1.0, (b, ci1, h, w), &dev).unwrap();
+        let (h2, w2) = (h * s2 - (s2 - 1), w * s2);
+        let x2 = Tensor::randn(0f32, 1.0, (b, ci2, h2, w2), &dev).unwrap();
+        let w1 = Tensor::randn(0f32, 0.1, (co, ci1, k1, k1), &dev).unwrap();
+        let w2t = Tensor::randn(0f32, 0.1, (co, ci2, 1, 1), &dev).unwrap();
+        let b1 = Tensor::randn(0f32, 1.0, co, &dev).unwrap();
+        let b2 = Tensor::randn(0f32, 1.0, co, &dev).unwrap();
+        let c1 = PackedConv::new(&w1, Some(&b1), 1, p1).unwrap();
+        let c2 = PackedConv::new(&w2t, Some(&b2), s2, 0).unwrap();
+        let sum = PackedConvSum::new(c1, c2).unwrap();
+        let r = |t: &Tensor| t.reshape((1, co, 1, 1)).unwrap();
+        let want = (x1
+            .conv2d(&w1, p1, 1, 1, 1)
+            .unwrap()
+            .broadcast_add(&r(&b1))
+            .unwrap()
+            + x2.conv2d(&w2t, 0, s2, 1, 1)
+                .unwrap()
+                .broadcast_add(&r(&b2))
+                .unwrap())
+        .unwrap();
+        for relu in [false, true] {
+            let want = if relu { want.relu().unwrap() } else { want.clone() };
+            let ours = sum.forward(&x1, &x2, relu).unwrap();
+            assert_eq!(ours.dims(), want.dims());
+            let d = rel_diff(&ours, &want);
+            assert!(
+                d <= 1e-5,
+                "b{b} ci {ci1}+{ci2} k{k1} s{s2} co{co} {h}x{w} relu={relu}: rel diff {d:e}"
+            );
+        }
+    }
+}
+
+/// Mismatched shapes are errors, not panics.
+#[test]
+fn summed_convs_reject_mismatches() {
+    use candle_radet::kernels::PackedConvSum;
+    let dev = Device::Cpu;
+    let w = |co, ci| Tensor::randn(0f32, 1.0, (co, ci, 1, 1), &dev).unwrap();
+    let c = |co, ci, s| PackedConv::new(&w(co, ci), None, s, 0).unwrap();
+    assert!(PackedConvSum::new(c(8, 4, 1), c(16, 4, 1)).is_err());
+    let sum = PackedConvSum::new(c(8, 4, 1), c(8, 6, 2)).unwrap();
+    let x = |ci, h, wd| Tensor::randn(0f32, 1.0, (1, ci, h, wd), &dev).unwrap();
+    assert!(sum.forward(&x(4, 5, 5), &x(6, 10, 10), false).is_ok());
+    assert!(sum.forward(&x(4, 5, 5), &x(6, 12, 10), false).is_err());
+    assert!(sum.forward(&x(5, 5, 5), &x(6, 10, 10), false).is_err());
+    assert!(sum.forward(&x(4, 5, 5), &x(4, 10, 10), false).is_err());
+}

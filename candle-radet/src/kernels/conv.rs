@@ -915,3 +915,202 @@ impl Module for PackedConv {
         PackedConv::forward(self, x, false, None)
     }
 }
+
+/// The sum of two convolutions of different inputs onto one output,
+/// `relu?(conv₁(x₁) + conv₂(x₂) + b₁ + b₂)`: the ResNet bottleneck's last
+/// 1x1 conv plus its projection shortcut.
+///
+/// With the microkernel this is one GEMM whose `K` runs over both inputs, so
+/// the shortcut's output (up to 20 MB at 640x480) is never written and read
+/// back; elsewhere it runs the second conv, then the first with the second's
+/// output as its residual.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// use candle_radet::kernels::{PackedConv, PackedConvSum};
+///
+/// let dev = Device::Cpu;
+/// let main = PackedConv::new(&Tensor::randn(0f32, 1.0, (16, 4, 1, 1), &dev)?, None, 1, 0)?;
+/// let short = PackedConv::new(&Tensor::randn(0f32, 1.0, (16, 8, 1, 1), &dev)?, None, 2, 0)?;
+/// let sum = PackedConvSum::new(main, short)?;
+/// let x1 = Tensor::randn(0f32, 1.0, (1, 4, 5, 6), &dev)?;
+/// let x2 = Tensor::randn(0f32, 1.0, (1, 8, 10, 12), &dev)?;
+/// let y = sum.forward(&x1, &x2, true)?;
+/// assert_eq!(y.dims(), &[1, 16, 5, 6]);
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct PackedConvSum {
+    first: PackedConv,
+    second: PackedConv,
+    /// Both weights side by side (`[Co, K₁ + K₂]`) and the summed bias,
+    /// when both convs run on the microkernel.
+    #[cfg(target_arch = "x86_64")]
+    fused: Option<(super::igemm::PackedA, Option<Vec<f32>>)>,
+}
+
+impl PackedConvSum {
+    /// From two convs with the same number of output channels.
+    pub fn new(mut first: PackedConv, mut second: PackedConv) -> Result<Self> {
+        if first.c_out != second.c_out {
+            bail!(
+                "PackedConvSum: {} and {} output channels",
+                first.c_out,
+                second.c_out
+            );
+        }
+        #[cfg(target_arch = "x86_64")]
+        let fused = match (&first.packed, &second.packed) {
+            (Some(p1), Some(p2)) if p1.micro.is_some() && p2.micro.is_some() => {
+                let w1: Vec<f32> = first.weight.flatten_all()?.to_vec1()?;
+                let w2: Vec<f32> = second.weight.flatten_all()?.to_vec1()?;
+                let (k1, k2) = (w1.len() / first.c_out.max(1), w2.len() / first.c_out.max(1));
+                let mut w = Vec::with_capacity(w1.len() + w2.len());
+                for c in 0..first.c_out {
+                    w.extend_from_slice(&w1[c * k1..(c + 1) * k1]);
+                    w.extend_from_slice(&w2[c * k2..(c + 1) * k2]);
+                }
+                let a = super::igemm::PackedA::new(&w, first.c_out, k1 + k2);
+                let bias = match (&p1.bias, &p2.bias) {
+                    (None, None) => None,
+                    (b1, b2) => Some(
+                        (0..first.c_out)
+                            .map(|c| {
+                                b1.as_ref().map_or(0.0, |b| b[c]) + b2.as_ref().map_or(0.0, |b| b[c])
+                            })
+                            .collect(),
+                    ),
+                };
+                Some((a, bias))
+            }
+            _ => None,
+        };
+        #[cfg(target_arch = "x86_64")]
+        if fused.is_some() {
+            // Only candle's path (fast path off, other devices) uses the two
+            // convs now: drop their packed copies of the weights.
+            first.packed = None;
+            second.packed = None;
+        }
+        Ok(Self {
+            first,
+            second,
+            #[cfg(target_arch = "x86_64")]
+            fused,
+        })
+    }
+
+    /// The two convs.
+    pub fn parts(&self) -> (&PackedConv, &PackedConv) {
+        (&self.first, &self.second)
+    }
+
+    /// `relu?(conv₁(x1) + conv₂(x2) + biases)`; the two outputs must have
+    /// the same shape.
+    pub fn forward(&self, x1: &Tensor, x2: &Tensor, relu: bool) -> Result<Tensor> {
+        #[cfg(target_arch = "x86_64")]
+        if self.fused.is_some()
+            && super::fast_path()
+            && [x1, x2]
+                .iter()
+                .all(|x| x.device().is_cpu() && x.dtype() == DType::F32)
+        {
+            let (b1, c1, h1, w1) = x1.dims4()?;
+            let (b2, c2, h2, w2) = x2.dims4()?;
+            if c1 != self.first.c_in || c2 != self.second.c_in {
+                bail!(
+                    "PackedConvSum: inputs have {c1} and {c2} channels, the weights expect {} and {}",
+                    self.first.c_in,
+                    self.second.c_in
+                );
+            }
+            let o1 = self.first.out_hw(h1, w1)?;
+            let o2 = self.second.out_hw(h2, w2)?;
+            if b1 != b2 || o1 != o2 {
+                bail!(
+                    "PackedConvSum: outputs {b1}x{}x{} and {b2}x{}x{} differ",
+                    o1.0,
+                    o1.1,
+                    o2.0,
+                    o2.1
+                );
+            }
+            let op = SumOp { sum: self, relu };
+            return x1.contiguous()?.apply_op2_no_bwd(&x2.contiguous()?, &op);
+        }
+        let r = self.second.forward(x2, false, None)?;
+        self.first.forward(x1, relu, Some(&r))
+    }
+}
+
+/// The custom op of [`PackedConvSum`]: both inputs.
+#[cfg(target_arch = "x86_64")]
+struct SumOp<'a> {
+    sum: &'a PackedConvSum,
+    relu: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl CustomOp2 for SumOp<'_> {
+    fn name(&self) -> &'static str {
+        "radet-conv2d-sum"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let Some((a, bias)) = &self.sum.fused else {
+            bail!("PackedConvSum: weights were not packed for the microkernel");
+        };
+        let (x1, x2) = (contiguous_f32(s1, l1, "input")?, contiguous_f32(s2, l2, "input")?);
+        let (b, _, h1, w1) = l1.shape().dims4()?;
+        let (_, _, h2, w2) = l2.shape().dims4()?;
+        let (c1, c2) = (&self.sum.first, &self.sum.second);
+        let (ho, wo) = c1.out_hw(h1, w1)?;
+        let geom = |c: &PackedConv, h, w| super::igemm::Geom {
+            ci: c.c_in,
+            co: c.c_out,
+            h,
+            w,
+            kh: c.kh,
+            kw: c.kw,
+            stride: c.stride,
+            pad: c.padding,
+            ho,
+            wo,
+        };
+        let (g1, g2) = (geom(c1, h1, w1), geom(c2, h2, w2));
+        let (in1, in2, out_img) = (c1.c_in * h1 * w1, c2.c_in * h2 * w2, c1.c_out * ho * wo);
+        let len = b * out_img;
+        let mut out = Vec::<f32>::with_capacity(len);
+        let base = out.spare_capacity_mut().as_mut_ptr() as *mut f32;
+        let epi = super::igemm::Epi {
+            bias: bias.as_deref(),
+            residual: None,
+            relu: self.relu,
+        };
+        for i in 0..b {
+            let parts = [
+                super::igemm::Part {
+                    g: g1,
+                    x: &x1[i * in1..(i + 1) * in1],
+                },
+                super::igemm::Part {
+                    g: g2,
+                    x: &x2[i * in2..(i + 1) * in2],
+                },
+            ];
+            // SAFETY: the fused weights exist only when both convs chose the
+            // microkernel (the CPU has AVX-512F); image `i`'s outputs lie
+            // within the allocation of `len` elements.
+            unsafe { super::igemm::conv_parts(&parts, a, base.add(i * out_img), epi) };
+        }
+        // SAFETY: `conv_parts` wrote all `out_img` elements of every image.
+        unsafe { out.set_len(len) };
+        Ok((CpuStorage::F32(out), Shape::from((b, c1.c_out, ho, wo))))
+    }
+}

@@ -119,6 +119,14 @@ pub(crate) struct Epi<'a> {
     pub relu: bool,
 }
 
+/// One input of a convolution on one image: its geometry and `[Ci, H, W]`
+/// data. A convolution may have several (see [`conv_parts`]).
+#[derive(Clone, Copy)]
+pub(crate) struct Part<'a> {
+    pub g: Geom,
+    pub x: &'a [f32],
+}
+
 /// `out[Co × Ho·Wo] = epi(conv(x))` for one image `x` (`[Ci, H, W]`).
 /// `out` may be uninitialised: every element is written.
 ///
@@ -126,20 +134,32 @@ pub(crate) struct Epi<'a> {
 /// `available()` must be true; `out` must hold `co · ho · wo` elements and
 /// not alias `x` or the residual.
 pub(crate) unsafe fn conv_image(g: &Geom, a: &PackedA, x: &[f32], out: *mut f32, epi: Epi) {
+    conv_parts(&[Part { g: *g, x }], a, out, epi)
+}
+
+/// `out = epi(Σᵢ convᵢ(xᵢ))`: convolutions of several inputs onto the same
+/// output, as one GEMM whose `K` runs over the parts in order (`a` holds
+/// their weights side by side, `[Co, K₀ + K₁ + …]`). All parts share `co`,
+/// `ho` and `wo`.
+///
+/// # Safety
+/// As [`conv_image`], for every part.
+pub(crate) unsafe fn conv_parts(parts: &[Part], a: &PackedA, out: *mut f32, epi: Epi) {
     if PROFILE.load(Ordering::Relaxed) {
         let t = std::time::Instant::now();
-        conv_image_inner(g, a, x, out, epi);
+        conv_parts_inner(parts, a, out, epi);
         let ns = t.elapsed().as_nanos() as u64;
         if let Ok(mut v) = LAYER_TIMES.lock() {
-            v.push((*g, ns));
+            v.push((parts.iter().map(|p| p.g).collect(), ns));
         }
         return;
     }
-    conv_image_inner(g, a, x, out, epi)
+    conv_parts_inner(parts, a, out, epi)
 }
 
 static PROFILE: AtomicBool = AtomicBool::new(false);
-static LAYER_TIMES: std::sync::Mutex<Vec<(Geom, u64)>> = std::sync::Mutex::new(Vec::new());
+#[allow(clippy::type_complexity)]
+static LAYER_TIMES: std::sync::Mutex<Vec<(Vec<Geom>, u64)>> = std::sync::Mutex::new(Vec::new());
 
 /// Benchmarking knob: while on, every microkernel convolution records its
 /// geometry and wall time; [`take_layer_times`] drains the record.
@@ -157,29 +177,36 @@ pub fn take_layer_times() -> Vec<(String, u64)> {
         .map(|mut v| std::mem::take(&mut *v))
         .unwrap_or_default();
     v.into_iter()
-        .map(|(g, ns)| {
-            (
-                format!(
-                    "{}x{}/{} {}->{} @{}x{}",
-                    g.kh, g.kw, g.stride, g.ci, g.co, g.ho, g.wo
-                ),
-                ns,
-            )
+        .map(|(gs, ns)| {
+            let d: Vec<String> = gs
+                .iter()
+                .map(|g| {
+                    format!(
+                        "{}x{}/{} {}->{} @{}x{}",
+                        g.kh, g.kw, g.stride, g.ci, g.co, g.ho, g.wo
+                    )
+                })
+                .collect();
+            (d.join(" + "), ns)
         })
         .collect()
 }
 
-unsafe fn conv_image_inner(g: &Geom, a: &PackedA, x: &[f32], out: *mut f32, epi: Epi) {
+unsafe fn conv_parts_inner(parts: &[Part], a: &PackedA, out: *mut f32, epi: Epi) {
+    let Some(g) = parts.first().map(|p| p.g) else {
+        return;
+    };
     let n = g.ho * g.wo;
     if n == 0 || g.co == 0 {
         return;
     }
-    let k = g.ci * g.kh * g.kw;
-    debug_assert_eq!(a.k, k);
-    debug_assert!(x.len() >= g.ci * g.h * g.w);
+    let ks: Vec<usize> = parts.iter().map(|p| p.g.ci * p.g.kh * p.g.kw).collect();
+    debug_assert_eq!(a.k, ks.iter().sum::<usize>());
+    debug_assert!(parts.iter().all(|p| p.x.len() >= p.g.ci * p.g.h * p.g.w
+        && (p.g.co, p.g.ho, p.g.wo) == (g.co, g.ho, g.wo)));
     let threads = rayon::current_num_threads().max(1);
     let (tiles, blocks) = (n.div_ceil(NR), g.co.div_ceil(MR));
-    let (n_bands, n_chunks) = plan(tiles, blocks, k, threads);
+    let (n_bands, n_chunks) = plan(tiles, blocks, &ks, threads);
     let dst = super::conv::SendPtr(out);
     let item = |i: usize| {
         let (bi, ci) = (i / n_chunks, i % n_chunks);
@@ -189,7 +216,7 @@ unsafe fn conv_image_inner(g: &Geom, a: &PackedA, x: &[f32], out: *mut f32, epi:
             let (p0, p1) = (t0 * NR, (t1 * NR).min(n));
             // SAFETY: this item writes output rows of blocks b0..b1 at
             // columns p0..p1 only; items are disjoint.
-            unsafe { run_item(g, a, x, dst.get(), epi, (p0, p1), (b0, b1)) };
+            unsafe { run_item(parts, a, dst.get(), epi, (p0, p1), (b0, b1)) };
         }
     };
     let items = n_bands * n_chunks;
@@ -209,10 +236,11 @@ unsafe fn conv_image_inner(g: &Geom, a: &PackedA, x: &[f32], out: *mut f32, epi:
 /// for the threads (a multiple of their number, at least two each), a band's
 /// `kc × pixels` block of `B` within half of L2, and, when the output is
 /// revisited per `kc` block, the item's output within half of L2.
-fn plan(tiles: usize, blocks: usize, k: usize, threads: usize) -> (usize, usize) {
+fn plan(tiles: usize, blocks: usize, ks: &[usize], threads: usize) -> (usize, usize) {
     const HALF_L2: usize = 1 << 20;
-    let kc = k.div_ceil(k.div_ceil(KC_MAX.load(Ordering::Relaxed)));
-    let revisit = kc < k;
+    let cap = KC_MAX.load(Ordering::Relaxed);
+    let kc = ks.iter().map(|&k| k.div_ceil(k.div_ceil(cap).max(1))).max().unwrap_or(0);
+    let revisit = ks.iter().map(|&k| k.div_ceil(cap)).sum::<usize>() > 1;
     let band_max = (BAND_MAX.load(Ordering::Relaxed) / NR).max(1);
     let want = if threads > 1 { 2 * threads } else { 1 };
     let mut best = (f64::INFINITY, tiles.min(want), 1);
@@ -246,36 +274,47 @@ fn split(len: usize, parts: usize, i: usize) -> (usize, usize) {
 /// # Safety
 /// As [`conv_image`]; the caller owns that part of `out`.
 unsafe fn run_item(
-    g: &Geom,
+    parts: &[Part],
     a: &PackedA,
-    x: &[f32],
     out: *mut f32,
     epi: Epi,
     (p0, p1): (usize, usize),
     (b0, b1): (usize, usize),
 ) {
-    let n = g.ho * g.wo;
-    let k = a.k;
-    let k_blocks = k.div_ceil(KC_MAX.load(Ordering::Relaxed));
-    let kc_max = k.div_ceil(k_blocks);
+    let g0 = parts[0].g;
+    let n = g0.ho * g0.wo;
+    let kc_cap = KC_MAX.load(Ordering::Relaxed);
+    // The K blocks of every part in order: (part, k0, k1 within the part,
+    // offset of the part in the weights' K).
+    let mut k_blocks = Vec::new();
+    let mut k_off = 0;
+    for (pi, p) in parts.iter().enumerate() {
+        let k = p.g.ci * p.g.kh * p.g.kw;
+        let nb = k.div_ceil(kc_cap);
+        for kb in 0..nb {
+            k_blocks.push((pi, kb * k / nb, (kb + 1) * k / nb, k_off));
+        }
+        k_off += k;
+    }
+    let kc_max = k_blocks.iter().map(|b| b.2 - b.1).max().unwrap_or(0);
     let tiles = (p1 - p0).div_ceil(NR);
-    let (segs, srcs) = segments(g, (p0, p1));
+    let segs: Vec<(Vec<Seg>, Vec<Src>)> = parts.iter().map(|p| segments(&p.g, (p0, p1))).collect();
     // 64-byte aligned micro-panels: 16 spare floats for the alignment.
     super::conv::with_scratch(1, tiles * kc_max * NR + 16, |buf| {
         let off = buf.as_ptr().align_offset(64).min(16);
         let bp = &mut buf[off..off + tiles * kc_max * NR];
-        for kb in 0..k_blocks {
-            let (k0, k1) = (kb * k / k_blocks, (kb + 1) * k / k_blocks);
+        for (bi, &(pi, k0, k1, k_off)) in k_blocks.iter().enumerate() {
             let kc = k1 - k0;
+            let (sg, sr) = &segs[pi];
             pack_b(
-                g,
-                x,
-                (&segs, &srcs),
+                &parts[pi].g,
+                parts[pi].x,
+                (sg, sr),
                 p1 - p0,
                 (k0, k1),
                 &mut bp[..tiles * kc * NR],
             );
-            let (first, last) = (kb == 0, kb + 1 == k_blocks);
+            let (first, last) = (bi == 0, bi + 1 == k_blocks.len());
             let tile = |t: usize, blk: usize| {
                 let pt = p0 + t * NR;
                 let c0 = blk * MR;
@@ -286,11 +325,11 @@ unsafe fn run_item(
                 });
                 micro(
                     kc,
-                    a.panel(blk, k0),
+                    a.panel(blk, k_off + k0),
                     bp.as_ptr().add(t * kc * NR),
                     out.add(c0 * n + pt),
                     n,
-                    MR.min(g.co - c0),
+                    MR.min(g0.co - c0),
                     NR.min(p1 - pt),
                     !first,
                     tile_epi,

@@ -31,7 +31,7 @@ pub fn fast_path() -> bool {
 
 #[doc(hidden)]
 pub use conv::set_band_pixels;
-pub use conv::PackedConv;
+pub use conv::{PackedConv, PackedConvSum};
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
 pub use igemm::{set_band_max, set_kc, set_microkernel, set_profile, take_layer_times};

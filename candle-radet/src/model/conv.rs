@@ -115,6 +115,10 @@ impl ConvLayer {
     pub fn weight(&self) -> &Tensor {
         &self.weight
     }
+    /// The packed weights the fast path runs on.
+    pub fn packed(&self) -> &PackedConv {
+        &self.packed
+    }
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
     }

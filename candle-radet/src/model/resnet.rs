@@ -8,6 +8,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::conv::ConvLayer;
+use crate::kernels::PackedConvSum;
 use crate::config::BackboneConfig;
 
 /// `BasicBlock` (depth 18/34): 3x3 (stride) → 3x3, plus shortcut, then ReLU.
@@ -16,6 +17,8 @@ pub struct BasicBlock {
     conv1: ConvLayer,
     conv2: ConvLayer,
     downsample: Option<ConvLayer>,
+    /// conv2 and the projection shortcut as one summed conv.
+    tail: Option<PackedConvSum>,
 }
 
 impl BasicBlock {
@@ -33,16 +36,21 @@ impl BasicBlock {
         let conv2 =
             ConvLayer::load_bn(vb.pp("conv2"), vb.pp("bn2"), planes, planes, 3, 1, 1, true)?;
         let downsample = downsample(&vb, inplanes, planes, stride)?;
+        let tail = fused_tail(&conv2, downsample.as_ref())?;
         Ok(Self {
             conv1,
             conv2,
             downsample,
+            tail,
         })
     }
 }
 
 impl Module for BasicBlock {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(t) = &self.tail {
+            return t.forward(&self.conv1.forward(x)?, x, true);
+        }
         let identity = match &self.downsample {
             Some(d) => d.forward(x)?,
             None => x.clone(),
@@ -59,6 +67,8 @@ pub struct Bottleneck {
     conv2: ConvLayer,
     conv3: ConvLayer,
     downsample: Option<ConvLayer>,
+    /// conv3 and the projection shortcut as one summed conv.
+    tail: Option<PackedConvSum>,
 }
 
 impl Bottleneck {
@@ -88,17 +98,23 @@ impl Bottleneck {
         )?;
         let conv3 = ConvLayer::load_bn(vb.pp("conv3"), vb.pp("bn3"), planes, out, 1, 1, 0, true)?;
         let downsample = downsample(&vb, inplanes, out, stride)?;
+        let tail = fused_tail(&conv3, downsample.as_ref())?;
         Ok(Self {
             conv1,
             conv2,
             conv3,
             downsample,
+            tail,
         })
     }
 }
 
 impl Module for Bottleneck {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(t) = &self.tail {
+            let y = self.conv2.forward(&self.conv1.forward(x)?)?;
+            return t.forward(&y, x, true);
+        }
         let identity = match &self.downsample {
             Some(d) => d.forward(x)?,
             None => x.clone(),
@@ -106,6 +122,23 @@ impl Module for Bottleneck {
         let y = self.conv1.forward(x)?;
         let y = self.conv2.forward(&y)?;
         self.conv3.forward_with_residual(&y, &identity)
+    }
+}
+
+/// The block's last conv and its projection shortcut fused into one summed
+/// conv, so the shortcut's output is never written and read back.
+///
+/// Only for unstrided shortcuts (R50+ layer1, whose shortcut output is the
+/// largest, 20 MB at 640x480): measured in the network, fusing saved ~3.5 of
+/// ~20 ms there, while on the strided shortcuts of layers 2–4 it gained
+/// nothing or lost up to a few ms.
+fn fused_tail(last: &ConvLayer, shortcut: Option<&ConvLayer>) -> Result<Option<PackedConvSum>> {
+    match shortcut {
+        Some(d) if d.stride() == 1 && last.relu() && !d.relu() => Ok(Some(PackedConvSum::new(
+            last.packed().clone(),
+            d.packed().clone(),
+        )?)),
+        _ => Ok(None),
     }
 }
 
