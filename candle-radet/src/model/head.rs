@@ -4,6 +4,11 @@
 //! classification tower feeds `atss_cls`; the regression tower feeds
 //! `atss_reg` (scaled per level, then ReLU) and `atss_centerness`, which in
 //! RADet predicts the IoU logit despite its name.
+//!
+//! `atss_reg` and `atss_centerness` read the same tower output, and the fast
+//! convolution's cost at 4 and 1 output channels is mostly packing that
+//! input, so the forward pass runs them as one 5-channel convolution
+//! ([`RadetHead::reg_iou`]) and splits its output.
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{GroupNorm, VarBuilder};
@@ -67,6 +72,9 @@ pub struct RadetHead {
     atss_cls: ConvLayer,
     atss_reg: ConvLayer,
     atss_centerness: ConvLayer,
+    /// `atss_reg` and `atss_centerness` stacked along output channels
+    /// (4 + 1): one pass over the regression tower's output.
+    atss_reg_iou: ConvLayer,
     scales: Vec<f32>,
 }
 
@@ -106,6 +114,7 @@ impl RadetHead {
         let atss_cls = pred("atss_cls", cfg.num_classes)?;
         let atss_reg = pred("atss_reg", 4)?;
         let atss_centerness = pred("atss_centerness", 1)?;
+        let atss_reg_iou = Self::fuse_reg_iou(&atss_reg, &atss_centerness)?;
         let scales = (0..num_levels)
             .map(|l| {
                 vb.pp("scales")
@@ -121,8 +130,76 @@ impl RadetHead {
             atss_cls,
             atss_reg,
             atss_centerness,
+            atss_reg_iou,
             scales,
         })
+    }
+
+    /// One conv whose output channels are `reg`'s followed by `iou`'s.
+    fn fuse_reg_iou(reg: &ConvLayer, iou: &ConvLayer) -> Result<ConvLayer> {
+        if (reg.kernel(), reg.stride(), reg.padding(), reg.relu())
+            != (iou.kernel(), iou.stride(), iou.padding(), iou.relu())
+            || reg.channels().1 != iou.channels().1
+        {
+            candle_core::bail!("head: atss_reg and atss_centerness differ in geometry");
+        }
+        let weight = Tensor::cat(&[reg.weight(), iou.weight()], 0)?;
+        let bias = match (reg.bias(), iou.bias()) {
+            (Some(a), Some(b)) => Some(Tensor::cat(&[a, b], 0)?),
+            (None, None) => None,
+            _ => candle_core::bail!("head: only one of atss_reg and atss_centerness has a bias"),
+        };
+        ConvLayer::new(weight, bias, reg.stride(), reg.padding(), false)
+    }
+
+    /// The regression prediction conv (4 TBLR channels, before scale and ReLU).
+    pub fn atss_reg(&self) -> &ConvLayer {
+        &self.atss_reg
+    }
+    /// The IoU prediction conv (mmdet's `atss_centerness`, 1 channel).
+    pub fn atss_centerness(&self) -> &ConvLayer {
+        &self.atss_centerness
+    }
+    /// The classification prediction conv.
+    pub fn atss_cls(&self) -> &ConvLayer {
+        &self.atss_cls
+    }
+
+    /// (reg, iou) from the regression tower's output `r` `[N, F, H, W]` at a
+    /// level with regression scale `scale`: one fused 5-channel conv, split
+    /// into `relu(scale · reg)` `[N, 4, H, W]` and `iou` `[N, 1, H, W]`.
+    pub fn reg_iou(&self, r: &Tensor, scale: f32) -> Result<(Tensor, Tensor)> {
+        let y = self.atss_reg_iou.forward(r)?;
+        let reg = y
+            .narrow(1, 0, 4)?
+            .affine(scale as f64, 0.)?
+            .relu()?
+            .contiguous()?;
+        let iou = y.narrow(1, 4, 1)?.contiguous()?;
+        Ok((reg, iou))
+    }
+
+    /// The same as [`Self::reg_iou`] with `atss_reg` and `atss_centerness`
+    /// run separately (the reference for the fused conv).
+    pub fn reg_iou_separate(&self, r: &Tensor, scale: f32) -> Result<(Tensor, Tensor)> {
+        let reg = self.atss_reg.forward(r)?.affine(scale as f64, 0.)?.relu()?;
+        Ok((reg, self.atss_centerness.forward(r)?))
+    }
+
+    /// The two towers' outputs `(cls tower, reg tower)` for one level's input.
+    pub fn towers(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        // The two towers are independent: run them side by side (rayon work
+        // stealing keeps both cores busy, each mostly on its own tower, with
+        // no fork-join barrier per layer between them).
+        let tower = |convs: &[ConvGnRelu], x: &Tensor| -> Result<Tensor> {
+            let mut y = x.clone();
+            for m in convs {
+                y = m.forward(&y)?;
+            }
+            Ok(y)
+        };
+        let (c, r) = rayon::join(|| tower(&self.cls_convs, x), || tower(&self.reg_convs, x));
+        Ok((c?, r?))
     }
 
     /// Per-level scale of the regression output.
@@ -136,29 +213,8 @@ impl RadetHead {
             .scales
             .get(level)
             .ok_or_else(|| candle_core::Error::Msg(format!("head: no scale for level {level}")))?;
-        // The two towers are independent: run them side by side (rayon work
-        // stealing keeps both cores busy, each mostly on its own tower, with
-        // no fork-join barrier per layer between them).
-        let tower = |convs: &[ConvGnRelu], x: &Tensor| -> Result<Tensor> {
-            let mut y = x.clone();
-            for m in convs {
-                y = m.forward(&y)?;
-            }
-            Ok(y)
-        };
-        let (c, r) = rayon::join(|| tower(&self.cls_convs, x), || tower(&self.reg_convs, x));
-        let (c, r) = (c?, r?);
-        let (cls, rest) = rayon::join(
-            || self.atss_cls.forward(&c),
-            || -> Result<(Tensor, Tensor)> {
-                let reg = self
-                    .atss_reg
-                    .forward(&r)?
-                    .affine(scale as f64, 0.)?
-                    .relu()?;
-                Ok((reg, self.atss_centerness.forward(&r)?))
-            },
-        );
+        let (c, r) = self.towers(x)?;
+        let (cls, rest) = rayon::join(|| self.atss_cls.forward(&c), || self.reg_iou(&r, scale));
         let (cls, (reg, iou)) = (cls?, rest?);
         Ok((cls, reg, iou))
     }
@@ -177,5 +233,134 @@ impl RadetHead {
             out.iou.push(i);
         }
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use std::collections::HashMap;
+
+    fn max_abs(t: &Tensor) -> f32 {
+        t.abs()
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.max(0))
+            .and_then(|t| t.to_scalar::<f32>())
+            .expect("max_abs")
+    }
+
+    /// A head with random weights at odd sizes (19 -> 35 channels, 7 groups).
+    fn random_head(dev: &Device) -> Result<(RadetHead, Vec<f32>)> {
+        let (ci, f, nc, levels) = (19, 35, 3, 2);
+        let cfg = HeadConfig {
+            num_classes: nc,
+            in_channels: ci,
+            feat_channels: f,
+            stacked_convs: 2,
+            gn_groups: 7,
+            strides: vec![8, 16],
+            octave_base_scale: 8.0,
+            normalizer: 0.125,
+        };
+        let mut m = HashMap::new();
+        let mut put = |k: String, t: Tensor| {
+            m.insert(k, t);
+        };
+        for tower in ["cls_convs", "reg_convs"] {
+            for i in 0..2 {
+                let in_c = if i == 0 { ci } else { f };
+                let p = format!("{tower}.{i}");
+                put(
+                    format!("{p}.conv.weight"),
+                    Tensor::randn(0f32, 0.2, (f, in_c, 3, 3), dev)?,
+                );
+                put(format!("{p}.gn.weight"), Tensor::randn(1f32, 0.1, f, dev)?);
+                put(format!("{p}.gn.bias"), Tensor::randn(0f32, 0.1, f, dev)?);
+            }
+        }
+        for (name, out) in [("atss_cls", nc), ("atss_reg", 4), ("atss_centerness", 1)] {
+            put(
+                format!("{name}.weight"),
+                Tensor::randn(0f32, 0.2, (out, f, 3, 3), dev)?,
+            );
+            put(format!("{name}.bias"), Tensor::randn(0f32, 0.5, out, dev)?);
+        }
+        let scales = vec![0.7f32, 1.3];
+        for (l, &s) in scales.iter().enumerate() {
+            put(format!("scales.{l}.scale"), Tensor::new(s, dev)?);
+        }
+        let vb = VarBuilder::from_tensors(m, DType::F32, dev);
+        Ok((RadetHead::new(&cfg, levels, vb)?, scales))
+    }
+
+    #[test]
+    fn fused_reg_iou_matches_separate_convs() -> Result<()> {
+        let dev = Device::Cpu;
+        let (head, scales) = random_head(&dev)?;
+        for (b, h, w) in [(1, 13, 7), (2, 7, 13), (1, 1, 1)] {
+            let x = Tensor::randn(0f32, 1.0, (b, 19, h, w), &dev)?;
+            for (l, &scale) in scales.iter().enumerate() {
+                let (c, r) = head.towers(&x)?;
+                let (reg, iou) = head.reg_iou(&r, scale)?;
+                assert_eq!(reg.dims(), [b, 4, h, w]);
+                assert_eq!(iou.dims(), [b, 1, h, w]);
+                assert!(reg.is_contiguous() && iou.is_contiguous());
+                // Against the two fast convs, and against candle's own conv2d.
+                let (reg_sep, iou_sep) = head.reg_iou_separate(&r, scale)?;
+                let reg_ref = head
+                    .atss_reg()
+                    .forward_candle(&r, None)?
+                    .affine(scale as f64, 0.)?
+                    .relu()?;
+                let iou_ref = head.atss_centerness().forward_candle(&r, None)?;
+                for (got, want) in [
+                    (&reg, &reg_sep),
+                    (&iou, &iou_sep),
+                    (&reg, &reg_ref),
+                    (&iou, &iou_ref),
+                ] {
+                    let d = max_abs(&(got - want)?);
+                    let m = max_abs(want).max(1.0);
+                    assert!(d <= 1e-5 * m, "{b}x{h}x{w} level {l}: diff {d}, max {m}");
+                }
+                // forward_level is the towers, atss_cls and the fused conv.
+                let (cls_l, reg_l, iou_l) = head.forward_level(&x, l)?;
+                assert_eq!(max_abs(&(cls_l - head.atss_cls().forward(&c)?)?), 0.0);
+                assert_eq!(max_abs(&(reg_l - &reg)?), 0.0);
+                assert_eq!(max_abs(&(iou_l - &iou)?), 0.0);
+            }
+        }
+        assert!(head
+            .forward_level(&Tensor::zeros((1, 19, 3, 3), DType::F32, &dev)?, 2)
+            .is_err());
+        Ok(())
+    }
+
+    #[test]
+    fn fusing_mismatched_convs_is_an_error() -> Result<()> {
+        let dev = Device::Cpu;
+        let w = |o: usize| Tensor::randn(0f32, 1.0, (o, 8, 3, 3), &dev);
+        let reg = ConvLayer::new(
+            w(4)?,
+            Some(Tensor::zeros(4, DType::F32, &dev)?),
+            1,
+            1,
+            false,
+        )?;
+        let no_bias = ConvLayer::new(w(1)?, None, 1, 1, false)?;
+        let strided = ConvLayer::new(
+            w(1)?,
+            Some(Tensor::zeros(1, DType::F32, &dev)?),
+            2,
+            1,
+            false,
+        )?;
+        assert!(RadetHead::fuse_reg_iou(&reg, &no_bias).is_err());
+        assert!(RadetHead::fuse_reg_iou(&reg, &strided).is_err());
+        let ok = ConvLayer::new(w(1)?, Some(Tensor::ones(1, DType::F32, &dev)?), 1, 1, false)?;
+        let fused = RadetHead::fuse_reg_iou(&reg, &ok)?;
+        assert_eq!(fused.channels(), (5, 8));
+        Ok(())
     }
 }
