@@ -246,7 +246,13 @@ fn max_pool_matches_candle_with_neg_inf_padding() {
         (1, 2, 1, 6, 3, 2, 1),
         (1, 2, 6, 1, 3, 1, 1),
         (1, 4, 8, 8, 2, 2, 0),
+        (1, 2, 1, 1, 3, 2, 1),
+        (1, 2, 1, 2, 3, 2, 1),
+        (1, 2, 7, 1, 3, 2, 1),
+        (2, 3, 13, 7, 3, 2, 1),
+        (1, 3, 2, 2, 3, 2, 1),
         (1, 64, 240, 320, 3, 2, 1),
+        (1, 8, 31, 47, 3, 2, 1),
     ] {
         // Negative values: zero padding would be wrong, −∞ padding is not.
         let x = (Tensor::randn(0f32, 1.0, (b, c, h, w), &dev).unwrap() - 2.0).unwrap();
@@ -263,6 +269,9 @@ fn max_pool_matches_candle_with_neg_inf_padding() {
     assert!(max_pool2d(&x, 0, 2, 0).is_err());
     let x = Tensor::zeros((1, 1, 1, 1), DType::F32, &dev).unwrap();
     assert!(max_pool2d(&x, 3, 2, 0).is_err());
+    // Windows of padding only (a 0-wide plane) are refused, not pooled.
+    let x = Tensor::zeros((1, 1, 3, 0), DType::F32, &dev).unwrap();
+    assert!(max_pool2d(&x, 2, 1, 1).is_err());
 }
 
 #[cfg(target_arch = "x86_64")]
