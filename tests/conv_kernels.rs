@@ -362,7 +362,11 @@ fn summed_convs_match_candle() {
                 .unwrap())
         .unwrap();
         for relu in [false, true] {
-            let want = if relu { want.relu().unwrap() } else { want.clone() };
+            let want = if relu {
+                want.relu().unwrap()
+            } else {
+                want.clone()
+            };
             let ours = sum.forward(&x1, &x2, relu).unwrap();
             assert_eq!(ours.dims(), want.dims());
             let d = rel_diff(&ours, &want);

@@ -976,7 +976,8 @@ impl PackedConvSum {
                     (b1, b2) => Some(
                         (0..first.c_out)
                             .map(|c| {
-                                b1.as_ref().map_or(0.0, |b| b[c]) + b2.as_ref().map_or(0.0, |b| b[c])
+                                b1.as_ref().map_or(0.0, |b| b[c])
+                                    + b2.as_ref().map_or(0.0, |b| b[c])
                             })
                             .collect(),
                     ),
@@ -1066,7 +1067,10 @@ impl CustomOp2 for SumOp<'_> {
         let Some((a, bias)) = &self.sum.fused else {
             bail!("PackedConvSum: weights were not packed for the microkernel");
         };
-        let (x1, x2) = (contiguous_f32(s1, l1, "input")?, contiguous_f32(s2, l2, "input")?);
+        let (x1, x2) = (
+            contiguous_f32(s1, l1, "input")?,
+            contiguous_f32(s2, l2, "input")?,
+        );
         let (b, _, h1, w1) = l1.shape().dims4()?;
         let (_, _, h2, w2) = l2.shape().dims4()?;
         let (c1, c2) = (&self.sum.first, &self.sum.second);

@@ -202,8 +202,10 @@ unsafe fn conv_parts_inner(parts: &[Part], a: &PackedA, out: *mut f32, epi: Epi)
     }
     let ks: Vec<usize> = parts.iter().map(|p| p.g.ci * p.g.kh * p.g.kw).collect();
     debug_assert_eq!(a.k, ks.iter().sum::<usize>());
-    debug_assert!(parts.iter().all(|p| p.x.len() >= p.g.ci * p.g.h * p.g.w
-        && (p.g.co, p.g.ho, p.g.wo) == (g.co, g.ho, g.wo)));
+    debug_assert!(parts
+        .iter()
+        .all(|p| p.x.len() >= p.g.ci * p.g.h * p.g.w
+            && (p.g.co, p.g.ho, p.g.wo) == (g.co, g.ho, g.wo)));
     let threads = rayon::current_num_threads().max(1);
     let (tiles, blocks) = (n.div_ceil(NR), g.co.div_ceil(MR));
     let (n_bands, n_chunks) = plan(tiles, blocks, &ks, threads);
@@ -239,7 +241,11 @@ unsafe fn conv_parts_inner(parts: &[Part], a: &PackedA, out: *mut f32, epi: Epi)
 fn plan(tiles: usize, blocks: usize, ks: &[usize], threads: usize) -> (usize, usize) {
     const HALF_L2: usize = 1 << 20;
     let cap = KC_MAX.load(Ordering::Relaxed);
-    let kc = ks.iter().map(|&k| k.div_ceil(k.div_ceil(cap).max(1))).max().unwrap_or(0);
+    let kc = ks
+        .iter()
+        .map(|&k| k.div_ceil(k.div_ceil(cap).max(1)))
+        .max()
+        .unwrap_or(0);
     let revisit = ks.iter().map(|&k| k.div_ceil(cap)).sum::<usize>() > 1;
     let band_max = (BAND_MAX.load(Ordering::Relaxed) / NR).max(1);
     let want = if threads > 1 { 2 * threads } else { 1 };

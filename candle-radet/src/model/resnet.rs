@@ -8,8 +8,8 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::conv::ConvLayer;
-use crate::kernels::PackedConvSum;
 use crate::config::BackboneConfig;
+use crate::kernels::PackedConvSum;
 
 /// `BasicBlock` (depth 18/34): 3x3 (stride) → 3x3, plus shortcut, then ReLU.
 #[derive(Clone, Debug)]
