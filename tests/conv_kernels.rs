@@ -349,7 +349,7 @@ fn summed_convs_match_candle() {
         let b2 = Tensor::randn(0f32, 1.0, co, &dev).unwrap();
         let c1 = PackedConv::new(&w1, Some(&b1), 1, p1).unwrap();
         let c2 = PackedConv::new(&w2t, Some(&b2), s2, 0).unwrap();
-        let sum = PackedConvSum::new(c1, c2).unwrap();
+        let sum = PackedConvSum::new(&c1, &c2).unwrap();
         let r = |t: &Tensor| t.reshape((1, co, 1, 1)).unwrap();
         let want = (x1
             .conv2d(&w1, p1, 1, 1, 1)
@@ -385,8 +385,8 @@ fn summed_convs_reject_mismatches() {
     let dev = Device::Cpu;
     let w = |co, ci| Tensor::randn(0f32, 1.0, (co, ci, 1, 1), &dev).unwrap();
     let c = |co, ci, s| PackedConv::new(&w(co, ci), None, s, 0).unwrap();
-    assert!(PackedConvSum::new(c(8, 4, 1), c(16, 4, 1)).is_err());
-    let sum = PackedConvSum::new(c(8, 4, 1), c(8, 6, 2)).unwrap();
+    assert!(PackedConvSum::new(&c(8, 4, 1), &c(16, 4, 1)).is_err());
+    let sum = PackedConvSum::new(&c(8, 4, 1), &c(8, 6, 2)).unwrap();
     let x = |ci, h, wd| Tensor::randn(0f32, 1.0, (1, ci, h, wd), &dev).unwrap();
     assert!(sum.forward(&x(4, 5, 5), &x(6, 10, 10), false).is_ok());
     assert!(sum.forward(&x(4, 5, 5), &x(6, 12, 10), false).is_err());

@@ -26,6 +26,7 @@ use crate::fusion::{fuse, Fused};
 use crate::model::{HeadOutputs, RadetModel};
 use crate::postprocess::{candidates, Candidates, LevelOutput};
 use crate::preprocess::{preprocess, ImageMeta, Preprocessed};
+use crate::visibility::Rng;
 use crate::{weights, Error, Result};
 
 /// One detected object.
@@ -410,9 +411,9 @@ impl RandomWeights {
         for b in name.bytes() {
             h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
         }
-        let mut rng = SplitMix(h);
-        let uniform = |rng: &mut SplitMix, lo: f32, hi: f32| lo + (hi - lo) * rng.next_f32();
-        let normal = |rng: &mut SplitMix| {
+        let mut rng = Rng::new(h);
+        let uniform = |rng: &mut Rng, lo: f32, hi: f32| lo + (hi - lo) * rng.next_f32();
+        let normal = |rng: &mut Rng| {
             let u1 = rng.next_f32().max(1e-7);
             let u2 = rng.next_f32();
             (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
@@ -461,22 +462,6 @@ impl candle_nn::var_builder::SimpleBackend for RandomWeights {
 
     fn contains_tensor(&self, _: &str) -> bool {
         true
-    }
-}
-
-/// SplitMix64: a tiny, good-enough generator for benchmark weights.
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    fn next_f32(&mut self) -> f32 {
-        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
     }
 }
 

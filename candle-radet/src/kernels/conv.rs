@@ -27,9 +27,10 @@ use std::cell::RefCell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use candle_core::{
-    backend::BackendStorage, bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Module, Result,
-    Shape, Tensor,
+    bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Module, Result, Shape, Tensor,
 };
+
+use super::{contiguous_f32, cpu_f32};
 use rayon::prelude::*;
 
 /// A 2-D convolution (square stride and padding, dilation 1, one group) with
@@ -133,7 +134,7 @@ impl PackedConv {
                 );
             }
         }
-        let packed = if weight.device().is_cpu() && weight.dtype() == DType::F32 {
+        let packed = if cpu_f32(weight) {
             let algo = if micro_available() {
                 Algo::micro()
             } else if kh == 1 && kw == 1 && padding == 0 {
@@ -201,6 +202,23 @@ impl PackedConv {
         self.bias.as_ref()
     }
 
+    /// The microkernel's geometry for an `h × w` input with output `ho × wo`.
+    #[cfg(target_arch = "x86_64")]
+    fn geom(&self, (h, w): (usize, usize), (ho, wo): (usize, usize)) -> super::igemm::Geom {
+        super::igemm::Geom {
+            ci: self.c_in,
+            co: self.c_out,
+            h,
+            w,
+            kh: self.kh,
+            kw: self.kw,
+            stride: self.stride,
+            pad: self.padding,
+            ho,
+            wo,
+        }
+    }
+
     /// Output size for an input of `h × w`, or an error if the kernel does
     /// not fit in the padded input.
     fn out_hw(&self, h: usize, w: usize) -> Result<(usize, usize)> {
@@ -233,9 +251,8 @@ impl PackedConv {
         }
         let fast = self.packed.is_some()
             && super::fast_path()
-            && x.device().is_cpu()
-            && x.dtype() == DType::F32
-            && residual.is_none_or(|r| r.device().is_cpu() && r.dtype() == DType::F32);
+            && cpu_f32(x)
+            && residual.is_none_or(cpu_f32);
         if fast {
             let x = x.contiguous()?;
             let op = ConvOp { conv: self, relu };
@@ -293,18 +310,7 @@ impl PackedConv {
         }
         #[cfg(target_arch = "x86_64")]
         if let Some(a) = &p.micro {
-            let g = super::igemm::Geom {
-                ci: self.c_in,
-                co: self.c_out,
-                h,
-                w,
-                kh: self.kh,
-                kw: self.kw,
-                stride: self.stride,
-                pad: self.padding,
-                ho,
-                wo,
-            };
+            let g = self.geom((h, w), (ho, wo));
             let epi = super::igemm::Epi {
                 bias: p.bias.as_deref(),
                 residual,
@@ -812,21 +818,29 @@ pub(super) fn with_scratch<R>(slot: usize, len: usize, f: impl FnOnce(&mut [f32]
     r
 }
 
+/// An output of `b` images of `per` elements, each image filled by
+/// `fill(i, its first element)`. Not zeroed first: zeroing a fresh 20 MB
+/// output costs as much as the GEMM of a 1x1 conv.
+///
+/// # Safety
+/// `fill` must write all `per` elements at the pointer it is given.
+unsafe fn per_image_output(b: usize, per: usize, mut fill: impl FnMut(usize, SendPtr)) -> Vec<f32> {
+    let len = b * per;
+    let mut out = Vec::<f32>::with_capacity(len);
+    let base = out.spare_capacity_mut().as_mut_ptr() as *mut f32;
+    for i in 0..b {
+        // SAFETY: image `i` lies within the allocation of `len` elements.
+        fill(i, SendPtr(unsafe { base.add(i * per) }));
+    }
+    // SAFETY: `fill` wrote every image (the caller's promise).
+    unsafe { out.set_len(len) };
+    out
+}
+
 /// The custom op: the input (and, as a second argument, the residual).
 struct ConvOp<'a> {
     conv: &'a PackedConv,
     relu: bool,
-}
-
-fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let data = match s {
-        CpuStorage::F32(v) => v.as_slice(),
-        _ => bail!("PackedConv: {what} must be f32, got {:?}", s.dtype()),
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => bail!("PackedConv: {what} must be contiguous"),
-    }
 }
 
 impl ConvOp<'_> {
@@ -859,25 +873,20 @@ impl ConvOp<'_> {
             }
         }
         let (in_img, out_img) = (ci * h * w, c.c_out * ho * wo);
-        // Not zeroed: every element is written below, and zeroing a fresh
-        // 20 MB output costs as much as the GEMM of a 1x1 conv.
-        let len = b * out_img;
-        let mut out = Vec::<f32>::with_capacity(len);
-        let base = out.spare_capacity_mut().as_mut_ptr() as *mut f32;
-        for i in 0..b {
-            c.run_image(
-                p,
-                &x[i * in_img..(i + 1) * in_img],
-                (h, w),
-                // SAFETY: within the allocation of `len` elements.
-                SendPtr(unsafe { base.add(i * out_img) }),
-                (ho, wo),
-                residual.map(|(r, _)| &r[i * out_img..(i + 1) * out_img]),
-                self.relu,
-            );
-        }
-        // SAFETY: `run_image` wrote all `out_img` elements of every image.
-        unsafe { out.set_len(len) };
+        // SAFETY: `run_image` writes all `out_img` elements of its image.
+        let out = unsafe {
+            per_image_output(b, out_img, |i, dst| {
+                c.run_image(
+                    p,
+                    &x[i * in_img..(i + 1) * in_img],
+                    (h, w),
+                    dst,
+                    (ho, wo),
+                    residual.map(|(r, _)| &r[i * out_img..(i + 1) * out_img]),
+                    self.relu,
+                )
+            })
+        };
         Ok((CpuStorage::F32(out), out_shape))
     }
 }
@@ -888,7 +897,7 @@ impl CustomOp1 for ConvOp<'_> {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        self.run(contiguous_f32(s, l, "input")?, l, None)
+        self.run(contiguous_f32(s, l, "PackedConv: input")?, l, None)
     }
 }
 
@@ -904,8 +913,12 @@ impl CustomOp2 for ConvOp<'_> {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let r = contiguous_f32(s2, l2, "residual")?;
-        self.run(contiguous_f32(s1, l1, "input")?, l1, Some((r, l2)))
+        let r = contiguous_f32(s2, l2, "PackedConv: residual")?;
+        self.run(
+            contiguous_f32(s1, l1, "PackedConv: input")?,
+            l1,
+            Some((r, l2)),
+        )
     }
 }
 
@@ -932,7 +945,7 @@ impl Module for PackedConv {
 /// let dev = Device::Cpu;
 /// let main = PackedConv::new(&Tensor::randn(0f32, 1.0, (16, 4, 1, 1), &dev)?, None, 1, 0)?;
 /// let short = PackedConv::new(&Tensor::randn(0f32, 1.0, (16, 8, 1, 1), &dev)?, None, 2, 0)?;
-/// let sum = PackedConvSum::new(main, short)?;
+/// let sum = PackedConvSum::new(&main, &short)?;
 /// let x1 = Tensor::randn(0f32, 1.0, (1, 4, 5, 6), &dev)?;
 /// let x2 = Tensor::randn(0f32, 1.0, (1, 8, 10, 12), &dev)?;
 /// let y = sum.forward(&x1, &x2, true)?;
@@ -951,7 +964,7 @@ pub struct PackedConvSum {
 
 impl PackedConvSum {
     /// From two convs with the same number of output channels.
-    pub fn new(mut first: PackedConv, mut second: PackedConv) -> Result<Self> {
+    pub fn new(first: &PackedConv, second: &PackedConv) -> Result<Self> {
         if first.c_out != second.c_out {
             bail!(
                 "PackedConvSum: {} and {} output channels",
@@ -961,41 +974,47 @@ impl PackedConvSum {
         }
         #[cfg(target_arch = "x86_64")]
         let fused = match (&first.packed, &second.packed) {
-            (Some(p1), Some(p2)) if p1.micro.is_some() && p2.micro.is_some() => {
-                let w1: Vec<f32> = first.weight.flatten_all()?.to_vec1()?;
-                let w2: Vec<f32> = second.weight.flatten_all()?.to_vec1()?;
-                let (k1, k2) = (w1.len() / first.c_out.max(1), w2.len() / first.c_out.max(1));
-                let mut w = Vec::with_capacity(w1.len() + w2.len());
-                for c in 0..first.c_out {
-                    w.extend_from_slice(&w1[c * k1..(c + 1) * k1]);
-                    w.extend_from_slice(&w2[c * k2..(c + 1) * k2]);
-                }
-                let a = super::igemm::PackedA::new(&w, first.c_out, k1 + k2);
-                let bias = match (&p1.bias, &p2.bias) {
-                    (None, None) => None,
-                    (b1, b2) => Some(
-                        (0..first.c_out)
-                            .map(|c| {
-                                b1.as_ref().map_or(0.0, |b| b[c])
-                                    + b2.as_ref().map_or(0.0, |b| b[c])
-                            })
-                            .collect(),
-                    ),
-                };
-                Some((a, bias))
+            (
+                Some(Packed {
+                    micro: Some(a1),
+                    bias: b1,
+                    ..
+                }),
+                Some(Packed {
+                    micro: Some(a2),
+                    bias: b2,
+                    ..
+                }),
+            ) => {
+                let bias = (b1.is_some() || b2.is_some()).then(|| {
+                    let at = |b: &Option<Vec<f32>>, c: usize| b.as_ref().map_or(0.0, |b| b[c]);
+                    (0..first.c_out).map(|c| at(b1, c) + at(b2, c)).collect()
+                });
+                Some((super::igemm::PackedA::concat(a1, a2), bias))
             }
             _ => None,
         };
+        // With the fused weights, only candle's path (fast path off, other
+        // devices) uses the two convs: keep them without packed copies.
         #[cfg(target_arch = "x86_64")]
-        if fused.is_some() {
-            // Only candle's path (fast path off, other devices) uses the two
-            // convs now: drop their packed copies of the weights.
-            first.packed = None;
-            second.packed = None;
-        }
+        let keep_packed = fused.is_none();
+        #[cfg(not(target_arch = "x86_64"))]
+        let keep_packed = true;
+        let part = |c: &PackedConv| {
+            if keep_packed {
+                c.clone()
+            } else {
+                PackedConv {
+                    weight: c.weight.clone(),
+                    bias: c.bias.clone(),
+                    packed: None,
+                    ..*c
+                }
+            }
+        };
         Ok(Self {
-            first,
-            second,
+            first: part(first),
+            second: part(second),
             #[cfg(target_arch = "x86_64")]
             fused,
         })
@@ -1010,12 +1029,7 @@ impl PackedConvSum {
     /// the same shape.
     pub fn forward(&self, x1: &Tensor, x2: &Tensor, relu: bool) -> Result<Tensor> {
         #[cfg(target_arch = "x86_64")]
-        if self.fused.is_some()
-            && super::fast_path()
-            && [x1, x2]
-                .iter()
-                .all(|x| x.device().is_cpu() && x.dtype() == DType::F32)
-        {
+        if self.fused.is_some() && super::fast_path() && cpu_f32(x1) && cpu_f32(x2) {
             let (b1, c1, h1, w1) = x1.dims4()?;
             let (b2, c2, h2, w2) = x2.dims4()?;
             if c1 != self.first.c_in || c2 != self.second.c_in {
@@ -1068,53 +1082,38 @@ impl CustomOp2 for SumOp<'_> {
             bail!("PackedConvSum: weights were not packed for the microkernel");
         };
         let (x1, x2) = (
-            contiguous_f32(s1, l1, "input")?,
-            contiguous_f32(s2, l2, "input")?,
+            contiguous_f32(s1, l1, "PackedConvSum: input")?,
+            contiguous_f32(s2, l2, "PackedConvSum: input")?,
         );
         let (b, _, h1, w1) = l1.shape().dims4()?;
         let (_, _, h2, w2) = l2.shape().dims4()?;
         let (c1, c2) = (&self.sum.first, &self.sum.second);
         let (ho, wo) = c1.out_hw(h1, w1)?;
-        let geom = |c: &PackedConv, h, w| super::igemm::Geom {
-            ci: c.c_in,
-            co: c.c_out,
-            h,
-            w,
-            kh: c.kh,
-            kw: c.kw,
-            stride: c.stride,
-            pad: c.padding,
-            ho,
-            wo,
-        };
-        let (g1, g2) = (geom(c1, h1, w1), geom(c2, h2, w2));
+        let (g1, g2) = (c1.geom((h1, w1), (ho, wo)), c2.geom((h2, w2), (ho, wo)));
         let (in1, in2, out_img) = (c1.c_in * h1 * w1, c2.c_in * h2 * w2, c1.c_out * ho * wo);
-        let len = b * out_img;
-        let mut out = Vec::<f32>::with_capacity(len);
-        let base = out.spare_capacity_mut().as_mut_ptr() as *mut f32;
         let epi = super::igemm::Epi {
             bias: bias.as_deref(),
             residual: None,
             relu: self.relu,
         };
-        for i in 0..b {
-            let parts = [
-                super::igemm::Part {
-                    g: g1,
-                    x: &x1[i * in1..(i + 1) * in1],
-                },
-                super::igemm::Part {
-                    g: g2,
-                    x: &x2[i * in2..(i + 1) * in2],
-                },
-            ];
-            // SAFETY: the fused weights exist only when both convs chose the
-            // microkernel (the CPU has AVX-512F); image `i`'s outputs lie
-            // within the allocation of `len` elements.
-            unsafe { super::igemm::conv_parts(&parts, a, base.add(i * out_img), epi) };
-        }
-        // SAFETY: `conv_parts` wrote all `out_img` elements of every image.
-        unsafe { out.set_len(len) };
+        // SAFETY: the fused weights exist only when both convs chose the
+        // microkernel (the CPU has AVX-512F); `conv_parts` writes all
+        // `out_img` elements of its image.
+        let out = unsafe {
+            per_image_output(b, out_img, |i, dst| {
+                let parts = [
+                    super::igemm::Part {
+                        g: g1,
+                        x: &x1[i * in1..(i + 1) * in1],
+                    },
+                    super::igemm::Part {
+                        g: g2,
+                        x: &x2[i * in2..(i + 1) * in2],
+                    },
+                ];
+                super::igemm::conv_parts(&parts, a, dst.get(), epi)
+            })
+        };
         Ok((CpuStorage::F32(out), Shape::from((b, c1.c_out, ho, wo))))
     }
 }

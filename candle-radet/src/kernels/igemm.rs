@@ -89,6 +89,24 @@ impl PackedA {
         Self { data, k }
     }
 
+    /// The weights of `[a | b]` (`[Co, K_a + K_b]`) from two packings with
+    /// the same `Co`: each block's `[K][MR]` rows of `a`, then those of `b`.
+    pub(crate) fn concat(a: &Self, b: &Self) -> Self {
+        let (pa, pb) = (a.k * MR, b.k * MR);
+        let blocks = a
+            .data
+            .len()
+            .checked_div(pa)
+            .or(b.data.len().checked_div(pb))
+            .unwrap_or(0);
+        let mut data = Vec::with_capacity(a.data.len() + b.data.len());
+        for blk in 0..blocks {
+            data.extend_from_slice(&a.data[blk * pa..(blk + 1) * pa]);
+            data.extend_from_slice(&b.data[blk * pb..(blk + 1) * pb]);
+        }
+        Self { data, k: a.k + b.k }
+    }
+
     /// The `[kc][MR]` micro-panel of block `b` starting at row `k0`.
     fn panel(&self, b: usize, k0: usize) -> *const f32 {
         self.data[(b * self.k + k0) * MR..].as_ptr()

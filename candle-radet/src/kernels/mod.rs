@@ -15,6 +15,8 @@ mod resize;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use candle_core::{backend::BackendStorage, bail, CpuStorage, DType, Layout, Result, Tensor};
+
 static FAST_PATH: AtomicBool = AtomicBool::new(true);
 
 /// Switches the fast CPU kernels on (the default) or off for the whole
@@ -27,6 +29,25 @@ pub fn set_fast_path(on: bool) {
 /// Whether the fast CPU kernels are enabled (see [`set_fast_path`]).
 pub fn fast_path() -> bool {
     FAST_PATH.load(Ordering::Relaxed)
+}
+
+/// Whether the fast kernels can take `t`: f32 on the CPU. (Whether they are
+/// switched on is [`fast_path`].)
+fn cpu_f32(t: &Tensor) -> bool {
+    t.device().is_cpu() && t.dtype() == DType::F32
+}
+
+/// The f32 elements of a custom op's contiguous CPU input; `what` names it
+/// in the error ("max_pool2d: input").
+fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let data = match s {
+        CpuStorage::F32(v) => v.as_slice(),
+        _ => bail!("{what} must be f32, got {:?}", s.dtype()),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => bail!("{what} must be contiguous"),
+    }
 }
 
 #[doc(hidden)]

@@ -51,7 +51,7 @@ impl FusedGroupNorm {
         if groups == 0 || !channels.is_multiple_of(groups) {
             bail!("FusedGroupNorm: {groups} groups do not divide {channels} channels");
         }
-        let affine = if gamma.device().is_cpu() && gamma.dtype() == DType::F32 {
+        let affine = if super::cpu_f32(&gamma) {
             Some((gamma.to_vec1()?, beta.to_dtype(DType::F32)?.to_vec1()?))
         } else {
             None
@@ -75,11 +75,7 @@ impl FusedGroupNorm {
                 x.dims()
             );
         }
-        if self.affine.is_some()
-            && super::fast_path()
-            && x.device().is_cpu()
-            && x.dtype() == DType::F32
-        {
+        if self.affine.is_some() && super::fast_path() && super::cpu_f32(x) {
             x.contiguous()?.apply_op1_no_bwd(&GnOp { gn: self, relu })
         } else {
             self.forward_candle(x, relu)
@@ -111,10 +107,7 @@ impl CustomOp1 for GnOp<'_> {
         let Some((gamma, beta)) = &self.gn.affine else {
             bail!("FusedGroupNorm: parameters are not on the CPU");
         };
-        let x = match (s, l.contiguous_offsets()) {
-            (CpuStorage::F32(v), Some((a, b))) => &v[a..b],
-            _ => bail!("FusedGroupNorm: input must be contiguous f32"),
-        };
+        let x = super::contiguous_f32(s, l, "FusedGroupNorm: input")?;
         let dims = l.dims();
         let (c, g) = (self.gn.channels, self.gn.groups);
         let hw: usize = dims[2..].iter().product();

@@ -12,7 +12,7 @@
 //! (rows, then columns) from −∞, so NaNs never win and of equal values
 //! (±0) the first one does — exactly what the scalar reference does.
 
-use candle_core::{bail, CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// `F.max_pool2d(x, kernel, stride, padding)` (floor mode) for `[B, C, H, W]`.
@@ -40,7 +40,7 @@ pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> R
     if h + 2 * padding < kernel || w + 2 * padding < kernel {
         bail!("max_pool2d: input {h}x{w} with padding {padding} is smaller than the {kernel}x{kernel} window");
     }
-    if super::fast_path() && x.device().is_cpu() && x.dtype() == DType::F32 {
+    if super::fast_path() && super::cpu_f32(x) {
         x.contiguous()?.apply_op1_no_bwd(&MaxPool {
             k: kernel,
             s: stride,
@@ -85,10 +85,7 @@ impl CustomOp1 for MaxPool {
     }
 
     fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = match (st, l.contiguous_offsets()) {
-            (CpuStorage::F32(v), Some((a, b))) => &v[a..b],
-            _ => bail!("max_pool2d: input must be contiguous f32"),
-        };
+        let x = super::contiguous_f32(st, l, "max_pool2d: input")?;
         let (b, c, h, w) = l.shape().dims4()?;
         let (k, s, p) = (self.k, self.s, self.p);
         let ho = (h + 2 * p - k) / s + 1;
@@ -305,15 +302,10 @@ mod tests {
 
     /// Inputs with ties of ±0, −∞, NaNs and repeated values mixed in.
     fn awkward(n: usize, seed: u64) -> Vec<f32> {
-        let mut st = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
+        let mut rng = crate::visibility::Rng::new(seed);
         (0..n)
             .map(|_| {
-                st = st
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                let r = (st >> 33) as u32;
+                let r = (rng.next_u64() >> 32) as u32;
                 match r % 16 {
                     0 => 0.0,
                     1 => -0.0,

@@ -1,10 +1,7 @@
 //! Nearest-neighbour upsampling for the FPN's top-down path, in one parallel
 //! pass (candle's route is two `index_select`s on one thread).
 
-use candle_core::{
-    backend::BackendStorage, bail, CpuStorage, CustomOp1, DType, Device, Layout, Result, Shape,
-    Tensor,
-};
+use candle_core::{bail, CpuStorage, CustomOp1, Device, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// Source index of each of `out` destinations, as PyTorch's
@@ -36,7 +33,7 @@ pub fn upsample_nearest(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
     if ih == 0 || iw == 0 {
         bail!("upsample_nearest: empty {ih}x{iw} input");
     }
-    if super::fast_path() && x.device().is_cpu() && x.dtype() == DType::F32 {
+    if super::fast_path() && super::cpu_f32(x) {
         x.contiguous()?.apply_op1_no_bwd(&Nearest { h, w })
     } else {
         upsample_nearest_candle(x, h, w)
@@ -72,13 +69,7 @@ impl CustomOp1 for Nearest {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(data) = s else {
-            bail!("upsample_nearest: expected f32, got {:?}", s.dtype());
-        };
-        let Some((a, b)) = l.contiguous_offsets() else {
-            bail!("upsample_nearest: input must be contiguous");
-        };
-        let x = &data[a..b];
+        let x = super::contiguous_f32(s, l, "upsample_nearest: input")?;
         let (n, c, ih, iw) = l.shape().dims4()?;
         let (h, w) = (self.h, self.w);
         let (ys, xs) = (nearest_index(h, ih), nearest_index(w, iw));

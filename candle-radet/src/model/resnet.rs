@@ -134,10 +134,9 @@ impl Module for Bottleneck {
 /// nothing or lost up to a few ms.
 fn fused_tail(last: &ConvLayer, shortcut: Option<&ConvLayer>) -> Result<Option<PackedConvSum>> {
     match shortcut {
-        Some(d) if d.stride() == 1 && last.relu() && !d.relu() => Ok(Some(PackedConvSum::new(
-            last.packed().clone(),
-            d.packed().clone(),
-        )?)),
+        Some(d) if d.stride() == 1 && last.relu() && !d.relu() => {
+            Ok(Some(PackedConvSum::new(last.packed(), d.packed())?))
+        }
         _ => Ok(None),
     }
 }
