@@ -50,6 +50,15 @@ struct Args {
     /// (x86-64 microkernel path only).
     #[arg(long)]
     layers: bool,
+    /// Run the f32 AVX-512 microkernel even where AMX is available.
+    #[arg(long)]
+    no_amx: bool,
+    /// Tuning: the most K rows per packed block on the AMX path.
+    #[arg(long, hide = true)]
+    amx_kc: Option<usize>,
+    /// Tuning: the most output pixels per work item.
+    #[arg(long, hide = true)]
+    band_max: Option<usize>,
 }
 
 fn parse_size(s: &str) -> Result<(u32, u32)> {
@@ -110,6 +119,17 @@ const STAGES: [&str; 6] = [
 fn main() -> Result<()> {
     let args = Args::parse();
     let dev = Device::Cpu;
+    #[cfg(target_arch = "x86_64")]
+    {
+        use candle_radet::kernels as k;
+        k::set_amx(!args.no_amx);
+        if let Some(kc) = args.amx_kc {
+            k::set_amx_kc(kc);
+        }
+        if let Some(b) = args.band_max {
+            k::set_band_max(b);
+        }
+    }
     let det = match (&args.weights, &args.random_weights) {
         (Some(w), _) => {
             Detector::load(w, &dev).with_context(|| format!("loading {}", w.display()))?

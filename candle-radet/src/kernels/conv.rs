@@ -990,7 +990,7 @@ impl PackedConvSum {
                     let at = |b: &Option<Vec<f32>>, c: usize| b.as_ref().map_or(0.0, |b| b[c]);
                     (0..first.c_out).map(|c| at(b1, c) + at(b2, c)).collect()
                 });
-                Some((super::igemm::PackedA::concat(a1, a2), bias))
+                super::igemm::PackedA::concat(a1, a2).map(|a| (a, bias))
             }
             _ => None,
         };

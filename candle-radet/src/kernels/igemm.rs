@@ -73,11 +73,20 @@ pub(crate) fn available() -> bool {
 pub(crate) struct PackedA {
     data: Vec<f32>,
     k: usize,
+    /// The AMX packing instead of `data`, when AMX is available at packing.
+    amx: Option<super::amx::AmxA>,
 }
 
 impl PackedA {
     /// From `[Co, K]` row-major weights.
     pub(crate) fn new(w: &[f32], co: usize, k: usize) -> Self {
+        if super::amx::available() {
+            return Self {
+                data: Vec::new(),
+                k,
+                amx: Some(super::amx::AmxA::new(w, co, k)),
+            };
+        }
         let blocks = co.div_ceil(MR);
         let mut data = vec![0f32; blocks * k * MR];
         for c in 0..co {
@@ -86,12 +95,24 @@ impl PackedA {
                 data[(b * k + kk) * MR + r] = v;
             }
         }
-        Self { data, k }
+        Self { data, k, amx: None }
     }
 
     /// The weights of `[a | b]` (`[Co, K_a + K_b]`) from two packings with
     /// the same `Co`: each block's `[K][MR]` rows of `a`, then those of `b`.
-    pub(crate) fn concat(a: &Self, b: &Self) -> Self {
+    /// `None` when one was packed for AMX and the other not.
+    pub(crate) fn concat(a: &Self, b: &Self) -> Option<Self> {
+        match (&a.amx, &b.amx) {
+            (Some(x), Some(y)) => {
+                return Some(Self {
+                    data: Vec::new(),
+                    k: a.k + b.k,
+                    amx: Some(super::amx::AmxA::concat(x, y)),
+                })
+            }
+            (None, None) => {}
+            _ => return None,
+        }
         let (pa, pb) = (a.k * MR, b.k * MR);
         let blocks = a
             .data
@@ -104,7 +125,11 @@ impl PackedA {
             data.extend_from_slice(&a.data[blk * pa..(blk + 1) * pa]);
             data.extend_from_slice(&b.data[blk * pb..(blk + 1) * pb]);
         }
-        Self { data, k: a.k + b.k }
+        Some(Self {
+            data,
+            k: a.k + b.k,
+            amx: None,
+        })
     }
 
     /// The `[kc][MR]` micro-panel of block `b` starting at row `k0`.
@@ -218,6 +243,9 @@ unsafe fn conv_parts_inner(parts: &[Part], a: &PackedA, out: *mut f32, epi: Epi)
     if n == 0 || g.co == 0 {
         return;
     }
+    if let Some(am) = &a.amx {
+        return super::amx::conv_parts(parts, am, out, epi);
+    }
     let ks: Vec<usize> = parts.iter().map(|p| p.g.ci * p.g.kh * p.g.kw).collect();
     debug_assert_eq!(a.k, ks.iter().sum::<usize>());
     debug_assert!(parts
@@ -226,7 +254,8 @@ unsafe fn conv_parts_inner(parts: &[Part], a: &PackedA, out: *mut f32, epi: Epi)
             && (p.g.co, p.g.ho, p.g.wo) == (g.co, g.ho, g.wo)));
     let threads = rayon::current_num_threads().max(1);
     let (tiles, blocks) = (n.div_ceil(NR), g.co.div_ceil(MR));
-    let (n_bands, n_chunks) = plan(tiles, blocks, &ks, threads);
+    let cap = KC_MAX.load(Ordering::Relaxed);
+    let (n_bands, n_chunks) = plan(tiles, blocks, &ks, threads, (NR, MR, cap));
     let dst = super::conv::SendPtr(out);
     let item = |i: usize| {
         let (bi, ci) = (i / n_chunks, i % n_chunks);
@@ -248,7 +277,8 @@ unsafe fn conv_parts_inner(parts: &[Part], a: &PackedA, out: *mut f32, epi: Epi)
 }
 
 /// How one image's work is cut: `(bands of pixel tiles, chunks of channel
-/// blocks)`.
+/// blocks)`, for tiles of `nr` pixels, blocks of `mr` channels and `K`
+/// packed in blocks of at most `cap`.
 ///
 /// Every chunk streams its weights once per band (`bands · Co · K`) and
 /// every band is gathered once per chunk (`chunks · N · K`), so
@@ -256,28 +286,33 @@ unsafe fn conv_parts_inner(parts: &[Part], a: &PackedA, out: *mut f32, epi: Epi)
 /// for the threads (a multiple of their number, at least two each), a band's
 /// `kc × pixels` block of `B` within half of L2, and, when the output is
 /// revisited per `kc` block, the item's output within half of L2.
-fn plan(tiles: usize, blocks: usize, ks: &[usize], threads: usize) -> (usize, usize) {
+pub(super) fn plan(
+    tiles: usize,
+    blocks: usize,
+    ks: &[usize],
+    threads: usize,
+    (nr, mr, cap): (usize, usize, usize),
+) -> (usize, usize) {
     const HALF_L2: usize = 1 << 20;
-    let cap = KC_MAX.load(Ordering::Relaxed);
     let kc = ks
         .iter()
         .map(|&k| k.div_ceil(k.div_ceil(cap).max(1)))
         .max()
         .unwrap_or(0);
     let revisit = ks.iter().map(|&k| k.div_ceil(cap)).sum::<usize>() > 1;
-    let band_max = (BAND_MAX.load(Ordering::Relaxed) / NR).max(1);
+    let band_max = (BAND_MAX.load(Ordering::Relaxed) / nr).max(1);
     let want = if threads > 1 { 2 * threads } else { 1 };
     let mut best = (f64::INFINITY, tiles.min(want), 1);
     for nc in 1..=blocks.min(64) {
         for nb in 1..=tiles {
             let (bt, bb) = (tiles.div_ceil(nb), blocks.div_ceil(nc));
             let fits = bt <= band_max
-                && bt * NR * kc * 4 <= HALF_L2
-                && (!revisit || bt * NR * bb * MR * 4 <= HALF_L2);
+                && bt * nr * kc * 4 <= HALF_L2
+                && (!revisit || bt * nr * bb * mr * 4 <= HALF_L2);
             let items = nb * nc;
             let balanced = items >= want && (threads == 1 || items % threads == 0);
             if fits && balanced {
-                let cost = (nc * tiles * NR) as f64 + (nb * blocks * MR) as f64 / 4.0;
+                let cost = (nc * tiles * nr) as f64 + (nb * blocks * mr) as f64 / 4.0;
                 if cost < best.0 {
                     best = (cost, nb, nc);
                 }
@@ -289,7 +324,7 @@ fn plan(tiles: usize, blocks: usize, ks: &[usize], threads: usize) -> (usize, us
 }
 
 /// Part `i` of `0..len` cut into `parts` near-equal ranges.
-fn split(len: usize, parts: usize, i: usize) -> (usize, usize) {
+pub(super) fn split(len: usize, parts: usize, i: usize) -> (usize, usize) {
     (len * i / parts, len * (i + 1) / parts)
 }
 
@@ -383,7 +418,7 @@ unsafe fn run_item(
 /// A run of output pixels of one output row inside one micro-panel: lanes
 /// `lane..lane+len` of tile `tile`.
 #[derive(Clone, Copy)]
-struct Seg {
+pub(super) struct Seg {
     tile: u32,
     lane: u32,
     len: u32,
@@ -393,7 +428,7 @@ struct Seg {
 /// element `off + i·stride` of the channel plane if bit `i` of `keep` is
 /// set, and is zero (padding) otherwise.
 #[derive(Clone, Copy, Default)]
-struct Src {
+pub(super) struct Src {
     keep: u64,
     off: i64,
 }
@@ -401,7 +436,7 @@ struct Src {
 /// The runs of output pixels `p0..p1` and, per kernel tap and run (laid out
 /// `[tap][run]`), where they read. Computed once per work item, so the
 /// packing loop does no index arithmetic or bounds logic per element.
-fn segments(g: &Geom, (p0, p1): (usize, usize)) -> (Vec<Seg>, Vec<Src>) {
+pub(super) fn segments(g: &Geom, (p0, p1): (usize, usize)) -> (Vec<Seg>, Vec<Src>) {
     let pointwise = g.kh == 1 && g.kw == 1 && g.pad == 0 && g.stride == 1;
     let taps = g.kh * g.kw;
     let cols: Vec<(usize, usize)> = (0..g.kw)
@@ -478,7 +513,7 @@ fn low_lanes(n: usize) -> __mmask16 {
 /// AVX-512F; `segs`/`srcs` from [`segments`] for this geometry, `dst` holds
 /// `tiles · kc · NR` floats.
 #[target_feature(enable = "avx512f")]
-unsafe fn pack_b(
+pub(super) unsafe fn pack_b(
     g: &Geom,
     x: &[f32],
     (segs, srcs): (&[Seg], &[Src]),

@@ -6,6 +6,8 @@
 //! The fast paths cover f32 tensors on the CPU; everything else falls back
 //! to candle's own ops, so other devices keep working.
 
+#[cfg(target_arch = "x86_64")]
+mod amx;
 mod conv;
 #[cfg(target_arch = "x86_64")]
 mod igemm;
@@ -53,6 +55,9 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
 #[doc(hidden)]
 pub use conv::set_band_pixels;
 pub use conv::{PackedConv, PackedConvSum};
+#[cfg(target_arch = "x86_64")]
+#[doc(hidden)]
+pub use amx::{set_amx, set_amx_kc};
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
 pub use igemm::{set_band_max, set_kc, set_microkernel, set_profile, take_layer_times};

@@ -1,0 +1,584 @@
+//! Implicit-GEMM convolution on AMX tiles with f32-level accuracy (bf16x3).
+//!
+//! AMX multiplies bf16 tiles about five times faster than AVX-512 multiplies
+//! f32 vectors, but a bf16 keeps only 8 bits of mantissa. Each f32 operand is
+//! therefore split into two bf16 parts, `x ≈ hi + lo` with `hi = bf16(x)`
+//! and `lo = bf16(x − hi)` (16 bits together), and every product is summed
+//! as `a_hi·b_hi + a_hi·b_lo + a_lo·b_hi` in f32. What is dropped, `a_lo·b_lo`
+//! and the splits' rounding, is below 2⁻¹⁷ of each product: the result is
+//! within a few 1e-6 of an f32 convolution, the same order as a different
+//! summation order gives. Three AMX products still run about twice as fast
+//! as the f32 microkernel.
+//!
+//! The layout follows [`super::igemm`]: the output `[Co × N]` is
+//! `W[Co × K] · B[K × N]`, the weights are packed at load time, and each work
+//! item packs its band of the im2col matrix `B` (through
+//! [`super::igemm::pack_b`], then split into bf16 pairs in the VNNI layout
+//! AMX wants). The tile kernel keeps a 32-channel × 32-pixel block of the
+//! output in four accumulator tiles.
+
+use std::arch::asm;
+use std::arch::x86_64::*;
+use std::cell::Cell;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::OnceLock;
+
+use rayon::prelude::*;
+
+use super::igemm::{pack_b, plan, segments, split, Epi, Part, NR};
+
+/// Output channels per accumulator tile row block, and pixels per column block.
+const T: usize = 16;
+/// K elements per tile (32 bf16 = 64 bytes per tile row).
+const KG: usize = 32;
+/// u16 elements in one 16×32 bf16 tile.
+const TILE: usize = T * KG;
+/// bf16 parts each operand is split into.
+const PLANES: usize = 3;
+/// u16 elements of one (block, K group): its [`PLANES`] tiles.
+const GROUP: usize = PLANES * TILE;
+
+static ENABLED: AtomicBool = AtomicBool::new(true);
+/// Largest `K` per packed block (a multiple of [`KG`]); see [`set_amx_kc`].
+static KC_MAX: AtomicUsize = AtomicUsize::new(256);
+
+/// Testing and benchmarking knob: convolutions packed while this is off use
+/// the f32 AVX-512 microkernel even where AMX is available. Read when a
+/// convolution is created. `RADET_NO_AMX=1` in the environment turns AMX off
+/// for the whole process.
+#[doc(hidden)]
+pub fn set_amx(on: bool) {
+    ENABLED.store(on, Ordering::Relaxed);
+}
+
+/// Tuning knob for benchmarks: the largest number of `K` rows packed per
+/// block (rounded up to a multiple of 32; default 256). Speed only.
+#[doc(hidden)]
+pub fn set_amx_kc(kc: usize) {
+    KC_MAX.store(kc.div_ceil(KG).max(1) * KG, Ordering::Relaxed);
+}
+
+/// Whether new convolutions use AMX: the CPU has AMX-BF16, the kernel grants
+/// the tile state, and neither [`set_amx`] nor `RADET_NO_AMX` turned it off.
+pub(crate) fn available() -> bool {
+    static AVAIL: OnceLock<bool> = OnceLock::new();
+    ENABLED.load(Ordering::Relaxed)
+        && *AVAIL.get_or_init(|| {
+            std::env::var_os("RADET_NO_AMX").is_none_or(|v| v.is_empty() || v == "0") && detect()
+        })
+}
+
+/// CPUID says AMX-TILE and AMX-BF16, and Linux lets this process use the
+/// tile data state (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`).
+fn detect() -> bool {
+    if !is_x86_feature_detected!("avx512f") {
+        return false;
+    }
+    // CPUID leaf 7 exists on every CPU with AVX-512.
+    let edx = __cpuid_count(7, 0).edx;
+    let (amx_bf16, amx_tile) = (edx >> 22 & 1 == 1, edx >> 24 & 1 == 1);
+    if !(amx_bf16 && amx_tile) {
+        return false;
+    }
+    #[cfg(target_os = "linux")]
+    {
+        const SYS_ARCH_PRCTL: i64 = 158;
+        const ARCH_REQ_XCOMP_PERM: i64 = 0x1023;
+        const XFEATURE_XTILEDATA: i64 = 18;
+        let ret: i64;
+        // SAFETY: a plain syscall; it only changes this process's
+        // permitted XSAVE features.
+        unsafe {
+            asm!("syscall",
+                inlateout("rax") SYS_ARCH_PRCTL => ret,
+                in("rdi") ARCH_REQ_XCOMP_PERM,
+                in("rsi") XFEATURE_XTILEDATA,
+                lateout("rcx") _, lateout("r11") _,
+                options(nostack));
+        }
+        ret == 0
+    }
+    #[cfg(not(target_os = "linux"))]
+    false
+}
+
+/// The tile configuration: all eight tiles 16 rows × 64 bytes.
+#[repr(C, align(64))]
+struct TileCfg {
+    palette: u8,
+    start_row: u8,
+    _reserved: [u8; 14],
+    colsb: [u16; 16],
+    rows: [u8; 16],
+}
+
+thread_local! {
+    static CONFIGURED: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Loads the tile configuration on this thread (once).
+fn configure_tiles() {
+    if CONFIGURED.with(|c| c.replace(true)) {
+        return;
+    }
+    let mut cfg = TileCfg {
+        palette: 1,
+        start_row: 0,
+        _reserved: [0; 14],
+        colsb: [0; 16],
+        rows: [0; 16],
+    };
+    for t in 0..8 {
+        cfg.colsb[t] = 64;
+        cfg.rows[t] = 16;
+    }
+    // SAFETY: `available()` checked AMX and the OS permission; the
+    // configuration is a valid palette-1 layout.
+    unsafe { asm!("ldtilecfg [{}]", in(reg) &cfg as *const TileCfg, options(nostack)) };
+}
+
+/// Round to nearest even bf16, kept in the high half of the f32 bits (the
+/// low half zero): the value `hi` of the split.
+#[inline(always)]
+fn bf16_bits(x: f32) -> u32 {
+    let b = x.to_bits();
+    b.wrapping_add(0x7fff + ((b >> 16) & 1)) & 0xffff_0000
+}
+
+/// `x` split into bf16 parts `x ≈ p₀ + p₁ + p₂` (see the module docs).
+pub(crate) fn split_bf16(x: f32) -> [u16; PLANES] {
+    let mut parts = [0u16; PLANES];
+    let mut r = x;
+    for p in &mut parts {
+        let b = bf16_bits(r);
+        *p = (b >> 16) as u16;
+        r -= f32::from_bits(b);
+    }
+    parts
+}
+
+/// Weights packed for the tile kernel: for every block of 16 output channels
+/// (zero rows past `Co`, blocks in pairs) and every group of 32 `K` (zero
+/// past `K`), the `hi` tile then the `lo` tile, 16 rows × 32 bf16 each.
+#[derive(Debug, Clone)]
+pub(crate) struct AmxA {
+    data: Vec<u16>,
+    /// Offset of the first 64-byte-aligned element of `data`.
+    off: usize,
+    /// K groups per channel block.
+    groups: usize,
+    blocks: usize,
+}
+
+impl AmxA {
+    /// From `[Co, K]` row-major weights.
+    pub(crate) fn new(w: &[f32], co: usize, k: usize) -> Self {
+        let groups = k.div_ceil(KG);
+        let blocks = co.div_ceil(2 * T) * 2;
+        let mut me = Self::zeroed(blocks, groups);
+        for c in 0..co {
+            let (b, r) = (c / T, c % T);
+            for (kk, &v) in w[c * k..(c + 1) * k].iter().enumerate() {
+                let t = me.off + (b * groups + kk / KG) * GROUP + r * KG + kk % KG;
+                for (pl, part) in split_bf16(v).into_iter().enumerate() {
+                    me.data[t + pl * TILE] = part;
+                }
+            }
+        }
+        me
+    }
+
+    fn zeroed(blocks: usize, groups: usize) -> Self {
+        let data = vec![0u16; blocks * groups * GROUP + 32];
+        let off = data.as_ptr().align_offset(64).min(32);
+        Self {
+            data,
+            off,
+            groups,
+            blocks,
+        }
+    }
+
+    /// The weights of `[a | b]` (`[Co, K_a + K_b]`, each part's `K` padded
+    /// to 32) from two packings with the same `Co`.
+    pub(crate) fn concat(a: &Self, b: &Self) -> Self {
+        let mut me = Self::zeroed(a.blocks, a.groups + b.groups);
+        let (la, lb) = (a.groups * GROUP, b.groups * GROUP);
+        for blk in 0..a.blocks.min(b.blocks) {
+            let d = me.off + blk * (la + lb);
+            me.data[d..d + la].copy_from_slice(&a.data[a.off + blk * la..][..la]);
+            me.data[d + la..d + la + lb].copy_from_slice(&b.data[b.off + blk * lb..][..lb]);
+        }
+        me
+    }
+
+    /// The first tile of channel block `b`, K group `g` (the others follow).
+    fn tile(&self, b: usize, g: usize) -> *const u16 {
+        self.data[self.off + (b * self.groups + g) * GROUP..].as_ptr()
+    }
+}
+
+/// `out = epi(Σᵢ convᵢ(xᵢ))` on AMX, as [`super::igemm::conv_parts`].
+///
+/// # Safety
+/// `available()` must be true; as [`super::igemm::conv_parts`].
+pub(crate) unsafe fn conv_parts(parts: &[Part], a: &AmxA, out: *mut f32, epi: Epi) {
+    let Some(g) = parts.first().map(|p| p.g) else {
+        return;
+    };
+    let n = g.ho * g.wo;
+    if n == 0 || g.co == 0 {
+        return;
+    }
+    // K of each part, padded to whole groups (the packing's unit).
+    let ks: Vec<usize> = parts
+        .iter()
+        .map(|p| (p.g.ci * p.g.kh * p.g.kw).div_ceil(KG) * KG)
+        .collect();
+    debug_assert_eq!(a.groups * KG, ks.iter().sum::<usize>());
+    let threads = rayon::current_num_threads().max(1);
+    let (tiles, pairs) = (n.div_ceil(2 * T), g.co.div_ceil(2 * T));
+    let kc = KC_MAX.load(Ordering::Relaxed);
+    let (n_bands, n_chunks) = plan(tiles, pairs, &ks, threads, (2 * T, 2 * T, kc));
+    let dst = super::conv::SendPtr(out);
+    let item = |i: usize| {
+        let (bi, ci) = (i / n_chunks, i % n_chunks);
+        let (t0, t1) = split(tiles, n_bands, bi);
+        let (c0, c1) = split(pairs, n_chunks, ci);
+        if t0 < t1 && c0 < c1 {
+            let px = (t0 * 2 * T, (t1 * 2 * T).min(n));
+            // SAFETY: this item writes output rows of channel pairs c0..c1
+            // at columns px only; items are disjoint.
+            unsafe { run_item(parts, a, dst.get(), epi, px, (c0, c1)) };
+        }
+    };
+    let items = n_bands * n_chunks;
+    if items > 1 && threads > 1 {
+        (0..items).into_par_iter().for_each(item);
+    } else {
+        (0..items).for_each(item);
+    }
+}
+
+/// Output pixels `p0..p1` of the channel pairs (32 channels each) `c0..c1`.
+///
+/// # Safety
+/// As [`conv_parts`]; the caller owns that part of `out`.
+unsafe fn run_item(
+    parts: &[Part],
+    a: &AmxA,
+    out: *mut f32,
+    epi: Epi,
+    (p0, p1): (usize, usize),
+    (c0, c1): (usize, usize),
+) {
+    configure_tiles();
+    let g0 = parts[0].g;
+    let n = g0.ho * g0.wo;
+    let cap = KC_MAX.load(Ordering::Relaxed) / KG;
+    // K blocks in groups: (part, first group, groups, group offset of the
+    // part in the weights).
+    let mut k_blocks = Vec::new();
+    let mut g_off = 0;
+    for (pi, p) in parts.iter().enumerate() {
+        let groups = (p.g.ci * p.g.kh * p.g.kw).div_ceil(KG);
+        let nb = groups.div_ceil(cap);
+        for kb in 0..nb {
+            let (s, e) = split(groups, nb, kb);
+            k_blocks.push((pi, s, e - s, g_off));
+        }
+        g_off += groups;
+    }
+    let gmax = k_blocks.iter().map(|b| b.2).max().unwrap_or(0);
+    let npx = p1 - p0;
+    let tiles48 = npx.div_ceil(NR);
+    // Pixel tiles of 16, in pairs.
+    let n16 = npx.div_ceil(2 * T) * 2;
+    let segs: Vec<_> = parts.iter().map(|p| segments(&p.g, (p0, p1))).collect();
+    // Scratch (f32 units): the f32 im2col stage of one group, the bf16 B
+    // panel (two u16 per f32), the 32×32 accumulator block; 64-byte aligned.
+    let stage_len = tiles48 * KG * NR;
+    let panel_len = (n16 * gmax * GROUP).div_ceil(2 * 16) * 16; // u16 in f32 units
+    // Partial sums between K blocks stay in tile layout, one [32][32] block
+    // per (channel pair, pixel pair); only the last K block writes `out`.
+    let c_len = 4 * T * T;
+    let acc_len = if k_blocks.len() > 1 {
+        (c1 - c0) * (n16 / 2) * c_len
+    } else {
+        0
+    };
+    super::conv::with_scratch(1, stage_len + panel_len + c_len + acc_len + 48, |buf| {
+        let off = buf.as_ptr().align_offset(64).min(16);
+        let (stage, rest) = buf[off..].split_at_mut(stage_len);
+        let (panel, rest) = rest.split_at_mut(panel_len);
+        let (cbuf, rest) = rest.split_at_mut(c_len);
+        let acc = rest.as_mut_ptr();
+        let panel = panel.as_mut_ptr() as *mut u16;
+        for (bi, &(pi, gs, gn, g_off)) in k_blocks.iter().enumerate() {
+            let p = &parts[pi];
+            let k = p.g.ci * p.g.kh * p.g.kw;
+            for gl in 0..gn {
+                let k0 = (gs + gl) * KG;
+                let k1 = (k0 + KG).min(k);
+                pack_b(
+                    &p.g,
+                    p.x,
+                    (&segs[pi].0, &segs[pi].1),
+                    npx,
+                    (k0, k1),
+                    &mut stage[..tiles48 * (k1 - k0) * NR],
+                );
+                split_panel(stage.as_ptr(), tiles48, k1 - k0, n16, panel, gl, gn);
+            }
+            let (first, last) = (bi == 0, bi + 1 == k_blocks.len());
+            for cp in c0..c1 {
+                let (b0, b1) = (a.tile(2 * cp, g_off + gs), a.tile(2 * cp + 1, g_off + gs));
+                let ch = 2 * T * cp;
+                let rows = (2 * T).min(g0.co - ch);
+                for j in 0..n16 / 2 {
+                    let pb = panel.add(2 * j * gn * GROUP);
+                    let partial = acc.add(((cp - c0) * (n16 / 2) + j) * c_len);
+                    let dst = if last { cbuf.as_mut_ptr() } else { partial };
+                    tile_block(b0, b1, pb, pb.add(gn * GROUP), gn, (!first).then_some(partial), dst);
+                    if !last {
+                        continue;
+                    }
+                    let pt = p0 + 2 * T * j;
+                    let cols = (2 * T).min(p1 - pt);
+                    store_block(
+                        cbuf.as_ptr(),
+                        out.add(ch * n + pt),
+                        n,
+                        rows,
+                        cols,
+                        (
+                            epi.bias.map(|v| v[ch..].as_ptr()),
+                            epi.residual.map(|r| r[ch * n + pt..].as_ptr()),
+                            epi.relu,
+                        ),
+                    );
+                }
+            }
+        }
+    });
+}
+
+/// Splits one packed group of the im2col stage (`[tile48][rows][48]` f32,
+/// `rows ≤ 32`) into its bf16 parts in AMX's VNNI layout (row `r` holds `K`
+/// rows `2r, 2r+1` interleaved per pixel) at group `gl` of the panel
+/// `[tile16][gn][part][16][32]`. Pixel tiles past the stage are zero.
+#[target_feature(enable = "avx512f")]
+unsafe fn split_panel(
+    stage: *const f32,
+    tiles48: usize,
+    rows: usize,
+    n16: usize,
+    panel: *mut u16,
+    gl: usize,
+    gn: usize,
+) {
+    let zero = _mm512_setzero_si512();
+    let one = _mm512_set1_epi32(1);
+    let bias = _mm512_set1_epi32(0x7fff);
+    let mask = _mm512_set1_epi32(0xffff_0000u32 as i32);
+    // Round to nearest even bf16 (in the high half; the low half zero).
+    let round = |v: __m512i| {
+        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(v), one);
+        _mm512_and_si512(_mm512_add_epi32(_mm512_add_epi32(v, bias), lsb), mask)
+    };
+    let sub = |a: __m512i, b: __m512i| {
+        _mm512_castps_si512(_mm512_sub_ps(_mm512_castsi512_ps(a), _mm512_castsi512_ps(b)))
+    };
+    for j in 0..n16 {
+        let d = panel.add((j * gn + gl) * GROUP);
+        let (t, lane) = (j / 3, (j % 3) * 16);
+        for r in 0..T {
+            let (mut x, mut y) = if t >= tiles48 || 2 * r >= rows {
+                (zero, zero)
+            } else {
+                let src = stage.add((t * rows + 2 * r) * NR + lane);
+                let x = _mm512_castps_si512(_mm512_loadu_ps(src));
+                let y = if 2 * r + 1 < rows {
+                    _mm512_castps_si512(_mm512_loadu_ps(src.add(NR)))
+                } else {
+                    zero
+                };
+                (x, y)
+            };
+            for pl in 0..PLANES {
+                let (rx, ry) = (round(x), round(y));
+                let v = _mm512_or_si512(ry, _mm512_srli_epi32::<16>(rx));
+                _mm512_store_si512(d.add(pl * TILE + r * KG) as *mut __m512i, v);
+                (x, y) = (sub(x, rx), sub(y, ry));
+            }
+        }
+    }
+}
+
+/// The 32×32 f32 block `C = init + A·B` over `gn` K groups into `c`
+/// (`[32][32]`, 64-byte aligned; `init` likewise, or zero): `a0`/`a1` are the weight tiles of two channel blocks
+/// (parts 0, 1, 2 per group, groups [`GROUP`] apart), `b0`/`b1` those of two
+/// pixel tiles. Each group adds the six part products `aᵢ·bⱼ` with
+/// `i + j ≤ 2`; the three it drops are below 2⁻²⁶ of the product.
+///
+/// # Safety
+/// Tiles configured on this thread; every pointer covers `gn` groups.
+unsafe fn tile_block(
+    a0: *const u16,
+    a1: *const u16,
+    b0: *const u16,
+    b1: *const u16,
+    gn: usize,
+    init: Option<*const f32>,
+    c: *mut f32,
+) {
+    let s = 64usize;
+    match init {
+        Some(i) => asm!(
+            "tileloadd tmm0, [{c} + {s}]",
+            "tileloadd tmm1, [{c1} + {s}]",
+            "tileloadd tmm2, [{c2} + {s}]",
+            "tileloadd tmm3, [{c3} + {s}]",
+            c = in(reg) i,
+            c1 = in(reg) i.add(T),
+            c2 = in(reg) i.add(T * 2 * T),
+            c3 = in(reg) i.add(T * 2 * T + T),
+            s = in(reg) 2 * T * 4,
+            options(nostack, readonly)
+        ),
+        None => asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack)
+        ),
+    }
+    for g in 0..gn {
+        let o = g * GROUP;
+        // Parts at +0, +1024, +2048 bytes. Order a0·(b0, b1, b2), a1·(b1,
+        // b0), a2·b0: 16 tile loads for 24 products.
+        asm!(
+            "tileloadd tmm4, [{a0} + {s}]",
+            "tileloadd tmm5, [{a1} + {s}]",
+            "tileloadd tmm6, [{b0} + {s}]",
+            "tileloadd tmm7, [{b1} + {s}]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "tileloadd tmm6, [{b0} + {s} + 1024]",
+            "tileloadd tmm7, [{b1} + {s} + 1024]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "tileloadd tmm6, [{b0} + {s} + 2048]",
+            "tileloadd tmm7, [{b1} + {s} + 2048]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "tileloadd tmm4, [{a0} + {s} + 1024]",
+            "tileloadd tmm5, [{a1} + {s} + 1024]",
+            "tileloadd tmm6, [{b0} + {s} + 1024]",
+            "tileloadd tmm7, [{b1} + {s} + 1024]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "tileloadd tmm6, [{b0} + {s}]",
+            "tileloadd tmm7, [{b1} + {s}]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            "tileloadd tmm4, [{a0} + {s} + 2048]",
+            "tileloadd tmm5, [{a1} + {s} + 2048]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            a0 = in(reg) a0.add(o),
+            a1 = in(reg) a1.add(o),
+            b0 = in(reg) b0.add(o),
+            b1 = in(reg) b1.add(o),
+            s = in(reg) s,
+            options(nostack, readonly)
+        );
+    }
+    asm!(
+        "tilestored [{c} + {s}], tmm0",
+        "tilestored [{c1} + {s}], tmm1",
+        "tilestored [{c2} + {s}], tmm2",
+        "tilestored [{c3} + {s}], tmm3",
+        c = in(reg) c,
+        c1 = in(reg) c.add(T),
+        c2 = in(reg) c.add(T * 2 * T),
+        c3 = in(reg) c.add(T * 2 * T + T),
+        s = in(reg) 2 * T * 4,
+        options(nostack)
+    );
+}
+
+/// Epilogue pointers of one block: bias, residual (the output's layout), ReLU.
+type BlockEpi = (Option<*const f32>, Option<*const f32>, bool);
+
+/// Writes the `rows × cols` corner of the `[32][32]` block `c` to `out` (row
+/// stride `ldc`) through the epilogue.
+///
+/// # Safety
+/// AVX-512F; `out` (and the residual) cover `rows × cols` at stride `ldc`.
+#[target_feature(enable = "avx512f")]
+unsafe fn store_block(
+    c: *const f32,
+    out: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    (bias, res, relu): BlockEpi,
+) {
+    let lanes = |j: usize| ((1u32 << cols.saturating_sub(16 * j).min(16)) - 1) as __mmask16;
+    let masks = [lanes(0), lanes(1)];
+    let zero = _mm512_setzero_ps();
+    for i in 0..rows {
+        let o = out.add(i * ldc);
+        for (j, &m) in masks.iter().enumerate() {
+            if m == 0 {
+                continue;
+            }
+            let mut v = _mm512_load_ps(c.add(i * 2 * T + 16 * j));
+            if let Some(b) = bias {
+                v = _mm512_add_ps(v, _mm512_set1_ps(*b.add(i)));
+            }
+            if let Some(r) = res {
+                v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, r.add(i * ldc + 16 * j)));
+            }
+            if relu {
+                v = _mm512_max_ps(v, zero);
+            }
+            _mm512_mask_storeu_ps(o.add(16 * j), m, v);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn split_is_close_and_exact_for_bf16_values() {
+        let mut rng = crate::visibility::Rng::new(7);
+        for _ in 0..10_000 {
+            let x = (rng.next_f32() - 0.5) * 1e3;
+            let p = split_bf16(x).map(|b| f32::from_bits((b as u32) << 16));
+            // Each part holds the next 8+ bits exactly: the sum is x to
+            // within 2^-26, and the first two parts to within 2^-17.
+            assert!((p[0] + p[1] + p[2] - x).abs() <= x.abs() * 2f32.powi(-24), "{x}");
+            assert!((p[0] + p[1] - x).abs() <= x.abs() * 2f32.powi(-17), "{x}");
+        }
+        // A value that is already a bf16 has no lower parts.
+        assert_eq!(split_bf16(1.5), [0x3fc0, 0, 0]);
+        assert_eq!(split_bf16(-0.0)[1..], [0, 0]);
+    }
+}
