@@ -48,8 +48,33 @@ fn case(
     }
 }
 
-/// Runs every epilogue variant of one shape and compares with candle.
+/// Whether a conv created with AMX requested (`amx`) must run on it: the
+/// CPU has it and the conv has enough output channels (32).
+fn expect_amx(amx: bool, co: usize) -> bool {
+    amx && co >= 32 && candle_radet::kernels::amx_supported()
+}
+
+/// Runs every epilogue variant of one shape on both fast paths (AMX where
+/// the CPU has it, the f32 microkernel) and compares with candle.
 fn check(c: &Case) {
+    for amx in [true, false] {
+        candle_radet::kernels::with_amx(amx, || check_path(c, amx));
+    }
+}
+
+fn check_path(c: &Case, amx: bool) {
+    check_epilogues(c, expect_amx(amx, c.co), &format!("amx={amx}"));
+}
+
+/// The `gemm`-crate lowering (no microkernel, so no AMX either).
+#[cfg(target_arch = "x86_64")]
+fn check_lowering(c: &Case) {
+    check_epilogues(c, false, "gemm lowering");
+}
+
+/// Every epilogue variant of one shape on the path the current switches
+/// select; `amx` says whether that path must be AMX.
+fn check_epilogues(c: &Case, amx: bool, path: &str) {
     let dev = Device::Cpu;
     let x = Tensor::randn(0f32, 1.0, (c.b, c.ci, c.h, c.w), &dev).unwrap();
     let wt = Tensor::randn(0f32, 0.2, (c.co, c.ci, c.k.0, c.k.1), &dev).unwrap();
@@ -57,11 +82,12 @@ fn check(c: &Case) {
     let reference = x.conv2d(&wt, c.pad, c.stride, 1, 1).unwrap();
     let res = Tensor::randn(0f32, 1.0, reference.dims(), &dev).unwrap();
     let label = format!(
-        "b{} ci{} co{} {}x{} k{}x{} s{} p{}",
+        "b{} ci{} co{} {}x{} k{}x{} s{} p{} {path}",
         c.b, c.ci, c.co, c.h, c.w, c.k.0, c.k.1, c.stride, c.pad
     );
     for with_bias in [false, true] {
         let conv = PackedConv::new(&wt, with_bias.then_some(&bias), c.stride, c.pad).unwrap();
+        assert_eq!(conv.uses_amx(), amx, "{label}");
         for relu in [false, true] {
             for residual in [None, Some(&res)] {
                 let ours = conv.forward(&x, relu, residual).unwrap();
@@ -289,13 +315,10 @@ fn both_lowerings_match_candle() {
         case(1, 256, 1, 4, 5, (3, 3), 1, 1),
         case(1, 8, 70, 1, 1, (1, 1), 1, 0),
     ];
-    for on in [true, false] {
-        candle_radet::kernels::set_microkernel(on);
-        for c in &cases {
-            check(c);
-        }
+    for c in &cases {
+        check(c);
+        candle_radet::kernels::with_microkernel(false, || check_lowering(c));
     }
-    candle_radet::kernels::set_microkernel(true);
 }
 
 #[test]
@@ -328,6 +351,12 @@ fn upsample_nearest_matches_candle() {
 /// spans that cross the microkernel's K blocks, and batch 2.
 #[test]
 fn summed_convs_match_candle() {
+    for amx in [true, false] {
+        candle_radet::kernels::with_amx(amx, || summed_convs_path(amx));
+    }
+}
+
+fn summed_convs_path(amx: bool) {
     use candle_radet::kernels::PackedConvSum;
     let dev = Device::Cpu;
     // (batch, (ci1, k1, pad1), (ci2, stride2), co, output h, w)
@@ -350,6 +379,7 @@ fn summed_convs_match_candle() {
         let c1 = PackedConv::new(&w1, Some(&b1), 1, p1).unwrap();
         let c2 = PackedConv::new(&w2t, Some(&b2), s2, 0).unwrap();
         let sum = PackedConvSum::new(&c1, &c2).unwrap();
+        assert_eq!(sum.uses_amx(), expect_amx(amx, co));
         let r = |t: &Tensor| t.reshape((1, co, 1, 1)).unwrap();
         let want = (x1
             .conv2d(&w1, p1, 1, 1, 1)
@@ -372,7 +402,7 @@ fn summed_convs_match_candle() {
             let d = rel_diff(&ours, &want);
             assert!(
                 d <= 1e-5,
-                "b{b} ci {ci1}+{ci2} k{k1} s{s2} co{co} {h}x{w} relu={relu}: rel diff {d:e}"
+                "b{b} ci {ci1}+{ci2} k{k1} s{s2} co{co} {h}x{w} relu={relu} amx={amx}: rel diff {d:e}"
             );
         }
     }

@@ -73,6 +73,16 @@ fn features_match_reference_on_reference_input() {
     check_features(det.model(), &r["input"], &r);
 }
 
+/// The same on the f32 AVX-512 microkernel where the default is AMX (on
+/// CPUs without AMX both tests take the same path).
+#[test]
+fn features_match_reference_without_amx() {
+    let dir = common::tmpdir("parity-features-f32");
+    let det = candle_radet::kernels::with_amx(false, || converted("checkpoint.pth", &dir));
+    let r = reference();
+    check_features(det.model(), &r["input"], &r);
+}
+
 #[test]
 fn end_to_end_matches_reference() {
     let dir = common::tmpdir("parity-e2e");

@@ -38,6 +38,9 @@ const PLANES: usize = 3;
 /// u16 elements of one (block, K group): its [`PLANES`] tiles.
 const GROUP: usize = PLANES * TILE;
 
+/// Fewest output channels a convolution needs to run on AMX.
+pub(crate) const MIN_CO: usize = 32;
+
 static ENABLED: AtomicBool = AtomicBool::new(true);
 /// Largest `K` per packed block (a multiple of [`KG`]); see [`set_amx_kc`].
 static KC_MAX: AtomicUsize = AtomicUsize::new(256);
@@ -58,14 +61,40 @@ pub fn set_amx_kc(kc: usize) {
     KC_MAX.store(kc.div_ceil(KG).max(1) * KG, Ordering::Relaxed);
 }
 
-/// Whether new convolutions use AMX: the CPU has AMX-BF16, the kernel grants
-/// the tile state, and neither [`set_amx`] nor `RADET_NO_AMX` turned it off.
-pub(crate) fn available() -> bool {
+thread_local! {
+    /// [`with_amx`]'s override of [`set_amx`] on this thread.
+    static OVERRIDE: Cell<Option<bool>> = const { Cell::new(None) };
+}
+
+/// Runs `f` with AMX switched on or off for the convolutions it creates on
+/// this thread only (tests compare both paths side by side without racing
+/// on the process-wide [`set_amx`]). Turning it on cannot add AMX to a CPU
+/// without it: see [`amx_supported`].
+#[doc(hidden)]
+pub fn with_amx<R>(on: bool, f: impl FnOnce() -> R) -> R {
+    let prev = OVERRIDE.with(|o| o.replace(Some(on)));
+    let r = f();
+    OVERRIDE.with(|o| o.set(prev));
+    r
+}
+
+/// Whether this CPU and OS can run the AMX kernel and `RADET_NO_AMX` does
+/// not forbid it (whatever [`set_amx`] says).
+#[doc(hidden)]
+pub fn amx_supported() -> bool {
     static AVAIL: OnceLock<bool> = OnceLock::new();
-    ENABLED.load(Ordering::Relaxed)
-        && *AVAIL.get_or_init(|| {
-            std::env::var_os("RADET_NO_AMX").is_none_or(|v| v.is_empty() || v == "0") && detect()
-        })
+    *AVAIL.get_or_init(|| {
+        std::env::var_os("RADET_NO_AMX").is_none_or(|v| v.is_empty() || v == "0") && detect()
+    })
+}
+
+/// Whether new convolutions use AMX: [`amx_supported`], and neither
+/// [`with_amx`] nor [`set_amx`] turned it off.
+pub(crate) fn available() -> bool {
+    OVERRIDE
+        .with(|o| o.get())
+        .unwrap_or_else(|| ENABLED.load(Ordering::Relaxed))
+        && amx_supported()
 }
 
 /// CPUID says AMX-TILE and AMX-BF16, and Linux lets this process use the
@@ -157,9 +186,10 @@ pub(crate) fn split_bf16(x: f32) -> [u16; PLANES] {
     parts
 }
 
-/// Weights packed for the tile kernel: for every block of 16 output channels
-/// (zero rows past `Co`, blocks in pairs) and every group of 32 `K` (zero
-/// past `K`), the `hi` tile then the `lo` tile, 16 rows × 32 bf16 each.
+/// Weights packed for the tile kernel: for every pair of 16-channel blocks
+/// (zero rows past `Co`) and every group of 32 `K` (zero past `K`), the
+/// [`PLANES`] part tiles (16 rows × 32 bf16) of the first block, then those
+/// of the second: the kernel reads one contiguous stream.
 #[derive(Debug, Clone)]
 pub(crate) struct AmxA {
     data: Vec<u16>,
@@ -167,19 +197,20 @@ pub(crate) struct AmxA {
     off: usize,
     /// K groups per channel block.
     groups: usize,
-    blocks: usize,
+    /// Pairs of 16-channel blocks.
+    pairs: usize,
 }
 
 impl AmxA {
     /// From `[Co, K]` row-major weights.
     pub(crate) fn new(w: &[f32], co: usize, k: usize) -> Self {
         let groups = k.div_ceil(KG);
-        let blocks = co.div_ceil(2 * T) * 2;
-        let mut me = Self::zeroed(blocks, groups);
+        let mut me = Self::zeroed(co.div_ceil(2 * T), groups);
         for c in 0..co {
-            let (b, r) = (c / T, c % T);
+            let (pair, half, r) = (c / (2 * T), c / T % 2, c % T);
             for (kk, &v) in w[c * k..(c + 1) * k].iter().enumerate() {
-                let t = me.off + (b * groups + kk / KG) * GROUP + r * KG + kk % KG;
+                let g = (pair * groups + kk / KG) * 2 + half;
+                let t = me.off + g * GROUP + r * KG + kk % KG;
                 for (pl, part) in split_bf16(v).into_iter().enumerate() {
                     me.data[t + pl * TILE] = part;
                 }
@@ -188,33 +219,33 @@ impl AmxA {
         me
     }
 
-    fn zeroed(blocks: usize, groups: usize) -> Self {
-        let data = vec![0u16; blocks * groups * GROUP + 32];
+    fn zeroed(pairs: usize, groups: usize) -> Self {
+        let data = vec![0u16; pairs * groups * 2 * GROUP + 32];
         let off = data.as_ptr().align_offset(64).min(32);
         Self {
             data,
             off,
             groups,
-            blocks,
+            pairs,
         }
     }
 
     /// The weights of `[a | b]` (`[Co, K_a + K_b]`, each part's `K` padded
     /// to 32) from two packings with the same `Co`.
     pub(crate) fn concat(a: &Self, b: &Self) -> Self {
-        let mut me = Self::zeroed(a.blocks, a.groups + b.groups);
-        let (la, lb) = (a.groups * GROUP, b.groups * GROUP);
-        for blk in 0..a.blocks.min(b.blocks) {
-            let d = me.off + blk * (la + lb);
-            me.data[d..d + la].copy_from_slice(&a.data[a.off + blk * la..][..la]);
-            me.data[d + la..d + la + lb].copy_from_slice(&b.data[b.off + blk * lb..][..lb]);
+        let mut me = Self::zeroed(a.pairs, a.groups + b.groups);
+        let (la, lb) = (a.groups * 2 * GROUP, b.groups * 2 * GROUP);
+        for pair in 0..a.pairs.min(b.pairs) {
+            let d = me.off + pair * (la + lb);
+            me.data[d..d + la].copy_from_slice(&a.data[a.off + pair * la..][..la]);
+            me.data[d + la..d + la + lb].copy_from_slice(&b.data[b.off + pair * lb..][..lb]);
         }
         me
     }
 
-    /// The first tile of channel block `b`, K group `g` (the others follow).
-    fn tile(&self, b: usize, g: usize) -> *const u16 {
-        self.data[self.off + (b * self.groups + g) * GROUP..].as_ptr()
+    /// The first tile of block pair `pair`, K group `g` (the others follow).
+    fn tile(&self, pair: usize, g: usize) -> *const u16 {
+        self.data[self.off + (pair * self.groups + g) * 2 * GROUP..].as_ptr()
     }
 }
 
@@ -299,8 +330,8 @@ unsafe fn run_item(
     // panel (two u16 per f32), the 32×32 accumulator block; 64-byte aligned.
     let stage_len = tiles48 * KG * NR;
     let panel_len = (n16 * gmax * GROUP).div_ceil(2 * 16) * 16; // u16 in f32 units
-    // Partial sums between K blocks stay in tile layout, one [32][32] block
-    // per (channel pair, pixel pair); only the last K block writes `out`.
+                                                                // Partial sums between K blocks stay in tile layout, one [32][32] block
+                                                                // per (channel pair, pixel pair); only the last K block writes `out`.
     let c_len = 4 * T * T;
     let acc_len = if k_blocks.len() > 1 {
         (c1 - c0) * (n16 / 2) * c_len
@@ -332,14 +363,15 @@ unsafe fn run_item(
             }
             let (first, last) = (bi == 0, bi + 1 == k_blocks.len());
             for cp in c0..c1 {
-                let (b0, b1) = (a.tile(2 * cp, g_off + gs), a.tile(2 * cp + 1, g_off + gs));
+                let a0 = a.tile(cp, g_off + gs);
                 let ch = 2 * T * cp;
                 let rows = (2 * T).min(g0.co - ch);
                 for j in 0..n16 / 2 {
                     let pb = panel.add(2 * j * gn * GROUP);
                     let partial = acc.add(((cp - c0) * (n16 / 2) + j) * c_len);
                     let dst = if last { cbuf.as_mut_ptr() } else { partial };
-                    tile_block(b0, b1, pb, pb.add(gn * GROUP), gn, (!first).then_some(partial), dst);
+                    let b = (pb as *const u16, pb.add(gn * GROUP) as *const u16);
+                    tile_block(a0, b, gn, (!first).then_some(partial), dst);
                     if !last {
                         continue;
                     }
@@ -387,7 +419,10 @@ unsafe fn split_panel(
         _mm512_and_si512(_mm512_add_epi32(_mm512_add_epi32(v, bias), lsb), mask)
     };
     let sub = |a: __m512i, b: __m512i| {
-        _mm512_castps_si512(_mm512_sub_ps(_mm512_castsi512_ps(a), _mm512_castsi512_ps(b)))
+        _mm512_castps_si512(_mm512_sub_ps(
+            _mm512_castsi512_ps(a),
+            _mm512_castsi512_ps(b),
+        ))
     };
     for j in 0..n16 {
         let d = panel.add((j * gn + gl) * GROUP);
@@ -416,18 +451,16 @@ unsafe fn split_panel(
 }
 
 /// The 32×32 f32 block `C = init + A·B` over `gn` K groups into `c`
-/// (`[32][32]`, 64-byte aligned; `init` likewise, or zero): `a0`/`a1` are the weight tiles of two channel blocks
-/// (parts 0, 1, 2 per group, groups [`GROUP`] apart), `b0`/`b1` those of two
-/// pixel tiles. Each group adds the six part products `aᵢ·bⱼ` with
+/// (`[32][32]`, 64-byte aligned; `init` likewise, or zero): `a` holds the
+/// weight tiles of a block pair (as [`AmxA`]), `b0`/`b1` those of two pixel
+/// tiles (parts 0, 1, 2 per group, groups [`GROUP`] apart). Each group adds the six part products `aᵢ·bⱼ` with
 /// `i + j ≤ 2`; the three it drops are below 2⁻²⁶ of the product.
 ///
 /// # Safety
 /// Tiles configured on this thread; every pointer covers `gn` groups.
 unsafe fn tile_block(
-    a0: *const u16,
-    a1: *const u16,
-    b0: *const u16,
-    b1: *const u16,
+    a: *const u16,
+    (b0, b1): (*const u16, *const u16),
     gn: usize,
     init: Option<*const f32>,
     c: *mut f32,
@@ -455,7 +488,7 @@ unsafe fn tile_block(
         ),
     }
     for g in 0..gn {
-        let o = g * GROUP;
+        let (o, oa) = (g * GROUP, g * 2 * GROUP);
         // Parts at +0, +1024, +2048 bytes. Order a0·(b0, b1, b2), a1·(b1,
         // b0), a2·b0: 16 tile loads for 24 products.
         asm!(
@@ -499,8 +532,8 @@ unsafe fn tile_block(
             "tdpbf16ps tmm1, tmm4, tmm7",
             "tdpbf16ps tmm2, tmm5, tmm6",
             "tdpbf16ps tmm3, tmm5, tmm7",
-            a0 = in(reg) a0.add(o),
-            a1 = in(reg) a1.add(o),
+            a0 = in(reg) a.add(oa),
+            a1 = in(reg) a.add(oa + GROUP),
             b0 = in(reg) b0.add(o),
             b1 = in(reg) b1.add(o),
             s = in(reg) s,
@@ -574,7 +607,10 @@ mod tests {
             let p = split_bf16(x).map(|b| f32::from_bits((b as u32) << 16));
             // Each part holds the next 8+ bits exactly: the sum is x to
             // within 2^-26, and the first two parts to within 2^-17.
-            assert!((p[0] + p[1] + p[2] - x).abs() <= x.abs() * 2f32.powi(-24), "{x}");
+            assert!(
+                (p[0] + p[1] + p[2] - x).abs() <= x.abs() * 2f32.powi(-24),
+                "{x}"
+            );
             assert!((p[0] + p[1] - x).abs() <= x.abs() * 2f32.powi(-17), "{x}");
         }
         // A value that is already a bf16 has no lower parts.

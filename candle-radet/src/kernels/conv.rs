@@ -202,6 +202,17 @@ impl PackedConv {
         self.bias.as_ref()
     }
 
+    /// Whether the fast path runs this conv on AMX tiles (bf16x6, see
+    /// [`super::with_amx`]). For tests and benchmarks.
+    #[doc(hidden)]
+    pub fn uses_amx(&self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(Packed { micro: Some(a), .. }) = &self.packed {
+            return a.is_amx();
+        }
+        false
+    }
+
     /// The microkernel's geometry for an `h × w` input with output `ho × wo`.
     #[cfg(target_arch = "x86_64")]
     fn geom(&self, (h, w): (usize, usize), (ho, wo): (usize, usize)) -> super::igemm::Geom {
@@ -1023,6 +1034,16 @@ impl PackedConvSum {
     /// The two convs.
     pub fn parts(&self) -> (&PackedConv, &PackedConv) {
         (&self.first, &self.second)
+    }
+
+    /// Whether the fused conv runs on AMX tiles. For tests and benchmarks.
+    #[doc(hidden)]
+    pub fn uses_amx(&self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if let Some((a, _)) = &self.fused {
+            return a.is_amx();
+        }
+        false
     }
 
     /// `relu?(conv₁(x1) + conv₂(x2) + biases)`; the two outputs must have

@@ -60,11 +60,31 @@ pub fn set_microkernel(on: bool) {
     ENABLED.store(on, Ordering::Relaxed);
 }
 
+thread_local! {
+    /// [`with_microkernel`]'s override of [`set_microkernel`] on this thread.
+    static OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+}
+
+/// Runs `f` with the microkernel switched on or off for the convolutions it
+/// creates on this thread only, so tests can compare paths without racing
+/// on the process-wide [`set_microkernel`].
+#[doc(hidden)]
+pub fn with_microkernel<R>(on: bool, f: impl FnOnce() -> R) -> R {
+    let prev = OVERRIDE.with(|o| o.replace(Some(on)));
+    let r = f();
+    OVERRIDE.with(|o| o.set(prev));
+    r
+}
+
 /// Whether new convolutions use the microkernel: the CPU has AVX-512F
-/// (detected once) and [`set_microkernel`] has not turned it off.
+/// (detected once) and neither [`with_microkernel`] nor [`set_microkernel`]
+/// turned it off.
 pub(crate) fn available() -> bool {
     static AVAIL: OnceLock<bool> = OnceLock::new();
-    ENABLED.load(Ordering::Relaxed) && *AVAIL.get_or_init(|| is_x86_feature_detected!("avx512f"))
+    OVERRIDE
+        .with(|o| o.get())
+        .unwrap_or_else(|| ENABLED.load(Ordering::Relaxed))
+        && *AVAIL.get_or_init(|| is_x86_feature_detected!("avx512f"))
 }
 
 /// Weights packed for the microkernel: block `b` holds output channels
@@ -80,7 +100,10 @@ pub(crate) struct PackedA {
 impl PackedA {
     /// From `[Co, K]` row-major weights.
     pub(crate) fn new(w: &[f32], co: usize, k: usize) -> Self {
-        if super::amx::available() {
+        // Below 32 output channels the AMX kernel's channel padding and its
+        // bf16 split of B cost more than its faster products win (the head's
+        // 5- and 21-channel outputs: 8.9 against 4.1 ms at P3).
+        if co >= super::amx::MIN_CO && super::amx::available() {
             return Self {
                 data: Vec::new(),
                 k,
@@ -130,6 +153,11 @@ impl PackedA {
             k: a.k + b.k,
             amx: None,
         })
+    }
+
+    /// Whether the weights were packed for the AMX kernel.
+    pub(crate) fn is_amx(&self) -> bool {
+        self.amx.is_some()
     }
 
     /// The `[kc][MR]` micro-panel of block `b` starting at row `k0`.

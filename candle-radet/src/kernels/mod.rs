@@ -52,15 +52,17 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+#[doc(hidden)]
+pub use amx::{amx_supported, set_amx, set_amx_kc, with_amx};
 #[doc(hidden)]
 pub use conv::set_band_pixels;
 pub use conv::{PackedConv, PackedConvSum};
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
-pub use amx::{set_amx, set_amx_kc};
-#[cfg(target_arch = "x86_64")]
-#[doc(hidden)]
-pub use igemm::{set_band_max, set_kc, set_microkernel, set_profile, take_layer_times};
+pub use igemm::{
+    set_band_max, set_kc, set_microkernel, set_profile, take_layer_times, with_microkernel,
+};
 pub use norm::FusedGroupNorm;
 pub use pool::{max_pool2d, max_pool2d_candle};
 pub use resize::{upsample_nearest, upsample_nearest_candle};
