@@ -71,6 +71,10 @@ struct Args {
     #[arg(long)]
     network: bool,
 
+    /// Run the f32 AVX-512 microkernel even where AMX is available.
+    #[arg(long)]
+    no_amx: bool,
+
     /// Number of classes of the head (width of atss_cls).
     #[arg(long, default_value_t = 21)]
     classes: usize,
@@ -330,6 +334,7 @@ fn main() -> Result<()> {
         .and_then(|(a, b)| Some((a.parse::<usize>().ok()?, b.parse::<usize>().ok()?)))
         .context("--size must be WxH, e.g. 640x480")?;
     let iters = args.iters.max(1);
+    candle_radet::kernels::set_amx(!args.no_amx);
     if let Some(kc) = args.kc {
         set_kc(kc);
     }

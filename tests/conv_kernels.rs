@@ -159,6 +159,15 @@ fn degenerate_images() {
     check(&case(1, 5, 7, 9, 1, (1, 1), 2, 0));
     check(&case(1, 3, 8, 1, 1, (3, 3), 1, 1));
     check(&case(1, 3, 8, 3, 3, (7, 7), 2, 3));
+    // The same with 32+ output channels (AMX where the CPU has it; the
+    // direct stride-1 path computes on the padded grid and drops columns).
+    check(&case(1, 17, 40, 1, 37, (3, 3), 1, 1));
+    check(&case(1, 17, 40, 37, 1, (3, 3), 1, 1));
+    check(&case(2, 5, 33, 1, 9, (3, 3), 2, 1));
+    check(&case(1, 3, 40, 1, 1, (3, 3), 1, 1));
+    check(&case(1, 5, 33, 4, 6, (1, 1), 1, 1));
+    check(&case(2, 40, 64, 3, 2, (5, 5), 1, 2));
+    check(&case(1, 70, 35, 6, 3, (1, 3), 1, 1));
 }
 
 #[test]

@@ -1,21 +1,30 @@
-//! Implicit-GEMM convolution on AMX tiles with f32-level accuracy (bf16x3).
+//! Implicit-GEMM convolution on AMX tiles with f32 accuracy (bf16x6).
 //!
-//! AMX multiplies bf16 tiles about five times faster than AVX-512 multiplies
-//! f32 vectors, but a bf16 keeps only 8 bits of mantissa. Each f32 operand is
-//! therefore split into two bf16 parts, `x ≈ hi + lo` with `hi = bf16(x)`
-//! and `lo = bf16(x − hi)` (16 bits together), and every product is summed
-//! as `a_hi·b_hi + a_hi·b_lo + a_lo·b_hi` in f32. What is dropped, `a_lo·b_lo`
-//! and the splits' rounding, is below 2⁻¹⁷ of each product: the result is
-//! within a few 1e-6 of an f32 convolution, the same order as a different
-//! summation order gives. Three AMX products still run about twice as fast
-//! as the f32 microkernel.
+//! One AMX tile product (`tdpbf16ps`, 16×16×32 bf16 multiply-adds into f32)
+//! does in 16 cycles what takes the AVX-512 FMA units about 16 times longer
+//! in f32, but a bf16 keeps only 8 bits of mantissa. Each f32 operand is
+//! therefore split into three bf16 parts, `x = x₀ + x₁ + x₂` with `xᵢ` the
+//! nearest bf16 to what the earlier parts left (24 bits together, all of an
+//! f32's), and each product is summed as the six part products `aᵢ·bⱼ` with
+//! `i + j ≤ 2`, accumulated in f32. The three it drops are below 2⁻²⁶ of the
+//! product, so the result matches an f32 convolution to the order of f32
+//! rounding (the fixture parity's worst feature: 5.5e-6 of its largest
+//! value, against 6.8e-6 for the f32 microkernel). Three parts are needed:
+//! with two (`bf16x3`) the parity test's head outputs drifted to 1.05e-4.
+//! Six products still run about twice as fast as the f32 microkernel.
 //!
 //! The layout follows [`super::igemm`]: the output `[Co × N]` is
-//! `W[Co × K] · B[K × N]`, the weights are packed at load time, and each work
-//! item packs its band of the im2col matrix `B` (through
-//! [`super::igemm::pack_b`], then split into bf16 pairs in the VNNI layout
+//! `W[Co × K] · B[K × N]`, the weights are split and packed at load time, and
+//! each work item packs its band of the im2col matrix `B` (through
+//! [`super::igemm::pack_b`], then split into bf16 parts in the VNNI layout
 //! AMX wants). The tile kernel keeps a 32-channel × 32-pixel block of the
-//! output in four accumulator tiles.
+//! output in four accumulator tiles; partial sums between `K` blocks stay in
+//! tile layout in scratch, and only the last block writes the output,
+//! through the bias / residual / ReLU epilogue.
+//!
+//! Linux only: the process asks the kernel for the tile state once
+//! (`arch_prctl`); elsewhere, or if refused, convolutions use the f32
+//! microkernel.
 
 use std::arch::asm;
 use std::arch::x86_64::*;

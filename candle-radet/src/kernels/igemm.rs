@@ -94,7 +94,7 @@ pub(crate) struct PackedA {
     data: Vec<f32>,
     k: usize,
     /// The AMX packing instead of `data`, when AMX is available at packing.
-    amx: Option<super::amx::AmxA>,
+    amx: Option<Box<super::amx::AmxA>>,
 }
 
 impl PackedA {
@@ -107,7 +107,7 @@ impl PackedA {
             return Self {
                 data: Vec::new(),
                 k,
-                amx: Some(super::amx::AmxA::new(w, co, k)),
+                amx: Some(Box::new(super::amx::AmxA::new(w, co, k))),
             };
         }
         let blocks = co.div_ceil(MR);
@@ -130,7 +130,7 @@ impl PackedA {
                 return Some(Self {
                     data: Vec::new(),
                     k: a.k + b.k,
-                    amx: Some(super::amx::AmxA::concat(x, y)),
+                    amx: Some(Box::new(super::amx::AmxA::concat(x, y))),
                 })
             }
             (None, None) => {}
