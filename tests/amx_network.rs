@@ -1,0 +1,45 @@
+//! The whole R50 network on AMX (bf16x6) against the f32 AVX-512
+//! microkernel: every feature map within 1e-4 of its largest magnitude, the
+//! fixture parity's criterion, at full depth, on a size that is not a
+//! multiple of 32 and weights the fixtures do not have. On CPUs without AMX
+//! both runs take the f32 path and the test only checks determinism.
+
+mod common;
+
+use candle_core::{Device, Tensor};
+use candle_radet::detector::Detector;
+use candle_radet::kernels::{amx_supported, with_amx};
+use candle_radet::Config;
+
+#[test]
+fn r50_on_amx_matches_the_f32_microkernel() {
+    let dev = Device::Cpu;
+    let cfg = Config::with_widths(50, 64, 256, (0..30).map(|i| format!("c{i}")).collect());
+    let amx = with_amx(true, || Detector::random(cfg.clone(), 3, &dev)).unwrap();
+    let f32k = with_amx(false, || Detector::random(cfg, 3, &dev)).unwrap();
+    let x = Tensor::randn(0f32, 1.0, (1, 3, 250, 333), &dev).unwrap();
+    let run = |d: &Detector| {
+        let (c, p) = d.model().features(&x).unwrap();
+        let h = d.model().head.forward(&p).unwrap();
+        let mut all = c;
+        all.extend(p);
+        for l in 0..h.cls.len() {
+            all.extend([h.cls[l].clone(), h.reg[l].clone(), h.iou[l].clone()]);
+        }
+        all
+    };
+    let (a, b) = (run(&amx), run(&f32k));
+    assert_eq!(a.len(), 4 + 5 + 15);
+    let mut worst = 0f32;
+    for (i, (ta, tb)) in a.iter().zip(&b).enumerate() {
+        let m = common::max_abs(tb);
+        assert!(m.is_finite() && m > 0.0, "tensor {i}: max {m}");
+        let e = common::max_abs_diff(ta, tb) / m;
+        assert!(e <= 1e-4, "tensor {i} {:?}: {e:e}", ta.dims());
+        worst = worst.max(e);
+    }
+    eprintln!(
+        "AMX {}: worst feature difference {worst:.2e} of its largest value",
+        if amx_supported() { "on" } else { "not available (both f32)" }
+    );
+}
