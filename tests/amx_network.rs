@@ -40,6 +40,10 @@ fn r50_on_amx_matches_the_f32_microkernel() {
     }
     eprintln!(
         "AMX {}: worst feature difference {worst:.2e} of its largest value",
-        if amx_supported() { "on" } else { "not available (both f32)" }
+        if amx_supported() {
+            "on"
+        } else {
+            "not available (both f32)"
+        }
     );
 }
