@@ -6,6 +6,8 @@
 //! The fast paths cover f32 tensors on the CPU; everything else falls back
 //! to candle's own ops, so other devices keep working.
 
+#[cfg(target_arch = "x86_64")]
+mod amx;
 mod conv;
 #[cfg(target_arch = "x86_64")]
 mod igemm;
@@ -50,12 +52,17 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+#[doc(hidden)]
+pub use amx::{amx_supported, set_amx, set_amx_kc, with_amx};
 #[doc(hidden)]
 pub use conv::set_band_pixels;
 pub use conv::{PackedConv, PackedConvSum};
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
-pub use igemm::{set_band_max, set_kc, set_microkernel, set_profile, take_layer_times};
+pub use igemm::{
+    set_band_max, set_kc, set_microkernel, set_profile, take_layer_times, with_microkernel,
+};
 pub use norm::FusedGroupNorm;
 pub use pool::{max_pool2d, max_pool2d_candle};
 pub use resize::{upsample_nearest, upsample_nearest_candle};
