@@ -534,6 +534,9 @@ fn low_lanes(n: usize) -> __mmask16 {
     ((1u32 << n.min(16)) - 1) as __mmask16
 }
 
+/// Channels ahead whose band [`pack_b`] prefetches.
+const PREFETCH: usize = 2;
+
 /// Packs rows `k0..k1` of the im2col matrix for the pixels of `segs` into
 /// `dst` as `[tile][kc][NR]` (lanes past the last pixel zero).
 ///
@@ -565,7 +568,42 @@ pub(super) unsafe fn pack_b(
     let zero = _mm512_setzero_ps();
     let (mut c, mut tap) = (k0 / taps, k0 % taps);
     let d0 = dst.as_mut_ptr();
+    // The span of a channel plane the band reads (over all taps), so the
+    // channels `PREFETCH` ahead can be fetched before their loads: each
+    // channel is a new stream the hardware prefetcher has not seen, and
+    // its first loads otherwise wait on L3 or DRAM.
+    let (lo, hi) = srcs
+        .iter()
+        .zip(segs.iter().cycle())
+        .filter(|(op, _)| op.keep != 0)
+        .fold((i64::MAX, i64::MIN), |(lo, hi), (op, sg)| {
+            let first = op.off + op.keep.trailing_zeros() as i64 * s as i64;
+            let last =
+                op.off + (63 - op.keep.leading_zeros() as i64).min(sg.len as i64 - 1) * s as i64;
+            (lo.min(first), hi.max(last))
+        });
+    let channels = x.len() / plane.max(1);
+    let prefetch = |ch: usize| {
+        if ch < channels && lo <= hi {
+            let base = x.as_ptr().add(ch * plane) as *const i8;
+            let (a, b) = (
+                lo.max(0) as usize * 4,
+                (hi.max(0) as usize).min(plane - 1) * 4,
+            );
+            let mut o = a & !63;
+            while o <= b {
+                _mm_prefetch::<_MM_HINT_T0>(base.add(o));
+                o += 64;
+            }
+        }
+    };
+    for ch in c + 1..=c + PREFETCH {
+        prefetch(ch);
+    }
     for kk in 0..kc {
+        if tap == 0 && kk > 0 {
+            prefetch(c + PREFETCH);
+        }
         let plane_ptr = x.as_ptr().add(c * plane);
         let ops = &srcs[tap * nseg..(tap + 1) * nseg];
         for (sg, op) in segs.iter().zip(ops) {
