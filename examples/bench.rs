@@ -184,58 +184,62 @@ fn main() -> Result<()> {
     let mut layer_ns: Vec<(String, Vec<u64>)> = Vec::new();
     #[cfg(target_arch = "x86_64")]
     candle_radet::kernels::set_profile(args.layers);
-    for it in 0..args.warmup + args.iters.max(1) {
-        let mut t = [0f64; 6];
-        let start = Instant::now();
-        let mut lap = Instant::now();
-        let mut mark = |i: usize, lap: &mut Instant| {
-            t[i] = lap.elapsed().as_secs_f64() * 1e3;
-            *lap = Instant::now();
-        };
-        let owned;
-        let decoded = match &args.image {
-            Some(p) => {
-                owned = preprocess::load_image(p)?;
-                &owned
+    // On a pool thread, as `detect` runs (see `kernels::on_worker`).
+    candle_radet::kernels::on_worker(|| -> Result<()> {
+        for it in 0..args.warmup + args.iters.max(1) {
+            let mut t = [0f64; 6];
+            let start = Instant::now();
+            let mut lap = Instant::now();
+            let mut mark = |i: usize, lap: &mut Instant| {
+                t[i] = lap.elapsed().as_secs_f64() * 1e3;
+                *lap = Instant::now();
+            };
+            let owned;
+            let decoded = match &args.image {
+                Some(p) => {
+                    owned = preprocess::load_image(p)?;
+                    &owned
+                }
+                None => &img,
+            };
+            mark(0, &mut lap);
+            let pre = det.preprocess(decoded)?;
+            mark(1, &mut lap);
+            let c = det.model().backbone.forward(&pre.tensor)?;
+            mark(2, &mut lap);
+            let p = det.model().neck.forward(&c[1..])?;
+            mark(3, &mut lap);
+            let out = det.model().head.forward(&p)?;
+            mark(4, &mut lap);
+            let cands = det.candidates(&out, 0, &pre.meta)?;
+            let dets = det.to_detections(&det.fuse(&cands));
+            mark(5, &mut lap);
+            let total = start.elapsed().as_secs_f64() * 1e3;
+            n_cands = cands.boxes.len();
+            n_dets = dets.len();
+            if it == 0 {
+                first_ms = total;
             }
-            None => &img,
-        };
-        mark(0, &mut lap);
-        let pre = det.preprocess(decoded)?;
-        mark(1, &mut lap);
-        let c = det.model().backbone.forward(&pre.tensor)?;
-        mark(2, &mut lap);
-        let p = det.model().neck.forward(&c[1..])?;
-        mark(3, &mut lap);
-        let out = det.model().head.forward(&p)?;
-        mark(4, &mut lap);
-        let cands = det.candidates(&out, 0, &pre.meta)?;
-        let dets = det.to_detections(&det.fuse(&cands));
-        mark(5, &mut lap);
-        let total = start.elapsed().as_secs_f64() * 1e3;
-        n_cands = cands.boxes.len();
-        n_dets = dets.len();
-        if it == 0 {
-            first_ms = total;
-        }
-        if it >= args.warmup {
-            times.push(t);
-            totals.push(total);
-        }
-        #[cfg(target_arch = "x86_64")]
-        if args.layers {
-            let rec = candle_radet::kernels::take_layer_times();
             if it >= args.warmup {
-                if layer_ns.is_empty() {
-                    layer_ns = rec.into_iter().map(|(d, ns)| (d, vec![ns])).collect();
-                } else {
-                    for (slot, (_, ns)) in layer_ns.iter_mut().zip(rec) {
-                        slot.1.push(ns);
+                times.push(t);
+                totals.push(total);
+            }
+            #[cfg(target_arch = "x86_64")]
+            if args.layers {
+                let rec = candle_radet::kernels::take_layer_times();
+                if it >= args.warmup {
+                    if layer_ns.is_empty() {
+                        layer_ns = rec.into_iter().map(|(d, ns)| (d, vec![ns])).collect();
+                    } else {
+                        for (slot, (_, ns)) in layer_ns.iter_mut().zip(rec) {
+                            slot.1.push(ns);
+                        }
                     }
                 }
             }
         }
-    }
+        Ok(())
+    })?;
     if !layer_ns.is_empty() {
         println!("{:<4} {:<28} {:>9}", "#", "conv (in-network)", "median ms");
         let mut sum = 0.0;

@@ -298,8 +298,10 @@ impl Detector {
     /// # Ok::<(), candle_radet::Error>(())
     /// ```
     pub fn detect(&self, img: &DynamicImage) -> Result<Vec<Detection>> {
-        let p = self.preprocess(img)?;
-        self.detect_preprocessed(&p)
+        crate::kernels::on_worker(|| {
+            let p = self.preprocess(img)?;
+            self.detect_preprocessed(&p)
+        })
     }
 
     /// Detects on an already prepared image (tensor `[1, 3, H, W]` + meta).

@@ -33,6 +33,29 @@ pub fn fast_path() -> bool {
     FAST_PATH.load(Ordering::Relaxed)
 }
 
+/// Runs `f` on a thread of rayon's global pool (directly if already on one).
+///
+/// Every convolution splits its work over the pool. Called from a thread
+/// outside it (`main`), each of the network's ~110 parallel sections is
+/// injected into the pool and the caller sleeps until it is done, and the
+/// pool's threads fall asleep between sections; from a pool thread the
+/// sections are forked in place. On the R50 at 640x480 that is 10–20%
+/// (0.55–0.60 s against 0.59–0.74 s in four alternating rounds). The
+/// detector's entry points use this; call it around other direct uses of
+/// the model.
+///
+/// ```
+/// let on_pool = candle_radet::kernels::on_worker(|| rayon::current_thread_index().is_some());
+/// assert!(on_pool);
+/// ```
+pub fn on_worker<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        f()
+    } else {
+        rayon::scope(|_| f())
+    }
+}
+
 /// Whether the fast kernels can take `t`: f32 on the CPU. (Whether they are
 /// switched on is [`fast_path`].)
 fn cpu_f32(t: &Tensor) -> bool {

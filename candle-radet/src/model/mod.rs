@@ -53,16 +53,21 @@ impl RadetModel {
         })
     }
 
-    /// All intermediate features: C2..C5 and P3..P7.
+    /// All intermediate features: C2..C5 and P3..P7 (run on a rayon pool
+    /// thread, see [`crate::kernels::on_worker`]).
     pub fn features(&self, x: &Tensor) -> Result<(Vec<Tensor>, Vec<Tensor>)> {
-        let c = self.backbone.forward(x)?;
-        let p = self.neck.forward(&c[1..])?;
-        Ok((c, p))
+        crate::kernels::on_worker(|| {
+            let c = self.backbone.forward(x)?;
+            let p = self.neck.forward(&c[1..])?;
+            Ok((c, p))
+        })
     }
 
     /// `[N, 3, H, W]` normalised, padded input → per-level head outputs.
     pub fn forward(&self, x: &Tensor) -> Result<HeadOutputs> {
-        let (_, p) = self.features(x)?;
-        self.head.forward(&p)
+        crate::kernels::on_worker(|| {
+            let (_, p) = self.features(x)?;
+            self.head.forward(&p)
+        })
     }
 }
