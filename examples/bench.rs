@@ -53,6 +53,9 @@ struct Args {
     /// Run the f32 AVX-512 microkernel even where AMX is available.
     #[arg(long)]
     no_amx: bool,
+    /// Tuning: AMX packs the full im2col of stride-1 convs (no row shift).
+    #[arg(long, hide = true)]
+    amx_no_rows: bool,
     /// Tuning: the most K rows per packed block on the AMX path.
     #[arg(long, hide = true)]
     amx_kc: Option<usize>,
@@ -123,6 +126,7 @@ fn main() -> Result<()> {
     {
         use candle_radet::kernels as k;
         k::set_amx(!args.no_amx);
+        k::set_amx_rows(!args.amx_no_rows);
         if let Some(kc) = args.amx_kc {
             k::set_amx_kc(kc);
         }

@@ -17,9 +17,17 @@ fn r50_on_amx_matches_the_f32_microkernel() {
     let cfg = Config::with_widths(50, 64, 256, (0..30).map(|i| format!("c{i}")).collect());
     let amx = with_amx(true, || Detector::random(cfg.clone(), 3, &dev)).unwrap();
     let f32k = with_amx(false, || Detector::random(cfg, 3, &dev)).unwrap();
-    let x = Tensor::randn(0f32, 1.0, (1, 3, 250, 333), &dev).unwrap();
+    // One size with no width a multiple of 16 at any level, one (512x256)
+    // where every level down to P5 has one (AMX's row-shift packing).
+    for (h, w) in [(250, 333), (256, 512)] {
+        let x = Tensor::randn(0f32, 1.0, (1, 3, h, w), &dev).unwrap();
+        compare(&amx, &f32k, &x);
+    }
+}
+
+fn compare(amx: &Detector, f32k: &Detector, x: &Tensor) {
     let run = |d: &Detector| {
-        let (c, p) = d.model().features(&x).unwrap();
+        let (c, p) = d.model().features(x).unwrap();
         let h = d.model().head.forward(&p).unwrap();
         let mut all = c;
         all.extend(p);
@@ -28,7 +36,7 @@ fn r50_on_amx_matches_the_f32_microkernel() {
         }
         all
     };
-    let (a, b) = (run(&amx), run(&f32k));
+    let (a, b) = (run(amx), run(f32k));
     assert_eq!(a.len(), 4 + 5 + 15);
     let mut worst = 0f32;
     for (i, (ta, tb)) in a.iter().zip(&b).enumerate() {
@@ -38,12 +46,13 @@ fn r50_on_amx_matches_the_f32_microkernel() {
         assert!(e <= 1e-4, "tensor {i} {:?}: {e:e}", ta.dims());
         worst = worst.max(e);
     }
+    let path = if amx_supported() {
+        "AMX on"
+    } else {
+        "no AMX (both f32)"
+    };
     eprintln!(
-        "AMX {}: worst feature difference {worst:.2e} of its largest value",
-        if amx_supported() {
-            "on"
-        } else {
-            "not available (both f32)"
-        }
+        "{:?}, {path}: worst feature difference {worst:.2e}",
+        x.dims()
     );
 }

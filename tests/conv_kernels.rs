@@ -137,6 +137,15 @@ fn stride_one_kxk() {
     // Non-square kernels, padding larger than needed.
     check(&case(1, 6, 9, 7, 5, (1, 3), 1, 1));
     check(&case(1, 6, 9, 7, 5, (3, 1), 1, 2));
+    // Output widths that are multiples of 16 with 32+ channels: on AMX these
+    // pack the 1 x kw im2col once and read it kh times, rows apart.
+    check(&case(1, 17, 40, 6, 16, (3, 3), 1, 1));
+    check(&case(2, 40, 64, 5, 32, (3, 3), 1, 1));
+    check(&case(1, 70, 33, 3, 48, (5, 5), 1, 2));
+    check(&case(1, 24, 32, 9, 16, (3, 1), 1, 1));
+    check(&case(1, 300, 40, 7, 16, (3, 3), 1, 1));
+    check(&case(1, 8, 32, 1, 64, (3, 3), 1, 1));
+    check(&case(1, 8, 32, 14, 14, (3, 3), 1, 2));
 }
 
 #[test]

@@ -22,6 +22,13 @@
 //! tile layout in scratch, and only the last block writes the output,
 //! through the bias / residual / ReLU epilogue.
 //!
+//! Stride-1 convs with `kh > 1` whose output width is a multiple of 16 also
+//! keep their weights in `(ky, c, kx)` order ([`RowPack`]): a work item then
+//! packs the `1 × kw` im2col of its rows plus `kh − 1` once and reads it `kh`
+//! times, a whole number of pixel tiles apart (3x less packing for 3x3
+//! convs; the head's P3 convs, layer1–2 and the FPN's P3 at 640x480). Both
+//! orders are kept because the head's weights serve every level's width.
+//!
 //! Linux only: the process asks the kernel for the tile state once
 //! (`arch_prctl`); elsewhere, or if refused, convolutions use the f32
 //! microkernel.
@@ -208,6 +215,24 @@ pub(crate) struct AmxA {
     groups: usize,
     /// Pairs of 16-channel blocks.
     pairs: usize,
+    /// The same weights in row-shift order, for stride-1 convs with
+    /// `kh > 1` (see [`RowPack`]).
+    rows: Option<Box<RowPack>>,
+}
+
+/// Weights of a stride-1 `kh × kw` conv with `K` ordered `(ky, c, kx)`,
+/// each `ky`'s `Ci·kw` padded to whole groups: `gpr` groups per `ky`.
+///
+/// With this order the im2col matrix of tap row `ky` is that of tap row 0
+/// shifted by `ky` output rows, so a work item packs the `1 × kw` im2col of
+/// its rows plus `kh − 1` once and reads it `kh` times, a whole number of
+/// pixel tiles apart when the output width is a multiple of 16 (3x less
+/// packing for 3x3 convs).
+#[derive(Debug, Clone)]
+struct RowPack {
+    a: AmxA,
+    kh: usize,
+    gpr: usize,
 }
 
 impl AmxA {
@@ -236,7 +261,39 @@ impl AmxA {
             off,
             groups,
             pairs,
+            rows: None,
         }
+    }
+
+    /// Adds the row-shift packing of `[Co, Ci, kh, kw]` (OIHW) weights.
+    pub(crate) fn with_rows(
+        mut self,
+        w: &[f32],
+        co: usize,
+        ci: usize,
+        (kh, kw): (usize, usize),
+    ) -> Self {
+        let gpr = (ci * kw).div_ceil(KG);
+        let groups = kh * gpr;
+        let mut r = Self::zeroed(co.div_ceil(2 * T), groups);
+        for c in 0..co {
+            let (pair, half, row) = (c / (2 * T), c / T % 2, c % T);
+            for i in 0..ci {
+                for ky in 0..kh {
+                    for kx in 0..kw {
+                        let v = w[((c * ci + i) * kh + ky) * kw + kx];
+                        let kk = i * kw + kx;
+                        let g = (pair * groups + ky * gpr + kk / KG) * 2 + half;
+                        let t = r.off + g * GROUP + row * KG + kk % KG;
+                        for (pl, part) in split_bf16(v).into_iter().enumerate() {
+                            r.data[t + pl * TILE] = part;
+                        }
+                    }
+                }
+            }
+        }
+        self.rows = Some(Box::new(RowPack { a: r, kh, gpr }));
+        self
     }
 
     /// The weights of `[a | b]` (`[Co, K_a + K_b]`, each part's `K` padded
@@ -279,6 +336,16 @@ pub(crate) unsafe fn conv_parts(parts: &[Part], a: &AmxA, out: *mut f32, epi: Ep
     let threads = rayon::current_num_threads().max(1);
     let (tiles, pairs) = (n.div_ceil(2 * T), g.co.div_ceil(2 * T));
     let kc = KC_MAX.load(Ordering::Relaxed);
+    if let Some(rp) = &a.rows {
+        if parts.len() == 1
+            && g.stride == 1
+            && g.kh == rp.kh
+            && g.wo % T == 0
+            && ROWS.load(Ordering::Relaxed)
+        {
+            return conv_rows(&parts[0], rp, out, epi, threads);
+        }
+    }
     let (n_bands, n_chunks) = plan(tiles, pairs, &ks, threads, (2 * T, 2 * T, kc));
     let dst = super::conv::SendPtr(out);
     let item = |i: usize| {
@@ -289,7 +356,7 @@ pub(crate) unsafe fn conv_parts(parts: &[Part], a: &AmxA, out: *mut f32, epi: Ep
             let px = (t0 * 2 * T, (t1 * 2 * T).min(n));
             // SAFETY: this item writes output rows of channel pairs c0..c1
             // at columns px only; items are disjoint.
-            unsafe { run_item(parts, a, dst.get(), epi, px, (c0, c1)) };
+            unsafe { run_item(parts, a, dst.get(), epi, px, (c0, c1), None) };
         }
     };
     let items = n_bands * n_chunks;
@@ -300,7 +367,86 @@ pub(crate) unsafe fn conv_parts(parts: &[Part], a: &AmxA, out: *mut f32, epi: Ep
     }
 }
 
-/// Output pixels `p0..p1` of the channel pairs (32 channels each) `c0..c1`.
+static ROWS: AtomicBool = AtomicBool::new(true);
+
+/// Benchmarking knob: with this off, stride-1 convs skip the row-shift
+/// packing ([`RowPack`]) and pack the full im2col. Speed only.
+#[doc(hidden)]
+pub fn set_amx_rows(on: bool) {
+    ROWS.store(on, Ordering::Relaxed);
+}
+
+/// [`conv_parts`] of one stride-1 conv with a [`RowPack`] and an output
+/// width that is a multiple of 16: items are bands of whole output rows.
+///
+/// # Safety
+/// As [`conv_parts`].
+unsafe fn conv_rows(p: &Part, rp: &RowPack, out: *mut f32, epi: Epi, threads: usize) {
+    let g = p.g;
+    let pairs = g.co.div_ceil(2 * T);
+    let kc = KC_MAX.load(Ordering::Relaxed);
+    let ks = [rp.kh * rp.gpr * KG];
+    let (n_bands, n_chunks) = plan(g.ho, pairs, &ks, threads, (g.wo, 2 * T, kc));
+    // The `1 × kw` conv whose output rows `oy .. oy + kh − 1` are the tap
+    // rows of output row `oy`.
+    let part = Part {
+        g: super::igemm::Geom {
+            kh: 1,
+            ho: g.ho + rp.kh - 1,
+            ..g
+        },
+        x: p.x,
+    };
+    let dst = super::conv::SendPtr(out);
+    let item = |i: usize| {
+        let (bi, ci) = (i / n_chunks, i % n_chunks);
+        let (y0, y1) = split(g.ho, n_bands, bi);
+        let (c0, c1) = split(pairs, n_chunks, ci);
+        if y0 < y1 && c0 < c1 {
+            let shift = Shift {
+                kh: rp.kh,
+                gpr: rp.gpr,
+                tpr: g.wo / T,
+                virt: (y0 * g.wo, (y1 + rp.kh - 1) * g.wo),
+                ho: g.ho,
+            };
+            // SAFETY: this item writes output rows y0..y1 of channel pairs
+            // c0..c1 only; items are disjoint.
+            unsafe {
+                run_item(
+                    std::slice::from_ref(&part),
+                    &rp.a,
+                    dst.get(),
+                    epi,
+                    (y0 * g.wo, y1 * g.wo),
+                    (c0, c1),
+                    Some(shift),
+                )
+            };
+        }
+    };
+    let items = n_bands * n_chunks;
+    if items > 1 && threads > 1 {
+        (0..items).into_par_iter().for_each(item);
+    } else {
+        (0..items).for_each(item);
+    }
+}
+
+/// How [`run_item`] reads a [`RowPack`]: the packed pixel range `virt` of the
+/// `1 × kw` conv (output rows plus `kh − 1`), read `kh` times, tap row `ky`
+/// `ky·tpr` pixel tiles further; the real output has `ho` rows.
+#[derive(Clone, Copy)]
+struct Shift {
+    kh: usize,
+    gpr: usize,
+    tpr: usize,
+    virt: (usize, usize),
+    ho: usize,
+}
+
+/// Output pixels `p0..p1` of the channel pairs (32 channels each) `c0..c1`
+/// (with `shift`, of the row-shift conv whose `1 × kw` part `parts` holds).
 ///
 /// # Safety
 /// As [`conv_parts`]; the caller owns that part of `out`.
@@ -311,10 +457,13 @@ unsafe fn run_item(
     epi: Epi,
     (p0, p1): (usize, usize),
     (c0, c1): (usize, usize),
+    shift: Option<Shift>,
 ) {
     configure_tiles();
     let g0 = parts[0].g;
-    let n = g0.ho * g0.wo;
+    let n = shift.map_or(g0.ho, |s| s.ho) * g0.wo;
+    let (reps, gpr, tpr) = shift.map_or((1, 0, 0), |s| (s.kh, s.gpr, s.tpr));
+    let (q0, q1) = shift.map_or((p0, p1), |s| s.virt);
     let cap = KC_MAX.load(Ordering::Relaxed) / KG;
     // K blocks in groups: (part, first group, groups, group offset of the
     // part in the weights).
@@ -330,19 +479,22 @@ unsafe fn run_item(
         g_off += groups;
     }
     let gmax = k_blocks.iter().map(|b| b.2).max().unwrap_or(0);
-    let npx = p1 - p0;
+    // Packed pixels (`q0..q1`) and output pixel tiles of 16, in pairs; the
+    // panel holds every tile the shifted reads reach (zeros past `q1`).
+    let npx = q1 - q0;
     let tiles48 = npx.div_ceil(NR);
-    // Pixel tiles of 16, in pairs.
-    let n16 = npx.div_ceil(2 * T) * 2;
-    let segs: Vec<_> = parts.iter().map(|p| segments(&p.g, (p0, p1))).collect();
+    let n16 = (p1 - p0).div_ceil(2 * T) * 2;
+    let n16p = npx.div_ceil(T).max(n16 + (reps - 1) * tpr);
+    let segs: Vec<_> = parts.iter().map(|p| segments(&p.g, (q0, q1))).collect();
     // Scratch (f32 units): the f32 im2col stage of one group, the bf16 B
     // panel (two u16 per f32), the 32×32 accumulator block; 64-byte aligned.
     let stage_len = tiles48 * KG * NR;
-    let panel_len = (n16 * gmax * GROUP).div_ceil(2 * 16) * 16; // u16 in f32 units
-                                                                // Partial sums between K blocks stay in tile layout, one [32][32] block
-                                                                // per (channel pair, pixel pair); only the last K block writes `out`.
+    // u16 in f32 units.
+    let panel_len = (n16p * gmax * GROUP).div_ceil(2 * 16) * 16;
+    // Partial sums between K blocks stay in tile layout, one [32][32] block
+    // per (channel pair, pixel pair); only the last K block writes `out`.
     let c_len = 4 * T * T;
-    let acc_len = if k_blocks.len() > 1 {
+    let acc_len = if k_blocks.len() * reps > 1 {
         (c1 - c0) * (n16 / 2) * c_len
     } else {
         0
@@ -368,36 +520,39 @@ unsafe fn run_item(
                     (k0, k1),
                     &mut stage[..tiles48 * (k1 - k0) * NR],
                 );
-                split_panel(stage.as_ptr(), tiles48, k1 - k0, n16, panel, gl, gn);
+                split_panel(stage.as_ptr(), tiles48, k1 - k0, n16p, panel, gl, gn);
             }
-            let (first, last) = (bi == 0, bi + 1 == k_blocks.len());
-            for cp in c0..c1 {
-                let a0 = a.tile(cp, g_off + gs);
-                let ch = 2 * T * cp;
-                let rows = (2 * T).min(g0.co - ch);
-                for j in 0..n16 / 2 {
-                    let pb = panel.add(2 * j * gn * GROUP);
-                    let partial = acc.add(((cp - c0) * (n16 / 2) + j) * c_len);
-                    let dst = if last { cbuf.as_mut_ptr() } else { partial };
-                    let b = (pb as *const u16, pb.add(gn * GROUP) as *const u16);
-                    tile_block(a0, b, gn, (!first).then_some(partial), dst);
-                    if !last {
-                        continue;
+            for ky in 0..reps {
+                let first = bi == 0 && ky == 0;
+                let last = bi + 1 == k_blocks.len() && ky + 1 == reps;
+                for cp in c0..c1 {
+                    let a0 = a.tile(cp, g_off + ky * gpr + gs);
+                    let ch = 2 * T * cp;
+                    let rows = (2 * T).min(g0.co - ch);
+                    for j in 0..n16 / 2 {
+                        let pb = panel.add((2 * j + ky * tpr) * gn * GROUP);
+                        let partial = acc.add(((cp - c0) * (n16 / 2) + j) * c_len);
+                        let dst = if last { cbuf.as_mut_ptr() } else { partial };
+                        let b = (pb as *const u16, pb.add(gn * GROUP) as *const u16);
+                        tile_block(a0, b, gn, (!first).then_some(partial), dst);
+                        if !last {
+                            continue;
+                        }
+                        let pt = p0 + 2 * T * j;
+                        let cols = (2 * T).min(p1 - pt);
+                        store_block(
+                            cbuf.as_ptr(),
+                            out.add(ch * n + pt),
+                            n,
+                            rows,
+                            cols,
+                            (
+                                epi.bias.map(|v| v[ch..].as_ptr()),
+                                epi.residual.map(|r| r[ch * n + pt..].as_ptr()),
+                                epi.relu,
+                            ),
+                        );
                     }
-                    let pt = p0 + 2 * T * j;
-                    let cols = (2 * T).min(p1 - pt);
-                    store_block(
-                        cbuf.as_ptr(),
-                        out.add(ch * n + pt),
-                        n,
-                        rows,
-                        cols,
-                        (
-                            epi.bias.map(|v| v[ch..].as_ptr()),
-                            epi.residual.map(|r| r[ch * n + pt..].as_ptr()),
-                            epi.relu,
-                        ),
-                    );
                 }
             }
         }

@@ -147,7 +147,7 @@ impl PackedConv {
             let oihw: Vec<f32> = weight.flatten_all()?.to_vec1()?;
             #[cfg(target_arch = "x86_64")]
             let micro = (algo == Algo::Micro)
-                .then(|| super::igemm::PackedA::new(&oihw, c_out, c_in * kh * kw));
+                .then(|| super::igemm::PackedA::new_conv(&oihw, c_out, c_in, (kh, kw), stride));
             let w = match algo {
                 Algo::Shifted => {
                     let taps = kh * kw;

@@ -98,6 +98,23 @@ pub(crate) struct PackedA {
 }
 
 impl PackedA {
+    /// From `[Co, Ci, kh, kw]` (OIHW) weights of a convolution with this
+    /// stride: as [`PackedA::new`], plus AMX's row-shift packing for
+    /// stride-1 convs with `kh > 1`.
+    pub(crate) fn new_conv(
+        w: &[f32],
+        co: usize,
+        ci: usize,
+        (kh, kw): (usize, usize),
+        stride: usize,
+    ) -> Self {
+        let mut me = Self::new(w, co, ci * kh * kw);
+        if stride == 1 && kh > 1 {
+            me.amx = me.amx.map(|a| Box::new(a.with_rows(w, co, ci, (kh, kw))));
+        }
+        me
+    }
+
     /// From `[Co, K]` row-major weights.
     pub(crate) fn new(w: &[f32], co: usize, k: usize) -> Self {
         // Below 32 output channels the AMX kernel's channel padding and its

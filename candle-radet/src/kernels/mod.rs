@@ -77,7 +77,7 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
 
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
-pub use amx::{amx_supported, set_amx, set_amx_kc, with_amx};
+pub use amx::{amx_supported, set_amx, set_amx_kc, set_amx_rows, with_amx};
 #[doc(hidden)]
 pub use conv::set_band_pixels;
 pub use conv::{PackedConv, PackedConvSum};
