@@ -8,7 +8,7 @@
 //! f32's), and each product is summed as the six part products `aᵢ·bⱼ` with
 //! `i + j ≤ 2`, accumulated in f32. The three it drops are below 2⁻²⁶ of the
 //! product, so the result matches an f32 convolution to the order of f32
-//! rounding (the fixture parity's worst feature: 5.5e-6 of its largest
+//! rounding (the fixture parity's worst feature: 8.4e-6 of its largest
 //! value, against 6.8e-6 for the f32 microkernel). Three parts are needed:
 //! with two (`bf16x3`) the parity test's head outputs drifted to 1.05e-4.
 //! Six products still run about twice as fast as the f32 microkernel.
@@ -39,9 +39,7 @@ use std::cell::Cell;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::OnceLock;
 
-use rayon::prelude::*;
-
-use super::igemm::{pack_b, plan, segments, split, Epi, Part, NR};
+use super::igemm::{for_each_item, low_lanes, pack_b, plan, segments, split, Epi, Part, NR};
 
 /// Output channels per accumulator tile row block, and pixels per column block.
 const T: usize = 16;
@@ -57,7 +55,10 @@ const GROUP: usize = PLANES * TILE;
 /// Fewest output channels a convolution needs to run on AMX.
 pub(crate) const MIN_CO: usize = 32;
 
-static ENABLED: AtomicBool = AtomicBool::new(true);
+thread_local! {
+    static OVERRIDE: Cell<Option<bool>> = const { Cell::new(None) };
+}
+static ENABLED: super::Switch = super::Switch::new(&OVERRIDE);
 /// Largest `K` per packed block (a multiple of [`KG`]); see [`set_amx_kc`].
 static KC_MAX: AtomicUsize = AtomicUsize::new(256);
 
@@ -67,7 +68,7 @@ static KC_MAX: AtomicUsize = AtomicUsize::new(256);
 /// for the whole process.
 #[doc(hidden)]
 pub fn set_amx(on: bool) {
-    ENABLED.store(on, Ordering::Relaxed);
+    ENABLED.set(on);
 }
 
 /// Tuning knob for benchmarks: the largest number of `K` rows packed per
@@ -77,21 +78,13 @@ pub fn set_amx_kc(kc: usize) {
     KC_MAX.store(kc.div_ceil(KG).max(1) * KG, Ordering::Relaxed);
 }
 
-thread_local! {
-    /// [`with_amx`]'s override of [`set_amx`] on this thread.
-    static OVERRIDE: Cell<Option<bool>> = const { Cell::new(None) };
-}
-
 /// Runs `f` with AMX switched on or off for the convolutions it creates on
 /// this thread only (tests compare both paths side by side without racing
 /// on the process-wide [`set_amx`]). Turning it on cannot add AMX to a CPU
 /// without it: see [`amx_supported`].
 #[doc(hidden)]
 pub fn with_amx<R>(on: bool, f: impl FnOnce() -> R) -> R {
-    let prev = OVERRIDE.with(|o| o.replace(Some(on)));
-    let r = f();
-    OVERRIDE.with(|o| o.set(prev));
-    r
+    ENABLED.with(on, f)
 }
 
 /// Whether this CPU and OS can run the AMX kernel and `RADET_NO_AMX` does
@@ -107,10 +100,7 @@ pub fn amx_supported() -> bool {
 /// Whether new convolutions use AMX: [`amx_supported`], and neither
 /// [`with_amx`] nor [`set_amx`] turned it off.
 pub(crate) fn available() -> bool {
-    OVERRIDE
-        .with(|o| o.get())
-        .unwrap_or_else(|| ENABLED.load(Ordering::Relaxed))
-        && amx_supported()
+    ENABLED.get() && amx_supported()
 }
 
 /// CPUID says AMX-TILE and AMX-BF16, and Linux lets this process use the
@@ -241,16 +231,21 @@ impl AmxA {
         let groups = k.div_ceil(KG);
         let mut me = Self::zeroed(co.div_ceil(2 * T), groups);
         for c in 0..co {
-            let (pair, half, r) = (c / (2 * T), c / T % 2, c % T);
             for (kk, &v) in w[c * k..(c + 1) * k].iter().enumerate() {
-                let g = (pair * groups + kk / KG) * 2 + half;
-                let t = me.off + g * GROUP + r * KG + kk % KG;
-                for (pl, part) in split_bf16(v).into_iter().enumerate() {
-                    me.data[t + pl * TILE] = part;
-                }
+                me.set(c, kk / KG, kk % KG, v);
             }
         }
         me
+    }
+
+    /// Weight `v` of output channel `c` at column `col` of its K group `g`,
+    /// split into its parts.
+    fn set(&mut self, c: usize, g: usize, col: usize, v: f32) {
+        let (pair, half, r) = (c / (2 * T), c / T % 2, c % T);
+        let t = self.off + ((pair * self.groups + g) * 2 + half) * GROUP + r * KG + col;
+        for (pl, part) in split_bf16(v).into_iter().enumerate() {
+            self.data[t + pl * TILE] = part;
+        }
     }
 
     fn zeroed(pairs: usize, groups: usize) -> Self {
@@ -277,17 +272,12 @@ impl AmxA {
         let groups = kh * gpr;
         let mut r = Self::zeroed(co.div_ceil(2 * T), groups);
         for c in 0..co {
-            let (pair, half, row) = (c / (2 * T), c / T % 2, c % T);
             for i in 0..ci {
                 for ky in 0..kh {
                     for kx in 0..kw {
-                        let v = w[((c * ci + i) * kh + ky) * kw + kx];
                         let kk = i * kw + kx;
-                        let g = (pair * groups + ky * gpr + kk / KG) * 2 + half;
-                        let t = r.off + g * GROUP + row * KG + kk % KG;
-                        for (pl, part) in split_bf16(v).into_iter().enumerate() {
-                            r.data[t + pl * TILE] = part;
-                        }
+                        let v = w[((c * ci + i) * kh + ky) * kw + kx];
+                        r.set(c, ky * gpr + kk / KG, kk % KG, v);
                     }
                 }
             }
@@ -348,23 +338,17 @@ pub(crate) unsafe fn conv_parts(parts: &[Part], a: &AmxA, out: *mut f32, epi: Ep
     }
     let (n_bands, n_chunks) = plan(tiles, pairs, &ks, threads, (2 * T, 2 * T, kc));
     let dst = super::conv::SendPtr(out);
-    let item = |i: usize| {
-        let (bi, ci) = (i / n_chunks, i % n_chunks);
-        let (t0, t1) = split(tiles, n_bands, bi);
-        let (c0, c1) = split(pairs, n_chunks, ci);
-        if t0 < t1 && c0 < c1 {
+    for_each_item(
+        (tiles, pairs),
+        (n_bands, n_chunks),
+        threads,
+        |(t0, t1), cs| {
             let px = (t0 * 2 * T, (t1 * 2 * T).min(n));
-            // SAFETY: this item writes output rows of channel pairs c0..c1
-            // at columns px only; items are disjoint.
-            unsafe { run_item(parts, a, dst.get(), epi, px, (c0, c1), None) };
-        }
-    };
-    let items = n_bands * n_chunks;
-    if items > 1 && threads > 1 {
-        (0..items).into_par_iter().for_each(item);
-    } else {
-        (0..items).for_each(item);
-    }
+            // SAFETY: this item writes output rows of channel pairs `cs` at
+            // columns px only; items are disjoint.
+            unsafe { run_item(parts, dst.get(), epi, px, cs, Weights::Im2col(a)) };
+        },
+    );
 }
 
 static ROWS: AtomicBool = AtomicBool::new(true);
@@ -398,72 +382,63 @@ unsafe fn conv_rows(p: &Part, rp: &RowPack, out: *mut f32, epi: Epi, threads: us
         x: p.x,
     };
     let dst = super::conv::SendPtr(out);
-    let item = |i: usize| {
-        let (bi, ci) = (i / n_chunks, i % n_chunks);
-        let (y0, y1) = split(g.ho, n_bands, bi);
-        let (c0, c1) = split(pairs, n_chunks, ci);
-        if y0 < y1 && c0 < c1 {
-            let shift = Shift {
-                kh: rp.kh,
-                gpr: rp.gpr,
-                tpr: g.wo / T,
-                virt: (y0 * g.wo, (y1 + rp.kh - 1) * g.wo),
-                ho: g.ho,
-            };
-            // SAFETY: this item writes output rows y0..y1 of channel pairs
-            // c0..c1 only; items are disjoint.
+    for_each_item(
+        (g.ho, pairs),
+        (n_bands, n_chunks),
+        threads,
+        |(y0, y1), cs| {
+            let px = (y0 * g.wo, y1 * g.wo);
+            // SAFETY: this item writes output rows y0..y1 of channel pairs `cs`
+            // only; items are disjoint.
             unsafe {
                 run_item(
                     std::slice::from_ref(&part),
-                    &rp.a,
                     dst.get(),
                     epi,
-                    (y0 * g.wo, y1 * g.wo),
-                    (c0, c1),
-                    Some(shift),
+                    px,
+                    cs,
+                    Weights::Rows(rp),
                 )
             };
-        }
-    };
-    let items = n_bands * n_chunks;
-    if items > 1 && threads > 1 {
-        (0..items).into_par_iter().for_each(item);
-    } else {
-        (0..items).for_each(item);
-    }
+        },
+    );
 }
 
-/// How [`run_item`] reads a [`RowPack`]: the packed pixel range `virt` of the
-/// `1 × kw` conv (output rows plus `kh − 1`), read `kh` times, tap row `ky`
-/// `ky·tpr` pixel tiles further; the real output has `ho` rows.
+/// The weights [`run_item`] uses, and how it reads `B` for them.
 #[derive(Clone, Copy)]
-struct Shift {
-    kh: usize,
-    gpr: usize,
-    tpr: usize,
-    virt: (usize, usize),
-    ho: usize,
+enum Weights<'a> {
+    /// Im2col order: `B` is packed for the output pixels themselves.
+    Im2col(&'a AmxA),
+    /// [`RowPack`] order: `parts` is the `1 × kw` conv whose output rows
+    /// `oy .. oy + kh − 1` are the tap rows of output row `oy`. Its pixels
+    /// for the item's rows plus `kh − 1` are packed once and read `kh`
+    /// times, tap row `ky` `ky·W/16` pixel tiles further.
+    Rows(&'a RowPack),
 }
 
-/// Output pixels `p0..p1` of the channel pairs (32 channels each) `c0..c1`
-/// (with `shift`, of the row-shift conv whose `1 × kw` part `parts` holds).
+/// Output pixels `p0..p1` of the channel pairs (32 channels each) `c0..c1`.
 ///
 /// # Safety
 /// As [`conv_parts`]; the caller owns that part of `out`.
 unsafe fn run_item(
     parts: &[Part],
-    a: &AmxA,
     out: *mut f32,
     epi: Epi,
     (p0, p1): (usize, usize),
     (c0, c1): (usize, usize),
-    shift: Option<Shift>,
+    weights: Weights,
 ) {
     configure_tiles();
     let g0 = parts[0].g;
-    let n = shift.map_or(g0.ho, |s| s.ho) * g0.wo;
-    let (reps, gpr, tpr) = shift.map_or((1, 0, 0), |s| (s.kh, s.gpr, s.tpr));
-    let (q0, q1) = shift.map_or((p0, p1), |s| s.virt);
+    // Tap rows read (`reps`), K groups per tap row, pixel tiles per row.
+    let (a, reps, gpr) = match weights {
+        Weights::Im2col(a) => (a, 1, 0),
+        Weights::Rows(rp) => (&rp.a, rp.kh, rp.gpr),
+    };
+    let tpr = g0.wo / T;
+    // The real output's rows (the `1 × kw` conv has `kh − 1` more).
+    let n = (g0.ho + 1 - reps) * g0.wo;
+    let (q0, q1) = (p0, p1 + (reps - 1) * g0.wo);
     let cap = KC_MAX.load(Ordering::Relaxed) / KG;
     // K blocks in groups: (part, first group, groups, group offset of the
     // part in the weights).
@@ -515,7 +490,7 @@ unsafe fn run_item(
                 pack_b(
                     &p.g,
                     p.x,
-                    (&segs[pi].0, &segs[pi].1),
+                    &segs[pi],
                     npx,
                     (k0, k1),
                     &mut stage[..tiles48 * (k1 - k0) * NR],
@@ -630,19 +605,25 @@ unsafe fn tile_block(
     c: *mut f32,
 ) {
     let s = 64usize;
+    // The accumulator tiles' places in a `[32][32]` block, rows 128 B apart.
+    let quarters = |c: *const f32| [0, T, 2 * T * T, 2 * T * T + T].map(|o| c.wrapping_add(o));
+    let row_bytes = 2 * T * 4;
     match init {
-        Some(i) => asm!(
-            "tileloadd tmm0, [{c} + {s}]",
-            "tileloadd tmm1, [{c1} + {s}]",
-            "tileloadd tmm2, [{c2} + {s}]",
-            "tileloadd tmm3, [{c3} + {s}]",
-            c = in(reg) i,
-            c1 = in(reg) i.add(T),
-            c2 = in(reg) i.add(T * 2 * T),
-            c3 = in(reg) i.add(T * 2 * T + T),
-            s = in(reg) 2 * T * 4,
-            options(nostack, readonly)
-        ),
+        Some(i) => {
+            let [c0, c1, c2, c3] = quarters(i);
+            asm!(
+                "tileloadd tmm0, [{c0} + {s}]",
+                "tileloadd tmm1, [{c1} + {s}]",
+                "tileloadd tmm2, [{c2} + {s}]",
+                "tileloadd tmm3, [{c3} + {s}]",
+                c0 = in(reg) c0,
+                c1 = in(reg) c1,
+                c2 = in(reg) c2,
+                c3 = in(reg) c3,
+                s = in(reg) row_bytes,
+                options(nostack, readonly)
+            )
+        }
         None => asm!(
             "tilezero tmm0",
             "tilezero tmm1",
@@ -707,16 +688,17 @@ unsafe fn tile_block(
             options(nostack, readonly)
         );
     }
+    let [c0, c1, c2, c3] = quarters(c);
     asm!(
-        "tilestored [{c} + {s}], tmm0",
+        "tilestored [{c0} + {s}], tmm0",
         "tilestored [{c1} + {s}], tmm1",
         "tilestored [{c2} + {s}], tmm2",
         "tilestored [{c3} + {s}], tmm3",
-        c = in(reg) c,
-        c1 = in(reg) c.add(T),
-        c2 = in(reg) c.add(T * 2 * T),
-        c3 = in(reg) c.add(T * 2 * T + T),
-        s = in(reg) 2 * T * 4,
+        c0 = in(reg) c0,
+        c1 = in(reg) c1,
+        c2 = in(reg) c2,
+        c3 = in(reg) c3,
+        s = in(reg) row_bytes,
         options(nostack)
     );
 }
@@ -738,8 +720,7 @@ unsafe fn store_block(
     cols: usize,
     (bias, res, relu): BlockEpi,
 ) {
-    let lanes = |j: usize| ((1u32 << cols.saturating_sub(16 * j).min(16)) - 1) as __mmask16;
-    let masks = [lanes(0), lanes(1)];
+    let masks = [0, 1].map(|j| low_lanes(cols.saturating_sub(16 * j)));
     let zero = _mm512_setzero_ps();
     for i in 0..rows {
         let o = out.add(i * ldc);

@@ -50,19 +50,17 @@ pub fn set_kc(kc: usize) {
     KC_MAX.store(kc.max(1), Ordering::Relaxed);
 }
 
-static ENABLED: AtomicBool = AtomicBool::new(true);
+thread_local! {
+    static OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+}
+static ENABLED: super::Switch = super::Switch::new(&OVERRIDE);
 
 /// Testing and benchmarking knob: convolutions packed while this is off use
 /// the `gemm`-crate lowering instead of the microkernel (the path of CPUs
 /// without AVX-512). Read when a [`super::PackedConv`] is created.
 #[doc(hidden)]
 pub fn set_microkernel(on: bool) {
-    ENABLED.store(on, Ordering::Relaxed);
-}
-
-thread_local! {
-    /// [`with_microkernel`]'s override of [`set_microkernel`] on this thread.
-    static OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+    ENABLED.set(on);
 }
 
 /// Runs `f` with the microkernel switched on or off for the convolutions it
@@ -70,10 +68,7 @@ thread_local! {
 /// on the process-wide [`set_microkernel`].
 #[doc(hidden)]
 pub fn with_microkernel<R>(on: bool, f: impl FnOnce() -> R) -> R {
-    let prev = OVERRIDE.with(|o| o.replace(Some(on)));
-    let r = f();
-    OVERRIDE.with(|o| o.set(prev));
-    r
+    ENABLED.with(on, f)
 }
 
 /// Whether new convolutions use the microkernel: the CPU has AVX-512F
@@ -81,10 +76,7 @@ pub fn with_microkernel<R>(on: bool, f: impl FnOnce() -> R) -> R {
 /// turned it off.
 pub(crate) fn available() -> bool {
     static AVAIL: OnceLock<bool> = OnceLock::new();
-    OVERRIDE
-        .with(|o| o.get())
-        .unwrap_or_else(|| ENABLED.load(Ordering::Relaxed))
-        && *AVAIL.get_or_init(|| is_x86_feature_detected!("avx512f"))
+    ENABLED.get() && *AVAIL.get_or_init(|| is_x86_feature_detected!("avx512f"))
 }
 
 /// Weights packed for the microkernel: block `b` holds output channels
@@ -302,22 +294,40 @@ unsafe fn conv_parts_inner(parts: &[Part], a: &PackedA, out: *mut f32, epi: Epi)
     let cap = KC_MAX.load(Ordering::Relaxed);
     let (n_bands, n_chunks) = plan(tiles, blocks, &ks, threads, (NR, MR, cap));
     let dst = super::conv::SendPtr(out);
-    let item = |i: usize| {
-        let (bi, ci) = (i / n_chunks, i % n_chunks);
-        let (t0, t1) = split(tiles, n_bands, bi);
-        let (b0, b1) = split(blocks, n_chunks, ci);
-        if t0 < t1 && b0 < b1 {
+    for_each_item(
+        (tiles, blocks),
+        (n_bands, n_chunks),
+        threads,
+        |(t0, t1), bs| {
             let (p0, p1) = (t0 * NR, (t1 * NR).min(n));
-            // SAFETY: this item writes output rows of blocks b0..b1 at
-            // columns p0..p1 only; items are disjoint.
-            unsafe { run_item(parts, a, dst.get(), epi, (p0, p1), (b0, b1)) };
+            // SAFETY: this item writes output rows of blocks `bs` at columns
+            // p0..p1 only; items are disjoint.
+            unsafe { run_item(parts, a, dst.get(), epi, (p0, p1), bs) };
+        },
+    );
+}
+
+/// Runs `item(tile range, block range)` for every non-empty item of the cut
+/// of `tiles × blocks` into `bands × chunks` (see [`plan`]), over rayon when
+/// there is more than one item and thread.
+pub(super) fn for_each_item(
+    (tiles, blocks): (usize, usize),
+    (bands, chunks): (usize, usize),
+    threads: usize,
+    item: impl Fn((usize, usize), (usize, usize)) + Sync,
+) {
+    let run = |i: usize| {
+        let t = split(tiles, bands, i / chunks);
+        let b = split(blocks, chunks, i % chunks);
+        if t.0 < t.1 && b.0 < b.1 {
+            item(t, b);
         }
     };
-    let items = n_bands * n_chunks;
+    let items = bands * chunks;
     if items > 1 && threads > 1 {
-        (0..items).into_par_iter().for_each(item);
+        (0..items).into_par_iter().for_each(run);
     } else {
-        (0..items).for_each(item);
+        (0..items).for_each(run);
     }
 }
 
@@ -402,18 +412,17 @@ unsafe fn run_item(
     }
     let kc_max = k_blocks.iter().map(|b| b.2 - b.1).max().unwrap_or(0);
     let tiles = (p1 - p0).div_ceil(NR);
-    let segs: Vec<(Vec<Seg>, Vec<Src>)> = parts.iter().map(|p| segments(&p.g, (p0, p1))).collect();
+    let segs: Vec<Segments> = parts.iter().map(|p| segments(&p.g, (p0, p1))).collect();
     // 64-byte aligned micro-panels: 16 spare floats for the alignment.
     super::conv::with_scratch(1, tiles * kc_max * NR + 16, |buf| {
         let off = buf.as_ptr().align_offset(64).min(16);
         let bp = &mut buf[off..off + tiles * kc_max * NR];
         for (bi, &(pi, k0, k1, k_off)) in k_blocks.iter().enumerate() {
             let kc = k1 - k0;
-            let (sg, sr) = &segs[pi];
             pack_b(
                 &parts[pi].g,
                 parts[pi].x,
-                (sg, sr),
+                &segs[pi],
                 p1 - p0,
                 (k0, k1),
                 &mut bp[..tiles * kc * NR],
@@ -463,7 +472,7 @@ unsafe fn run_item(
 /// A run of output pixels of one output row inside one micro-panel: lanes
 /// `lane..lane+len` of tile `tile`.
 #[derive(Clone, Copy)]
-pub(super) struct Seg {
+struct Seg {
     tile: u32,
     lane: u32,
     len: u32,
@@ -473,7 +482,7 @@ pub(super) struct Seg {
 /// element `off + i·stride` of the channel plane if bit `i` of `keep` is
 /// set, and is zero (padding) otherwise.
 #[derive(Clone, Copy, Default)]
-pub(super) struct Src {
+struct Src {
     keep: u64,
     off: i64,
 }
@@ -481,7 +490,7 @@ pub(super) struct Src {
 /// The runs of output pixels `p0..p1` and, per kernel tap and run (laid out
 /// `[tap][run]`), where they read. Computed once per work item, so the
 /// packing loop does no index arithmetic or bounds logic per element.
-pub(super) fn segments(g: &Geom, (p0, p1): (usize, usize)) -> (Vec<Seg>, Vec<Src>) {
+pub(super) fn segments(g: &Geom, (p0, p1): (usize, usize)) -> Segments {
     let pointwise = g.kh == 1 && g.kw == 1 && g.pad == 0 && g.stride == 1;
     let taps = g.kh * g.kw;
     let cols: Vec<(usize, usize)> = (0..g.kw)
@@ -519,35 +528,57 @@ pub(super) fn segments(g: &Geom, (p0, p1): (usize, usize)) -> (Vec<Seg>, Vec<Src
         }
     };
     let mut srcs = Vec::with_capacity(taps * runs.len());
+    let mut span = (i64::MAX, i64::MIN);
     for tap in 0..taps {
         let (ky, kx) = (tap / g.kw, tap % g.kw);
         for &(sg, oy, ox0) in &runs {
             let len = sg.len as usize;
             let iy = (oy * g.stride + ky) as isize - g.pad as isize;
-            srcs.push(if pointwise {
-                Src {
+            // (source, first and last lane read)
+            let (src, lanes) = if pointwise {
+                let src = Src {
                     keep: bits(0, len),
                     off: ox0 as i64,
-                }
+                };
+                (src, (0, len))
             } else if iy < 0 || iy as usize >= g.h {
-                Src::default()
+                (Src::default(), (0, 0))
             } else {
                 let (x_lo, x_hi) = cols[kx];
                 let lo = x_lo.clamp(ox0, ox0 + len) - ox0;
                 let hi = x_hi.clamp(ox0, ox0 + len) - ox0;
-                Src {
+                let src = Src {
                     keep: bits(lo, hi),
                     off: iy as i64 * g.w as i64 + (ox0 * g.stride + kx) as i64 - g.pad as i64,
-                }
-            });
+                };
+                (src, (lo, hi))
+            };
+            if lanes.0 < lanes.1 {
+                let at = |lane: usize| src.off + (lane * g.stride) as i64;
+                span = (span.0.min(at(lanes.0)), span.1.max(at(lanes.1 - 1)));
+            }
+            srcs.push(src);
         }
     }
-    (runs.into_iter().map(|r| r.0).collect(), srcs)
+    Segments {
+        segs: runs.into_iter().map(|r| r.0).collect(),
+        srcs,
+        span,
+    }
 }
 
-/// The low `n` bits (n ≤ 16) as a lane mask.
+/// What [`pack_b`] reads for one work item: the runs of output pixels, per
+/// tap and run where they read ([`segments`]), and the span of a channel
+/// plane all of them touch (`lo > hi` when none), for prefetching.
+pub(super) struct Segments {
+    segs: Vec<Seg>,
+    srcs: Vec<Src>,
+    span: (i64, i64),
+}
+
+/// The low `n` lanes as a mask (all 16 for `n ≥ 16`).
 #[inline(always)]
-fn low_lanes(n: usize) -> __mmask16 {
+pub(super) fn low_lanes(n: usize) -> __mmask16 {
     ((1u32 << n.min(16)) - 1) as __mmask16
 }
 
@@ -564,7 +595,7 @@ const PREFETCH: usize = 2;
 pub(super) unsafe fn pack_b(
     g: &Geom,
     x: &[f32],
-    (segs, srcs): (&[Seg], &[Src]),
+    sgs: &Segments,
     n_pix: usize,
     (k0, k1): (usize, usize),
     dst: &mut [f32],
@@ -572,6 +603,7 @@ pub(super) unsafe fn pack_b(
     let kc = k1 - k0;
     let plane = g.h * g.w;
     let taps = g.kh * g.kw;
+    let (segs, srcs) = (&sgs.segs[..], &sgs.srcs[..]);
     let nseg = segs.len();
     debug_assert_eq!(srcs.len(), nseg * taps);
     debug_assert!(dst.len() >= n_pix.div_ceil(NR) * kc * NR);
@@ -585,20 +617,11 @@ pub(super) unsafe fn pack_b(
     let zero = _mm512_setzero_ps();
     let (mut c, mut tap) = (k0 / taps, k0 % taps);
     let d0 = dst.as_mut_ptr();
-    // The span of a channel plane the band reads (over all taps), so the
-    // channels `PREFETCH` ahead can be fetched before their loads: each
-    // channel is a new stream the hardware prefetcher has not seen, and
-    // its first loads otherwise wait on L3 or DRAM.
-    let (lo, hi) = srcs
-        .iter()
-        .zip(segs.iter().cycle())
-        .filter(|(op, _)| op.keep != 0)
-        .fold((i64::MAX, i64::MIN), |(lo, hi), (op, sg)| {
-            let first = op.off + op.keep.trailing_zeros() as i64 * s as i64;
-            let last =
-                op.off + (63 - op.keep.leading_zeros() as i64).min(sg.len as i64 - 1) * s as i64;
-            (lo.min(first), hi.max(last))
-        });
+    // The channels `PREFETCH` ahead are fetched (the span of their planes
+    // this band reads) before their loads: each channel is a new stream the
+    // hardware prefetcher has not seen, and its first loads otherwise wait
+    // on L3 or DRAM.
+    let (lo, hi) = sgs.span;
     let channels = x.len() / plane.max(1);
     let prefetch = |ch: usize| {
         if ch < channels && lo <= hi {
@@ -717,11 +740,7 @@ unsafe fn micro(
         ap = ap.add(MR);
         bp = bp.add(NR);
     }
-    let mut masks = [0 as __mmask16; NV];
-    for (j, m) in masks.iter_mut().enumerate() {
-        let lanes = cols.saturating_sub(16 * j).min(16);
-        *m = ((1u32 << lanes) - 1) as __mmask16;
-    }
+    let masks: [__mmask16; NV] = std::array::from_fn(|j| low_lanes(cols.saturating_sub(16 * j)));
     let zero = _mm512_setzero_ps();
     for (i, row) in acc.iter().enumerate().take(rows) {
         let crow = c.add(i * ldc);

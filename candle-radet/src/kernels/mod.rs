@@ -33,6 +33,53 @@ pub fn fast_path() -> bool {
     FAST_PATH.load(Ordering::Relaxed)
 }
 
+/// A process-wide on/off setting (default on) that one thread can override
+/// for the duration of a closure, so tests compare kernel paths side by
+/// side without racing on the global. `local` is the thread's override.
+pub(crate) struct Switch {
+    global: AtomicBool,
+    local: &'static std::thread::LocalKey<std::cell::Cell<Option<bool>>>,
+}
+
+impl Switch {
+    pub(crate) const fn new(
+        local: &'static std::thread::LocalKey<std::cell::Cell<Option<bool>>>,
+    ) -> Self {
+        Self {
+            global: AtomicBool::new(true),
+            local,
+        }
+    }
+
+    pub(crate) fn set(&self, on: bool) {
+        self.global.store(on, Ordering::Relaxed);
+    }
+
+    /// This thread's override, else the process-wide setting.
+    pub(crate) fn get(&self) -> bool {
+        self.local
+            .with(|o| o.get())
+            .unwrap_or_else(|| self.global.load(Ordering::Relaxed))
+    }
+
+    /// Runs `f` with the setting `on` on this thread (restored afterwards,
+    /// also if `f` panics).
+    pub(crate) fn with<R>(&self, on: bool, f: impl FnOnce() -> R) -> R {
+        struct Restore(
+            &'static std::thread::LocalKey<std::cell::Cell<Option<bool>>>,
+            Option<bool>,
+        );
+        impl Drop for Restore {
+            fn drop(&mut self) {
+                let prev = self.1;
+                self.0.with(|o| o.set(prev));
+            }
+        }
+        let _restore = Restore(self.local, self.local.with(|o| o.replace(Some(on))));
+        f()
+    }
+}
+
 /// Runs `f` on a thread of rayon's global pool (directly if already on one).
 ///
 /// Every convolution splits its work over the pool. Called from a thread
