@@ -7,10 +7,18 @@ use candle_radet::kernels::PackedConv;
 
 mod common;
 
-/// Max |a − b| relative to max |b|.
+/// Max |a − b| relative to max |b|. An all-zero reference (a ReLU over a
+/// few all-negative outputs, e.g. one pixel of 8 channels: 1 in 256 draws)
+/// must be matched exactly: 0 if `a` is all zeros too, else infinity.
 fn rel_diff(a: &Tensor, b: &Tensor) -> f32 {
     let m = common::max_abs(b);
-    assert!(m > 0.0, "reference is all zeros");
+    if m == 0.0 {
+        return if common::max_abs(a) == 0.0 {
+            0.0
+        } else {
+            f32::INFINITY
+        };
+    }
     common::max_abs_diff(a, b) / m
 }
 
