@@ -47,15 +47,23 @@ struct Args {
     #[arg(long)]
     json: Option<PathBuf>,
     /// Also print every convolution's median wall time inside the network
-    /// (x86-64 microkernel path only).
+    /// (x86-64 microkernel paths only).
     #[arg(long)]
     layers: bool,
     /// Run the f32 AVX-512 microkernel even where AMX is available.
     #[arg(long)]
     no_amx: bool,
-    /// Tuning: AMX packs the full im2col of stride-1 convs (no row shift).
+    /// Run the AVX2 microkernel (the path of CPUs without AVX-512) even
+    /// where AVX-512 is available.
+    #[arg(long)]
+    no_avx512: bool,
+    /// Tuning: pack the full im2col of stride-1 convs (no row shift), on
+    /// AMX and AVX2.
+    #[arg(long, hide = true, alias = "amx-no-rows")]
+    no_rows: bool,
+    /// Tuning: the most K rows per packed block of the f32 microkernels.
     #[arg(long, hide = true)]
-    amx_no_rows: bool,
+    kc: Option<usize>,
     /// Tuning: the most K rows per packed block on the AMX path.
     #[arg(long, hide = true)]
     amx_kc: Option<usize>,
@@ -126,7 +134,12 @@ fn main() -> Result<()> {
     {
         use candle_radet::kernels as k;
         k::set_amx(!args.no_amx);
-        k::set_amx_rows(!args.amx_no_rows);
+        k::set_avx512(!args.no_avx512);
+        k::set_amx_rows(!args.no_rows);
+        k::set_avx2_rows(!args.no_rows);
+        if let Some(kc) = args.kc {
+            k::set_kc(kc);
+        }
         if let Some(kc) = args.amx_kc {
             k::set_amx_kc(kc);
         }

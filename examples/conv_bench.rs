@@ -49,7 +49,8 @@ struct Args {
     band_max: Option<usize>,
 
     /// Also time the `gemm`-crate lowering (the path of CPUs without
-    /// AVX-512), interleaved with the microkernel.
+    /// AVX2 + FMA, and of other architectures), interleaved with the
+    /// microkernel.
     #[arg(long)]
     gemm: bool,
 
@@ -74,6 +75,14 @@ struct Args {
     /// Run the f32 AVX-512 microkernel even where AMX is available.
     #[arg(long)]
     no_amx: bool,
+
+    /// Run the AVX2 microkernel even where AVX-512 is available.
+    #[arg(long)]
+    no_avx512: bool,
+
+    /// Tuning: no row-shift packing on the AVX2 kernel.
+    #[arg(long, hide = true)]
+    no_rows: bool,
 
     /// Number of classes of the head (width of atss_cls).
     #[arg(long, default_value_t = 21)]
@@ -335,6 +344,8 @@ fn main() -> Result<()> {
         .context("--size must be WxH, e.g. 640x480")?;
     let iters = args.iters.max(1);
     candle_radet::kernels::set_amx(!args.no_amx);
+    candle_radet::kernels::set_avx512(!args.no_avx512);
+    candle_radet::kernels::set_avx2_rows(!args.no_rows);
     if let Some(kc) = args.kc {
         set_kc(kc);
     }

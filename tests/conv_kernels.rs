@@ -62,12 +62,20 @@ fn expect_amx(amx: bool, co: usize) -> bool {
     amx && co >= 32 && candle_radet::kernels::amx_supported()
 }
 
-/// Runs every epilogue variant of one shape on both fast paths (AMX where
-/// the CPU has it, the f32 microkernel) and compares with candle.
+/// Runs every epilogue variant of one shape on each fast path (AMX where
+/// the CPU has it, the f32 AVX-512 microkernel where it has that, the AVX2
+/// microkernel) and compares with candle.
 fn check(c: &Case) {
     for amx in [true, false] {
         candle_radet::kernels::with_amx(amx, || check_path(c, amx));
     }
+    with_avx2(|| check_epilogues(c, false, "avx2"));
+}
+
+/// `f` with new convolutions on the AVX2 microkernel, also on CPUs with
+/// AVX-512 (where the other paths are the default).
+fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
+    candle_radet::kernels::with_avx512(false, f)
 }
 
 fn check_path(c: &Case, amx: bool) {
@@ -329,8 +337,8 @@ fn max_pool_matches_candle_with_neg_inf_padding() {
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn both_lowerings_match_candle() {
-    // On AVX-512 CPUs convolutions run on our microkernel; others (and this
-    // switch) use the `gemm`-crate lowering. Both must match candle on the
+    // On x86-64 with AVX-512 or AVX2 convolutions run on our microkernels;
+    // others (and this switch) use the `gemm`-crate lowering. Both must match candle on the
     // same awkward shapes, including K split into several blocks (K > 192),
     // a last tile of fewer than 48 pixels and fewer than 8 output channels.
     let cases = [
@@ -380,6 +388,7 @@ fn summed_convs_match_candle() {
     for amx in [true, false] {
         candle_radet::kernels::with_amx(amx, || summed_convs_path(amx));
     }
+    with_avx2(|| summed_convs_path(false));
 }
 
 fn summed_convs_path(amx: bool) {

@@ -83,6 +83,17 @@ fn features_match_reference_without_amx() {
     check_features(det.model(), &r["input"], &r);
 }
 
+/// The same on the AVX2 microkernel, the path of CPUs without AVX-512
+/// (taken here also where AVX-512 is present).
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn features_match_reference_on_avx2() {
+    let dir = common::tmpdir("parity-features-avx2");
+    let det = candle_radet::kernels::with_avx512(false, || converted("checkpoint.pth", &dir));
+    let r = reference();
+    check_features(det.model(), &r["input"], &r);
+}
+
 #[test]
 fn end_to_end_matches_reference() {
     let dir = common::tmpdir("parity-e2e");

@@ -75,27 +75,20 @@ enum Algo {
     Shifted,
     /// Anything else: im2col + one GEMM.
     Im2col,
-    /// Any shape: implicit GEMM on our own AVX-512 microkernel (`igemm`).
+    /// Any shape: implicit GEMM on our own AVX-512 or AVX2 microkernel
+    /// (`igemm`).
     #[cfg(target_arch = "x86_64")]
-    Micro,
-}
-
-/// Whether new convolutions run on the microkernel (x86-64 with AVX-512F,
-/// unless switched off for tests).
-fn micro_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return super::igemm::available();
-    #[cfg(not(target_arch = "x86_64"))]
-    false
+    Micro(super::igemm::Isa),
 }
 
 impl Algo {
-    /// [`Algo::Micro`]; only called when [`micro_available`] said so.
-    fn micro() -> Self {
+    /// [`Algo::Micro`] on the microkernel new convolutions use, if any (x86-64
+    /// with AVX-512F or AVX2 + FMA, unless switched off for tests).
+    fn micro() -> Option<Self> {
         #[cfg(target_arch = "x86_64")]
-        return Algo::Micro;
+        return super::igemm::isa().map(Algo::Micro);
         #[cfg(not(target_arch = "x86_64"))]
-        unreachable!("no microkernel on this architecture")
+        None
     }
 }
 
@@ -135,8 +128,8 @@ impl PackedConv {
             }
         }
         let packed = if cpu_f32(weight) {
-            let algo = if micro_available() {
-                Algo::micro()
+            let algo = if let Some(micro) = Algo::micro() {
+                micro
             } else if kh == 1 && kw == 1 && padding == 0 {
                 Algo::Pointwise
             } else if stride == 1 {
@@ -146,8 +139,17 @@ impl PackedConv {
             };
             let oihw: Vec<f32> = weight.flatten_all()?.to_vec1()?;
             #[cfg(target_arch = "x86_64")]
-            let micro = (algo == Algo::Micro)
-                .then(|| super::igemm::PackedA::new_conv(&oihw, c_out, c_in, (kh, kw), stride));
+            let micro = match algo {
+                Algo::Micro(isa) => Some(super::igemm::PackedA::new_conv(
+                    isa,
+                    &oihw,
+                    c_out,
+                    c_in,
+                    (kh, kw),
+                    stride,
+                )),
+                _ => None,
+            };
             let w = match algo {
                 Algo::Shifted => {
                     let taps = kh * kw;
@@ -162,7 +164,7 @@ impl PackedConv {
                     w
                 }
                 #[cfg(target_arch = "x86_64")]
-                Algo::Micro => Vec::new(),
+                Algo::Micro(_) => Vec::new(),
                 _ => oihw,
             };
             let bias = match bias {
@@ -460,7 +462,7 @@ impl PackedConv {
             }
             // Run by `run_image` before any band is cut.
             #[cfg(target_arch = "x86_64")]
-            Algo::Micro => unreachable!("microkernel convolutions are not banded"),
+            Algo::Micro(_) => unreachable!("microkernel convolutions are not banded"),
             Algo::Shifted => {
                 let xp = xp.expect("padded input for the shifted GEMM");
                 let (hp, wp) = (img.h + 2 * self.padding, img.w + 2 * self.padding);

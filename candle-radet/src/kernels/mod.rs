@@ -131,7 +131,8 @@ pub use conv::{PackedConv, PackedConvSum};
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
 pub use igemm::{
-    set_band_max, set_kc, set_microkernel, set_profile, take_layer_times, with_microkernel,
+    set_avx2_rows, set_avx512, set_band_max, set_kc, set_microkernel, set_profile,
+    take_layer_times, with_avx512, with_microkernel,
 };
 pub use norm::FusedGroupNorm;
 pub use pool::{max_pool2d, max_pool2d_candle};

@@ -155,11 +155,12 @@ fn downsample(
     ConvLayer::load_bn(d.pp("0"), d.pp("1"), inplanes, out, 1, stride, 0, false).map(Some)
 }
 
-/// One residual block of either kind.
+/// One residual block of either kind (boxed: a bottleneck holds four packed
+/// convolutions, a basic block two).
 #[derive(Clone, Debug)]
 pub enum Block {
-    Basic(BasicBlock),
-    Bottleneck(Bottleneck),
+    Basic(Box<BasicBlock>),
+    Bottleneck(Box<Bottleneck>),
 }
 
 impl Module for Block {
@@ -197,14 +198,14 @@ impl ResNet {
                 let stride = if b == 0 { stage_stride } else { 1 };
                 let bvb = lvb.pp(b.to_string());
                 if cfg.bottleneck() {
-                    stage.push(Block::Bottleneck(Bottleneck::new(
+                    stage.push(Block::Bottleneck(Box::new(Bottleneck::new(
                         bvb, inplanes, planes, stride,
-                    )?));
+                    )?)));
                     inplanes = planes * Bottleneck::EXPANSION;
                 } else {
-                    stage.push(Block::Basic(BasicBlock::new(
+                    stage.push(Block::Basic(Box::new(BasicBlock::new(
                         bvb, inplanes, planes, stride,
-                    )?));
+                    )?)));
                     inplanes = planes;
                 }
             }
