@@ -76,9 +76,18 @@ struct Args {
     #[arg(long)]
     no_amx: bool,
 
-    /// Run the AVX2 microkernel even where AVX-512 is available.
+    /// Run as on a CPU without AVX-512 even where it is available.
     #[arg(long)]
     no_avx512: bool,
+
+    /// "ours" is our AVX2 microkernel on CPUs without AVX-512 (else the
+    /// `gemm`-crate lowering, their default path).
+    #[arg(long)]
+    avx2_micro: bool,
+
+    /// No Winograd F(2x2, 3x3) on the `gemm`-crate path.
+    #[arg(long)]
+    no_winograd: bool,
 
     /// Tuning: no row-shift packing on the AVX2 kernel.
     #[arg(long, hide = true)]
@@ -345,6 +354,8 @@ fn main() -> Result<()> {
     let iters = args.iters.max(1);
     candle_radet::kernels::set_amx(!args.no_amx);
     candle_radet::kernels::set_avx512(!args.no_avx512);
+    candle_radet::kernels::set_avx2_microkernel(args.avx2_micro);
+    candle_radet::kernels::set_winograd(!args.no_winograd);
     candle_radet::kernels::set_avx2_rows(!args.no_rows);
     if let Some(kc) = args.kc {
         set_kc(kc);

@@ -72,20 +72,34 @@ fn check(c: &Case) {
     with_avx2(|| check_epilogues(c, false, "avx2"));
 }
 
-/// `f` with new convolutions on the AVX2 microkernel, also on CPUs with
-/// AVX-512 (where the other paths are the default).
+/// `f` with new convolutions on the AVX2 microkernel (opt-in), also on CPUs
+/// with AVX-512.
 fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
-    candle_radet::kernels::with_avx512(false, f)
+    use candle_radet::kernels::{with_avx2_microkernel, with_avx512};
+    with_avx512(false, || with_avx2_microkernel(true, f))
 }
 
 fn check_path(c: &Case, amx: bool) {
     check_epilogues(c, expect_amx(amx, c.co), &format!("amx={amx}"));
 }
 
-/// The `gemm`-crate lowering (no microkernel, so no AMX either).
+/// The `gemm`-crate lowering (no microkernel, so no AMX either), with
+/// Winograd for 3x3 stride-1 padding-1 convs of 8+ channels, and with that
+/// switched off.
 #[cfg(target_arch = "x86_64")]
 fn check_lowering(c: &Case) {
     check_epilogues(c, false, "gemm lowering");
+    let wt = Tensor::zeros((c.co, c.ci, c.k.0, c.k.1), DType::F32, &Device::Cpu).unwrap();
+    let conv = PackedConv::new(&wt, None, c.stride, c.pad).unwrap();
+    let winograd = c.k == (3, 3) && c.stride == 1 && c.pad == 1 && c.ci >= 8 && c.co >= 8;
+    assert_eq!(conv.uses_winograd(), winograd);
+    if winograd {
+        candle_radet::kernels::with_winograd(false, || {
+            let conv = PackedConv::new(&wt, None, c.stride, c.pad).unwrap();
+            assert!(!conv.uses_winograd());
+            check_epilogues(c, false, "gemm lowering, shifted GEMMs");
+        });
+    }
 }
 
 /// Every epilogue variant of one shape on the path the current switches
@@ -344,6 +358,13 @@ fn both_lowerings_match_candle() {
     let cases = [
         case(1, 300, 13, 7, 9, (1, 1), 1, 0),
         case(1, 70, 9, 5, 11, (3, 3), 1, 1),
+        // Winograd F(2x2, 3x3) on this path: odd sizes (partial tiles),
+        // 1xN / Nx1 / 1x1 images, batch 2, K split into several blocks.
+        case(2, 33, 17, 13, 17, (3, 3), 1, 1),
+        case(1, 16, 40, 1, 7, (3, 3), 1, 1),
+        case(1, 20, 24, 6, 1, (3, 3), 1, 1),
+        case(1, 8, 8, 1, 1, (3, 3), 1, 1),
+        case(1, 256, 64, 10, 8, (3, 3), 1, 1),
         case(2, 33, 5, 13, 17, (3, 3), 2, 1),
         case(1, 3, 64, 19, 23, (7, 7), 2, 3),
         case(1, 256, 1, 4, 5, (3, 3), 1, 1),

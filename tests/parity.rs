@@ -83,13 +83,26 @@ fn features_match_reference_without_amx() {
     check_features(det.model(), &r["input"], &r);
 }
 
-/// The same on the AVX2 microkernel, the path of CPUs without AVX-512
-/// (taken here also where AVX-512 is present).
+/// The same on the (opt-in) AVX2 microkernel, also where AVX-512 is
+/// present, and on the `gemm`-crate lowering, the default path of CPUs
+/// without AVX-512.
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn features_match_reference_on_avx2() {
+    use candle_radet::kernels::{with_avx2_microkernel, with_avx512};
     let dir = common::tmpdir("parity-features-avx2");
-    let det = candle_radet::kernels::with_avx512(false, || converted("checkpoint.pth", &dir));
+    let det = with_avx512(false, || {
+        with_avx2_microkernel(true, || converted("checkpoint.pth", &dir))
+    });
+    let r = reference();
+    check_features(det.model(), &r["input"], &r);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn features_match_reference_on_the_gemm_lowering() {
+    let dir = common::tmpdir("parity-features-gemm");
+    let det = candle_radet::kernels::with_microkernel(false, || converted("checkpoint.pth", &dir));
     let r = reference();
     check_features(det.model(), &r["input"], &r);
 }

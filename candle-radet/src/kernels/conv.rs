@@ -75,6 +75,9 @@ enum Algo {
     Shifted,
     /// Anything else: im2col + one GEMM.
     Im2col,
+    /// 3x3, stride 1, padding 1: Winograd F(2×2, 3×3), 16 GEMMs with 4/9 of
+    /// the multiply-adds (`winograd.rs`).
+    Winograd,
     /// Any shape: implicit GEMM on our own AVX-512 or AVX2 microkernel
     /// (`igemm`).
     #[cfg(target_arch = "x86_64")]
@@ -96,6 +99,7 @@ impl Algo {
 struct Packed {
     /// `Pointwise`/`Im2col`: `[Co, Ci·kh·kw]` (OIHW order);
     /// `Shifted`: `[kh·kw, Co, Ci]`, one contiguous matrix per tap;
+    /// `Winograd`: `[16, Co, Ci]` (`winograd::transform_weights`);
     /// `Micro`: empty (the weights are in `micro`).
     w: Vec<f32>,
     #[cfg(target_arch = "x86_64")]
@@ -130,6 +134,12 @@ impl PackedConv {
         let packed = if cpu_f32(weight) {
             let algo = if let Some(micro) = Algo::micro() {
                 micro
+            } else if (kh, kw, stride, padding) == (3, 3, 1, 1)
+                && c_in >= 8
+                && c_out >= 8
+                && WINOGRAD.get()
+            {
+                Algo::Winograd
             } else if kh == 1 && kw == 1 && padding == 0 {
                 Algo::Pointwise
             } else if stride == 1 {
@@ -165,6 +175,7 @@ impl PackedConv {
                 }
                 #[cfg(target_arch = "x86_64")]
                 Algo::Micro(_) => Vec::new(),
+                Algo::Winograd => super::winograd::transform_weights(&oihw, c_out, c_in),
                 _ => oihw,
             };
             let bias = match bias {
@@ -202,6 +213,13 @@ impl PackedConv {
     /// The `[Co]` bias, if any.
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
+    }
+
+    /// Whether the fast path runs this conv as Winograd F(2×2, 3×3). For
+    /// tests and benchmarks.
+    #[doc(hidden)]
+    pub fn uses_winograd(&self) -> bool {
+        matches!(&self.packed, Some(p) if p.algo == Algo::Winograd)
     }
 
     /// Whether the fast path runs this conv on AMX tiles (bf16x6, see
@@ -334,6 +352,19 @@ impl PackedConv {
             unsafe { super::igemm::conv_image(&g, a, x, out.get(), epi) };
             return;
         }
+        if p.algo == Algo::Winograd {
+            let epi = super::winograd::Epi {
+                bias: p.bias.as_deref(),
+                residual,
+                relu,
+            };
+            // SAFETY: `out` holds this image's `Co·H·W` outputs (stride 1,
+            // padding 1: `Ho, Wo = H, W`).
+            unsafe {
+                super::winograd::conv_image(&p.w, x, (self.c_in, h, w), self.c_out, out.get(), epi)
+            };
+            return;
+        }
         let epi = Epilogue {
             bias: p.bias.as_deref(),
             residual,
@@ -463,6 +494,7 @@ impl PackedConv {
             // Run by `run_image` before any band is cut.
             #[cfg(target_arch = "x86_64")]
             Algo::Micro(_) => unreachable!("microkernel convolutions are not banded"),
+            Algo::Winograd => unreachable!("Winograd convolutions are not banded"),
             Algo::Shifted => {
                 let xp = xp.expect("padded input for the shifted GEMM");
                 let (hp, wp) = (img.h + 2 * self.padding, img.w + 2 * self.padding);
@@ -576,6 +608,25 @@ impl SendPtr {
     pub(super) fn get(self) -> *mut f32 {
         self.0
     }
+}
+
+thread_local! {
+    static WINOGRAD_OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+}
+static WINOGRAD: super::Switch = super::Switch::new(&WINOGRAD_OVERRIDE);
+
+/// Testing and benchmarking knob: while off, 3x3 stride-1 convolutions on
+/// the `gemm`-crate path (CPUs without AVX-512) are lowered to shifted GEMMs
+/// instead of Winograd F(2×2, 3×3). Read when a [`PackedConv`] is created.
+#[doc(hidden)]
+pub fn set_winograd(on: bool) {
+    WINOGRAD.set(on);
+}
+
+/// [`set_winograd`] for the convolutions `f` creates on this thread only.
+#[doc(hidden)]
+pub fn with_winograd<R>(on: bool, f: impl FnOnce() -> R) -> R {
+    WINOGRAD.with(on, f)
 }
 
 /// Target output pixels per band (0: never band); see [`set_band_pixels`].
@@ -756,7 +807,7 @@ fn segment<const RELU: bool>(b: f32, src: Option<&[f32]>, r: Option<&[f32]>, dst
 /// # Safety
 /// The pointers must cover the described matrices.
 #[allow(clippy::too_many_arguments)]
-unsafe fn sgemm(
+pub(super) unsafe fn sgemm(
     m: usize,
     n: usize,
     k: usize,

@@ -45,7 +45,7 @@ pub fn set_band_max(pixels: usize) {
 }
 
 /// Tuning knob for benchmarks: the largest number of `K` rows packed per
-/// block (default 192 on AVX-512, 128 on AVX2; 0 restores the default).
+/// block (default 192 on AVX-512, 256 on AVX2; 0 restores the default).
 /// Affects speed only, never which values are summed.
 #[doc(hidden)]
 pub fn set_kc(kc: usize) {
@@ -63,12 +63,14 @@ pub(crate) enum Isa {
 }
 
 impl Isa {
-    /// `kc` such that a `kc × NR` micro-panel stays in L1: 36 KB against the
-    /// 48 KB L1 of AVX-512 Xeons, 24 KB against the 32 KB of Zen.
+    /// AVX-512: a `kc × NR` micro-panel of 36 KB stays in the 48 KB L1 of
+    /// the Xeons. AVX2: a quarter's three `[kc][8]` panels take 24 KB of
+    /// Zen 3's 32 KB L1; against the `gemm` lowering on the whole R50 (3
+    /// runs each), 128 was 7% slower, 256–512 2–3%, 768 7%.
     fn kc_default(self) -> usize {
         match self {
             Isa::Avx512 => 192,
-            Isa::Avx2 => 128,
+            Isa::Avx2 => 256,
         }
     }
 
@@ -120,10 +122,33 @@ pub fn with_avx512<R>(on: bool, f: impl FnOnce() -> R) -> R {
     AVX512.with(on, f)
 }
 
+thread_local! {
+    static AVX2_OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+}
+static AVX2: super::Switch = super::Switch::new_default(&AVX2_OVERRIDE, false);
+
+/// Opts in to the AVX2 microkernel on CPUs without AVX-512 (or with
+/// [`set_avx512`] off); by default (off) they use the `gemm`-crate
+/// lowering, which measured as fast or faster on AMD Zen 3: the whole R50
+/// at 640x480 took 1.02–1.06x the `gemm` lowering's time end to end (3
+/// rounds each, several tunings), 1.02–1.03x as the sum of isolated layers.
+/// Read when a [`super::PackedConv`] is created.
+#[doc(hidden)]
+pub fn set_avx2_microkernel(on: bool) {
+    AVX2.set(on);
+}
+
+/// [`set_avx2_microkernel`] for the convolutions `f` creates on this thread
+/// only.
+#[doc(hidden)]
+pub fn with_avx2_microkernel<R>(on: bool, f: impl FnOnce() -> R) -> R {
+    AVX2.with(on, f)
+}
+
 /// The microkernel new convolutions use: AVX-512F if the CPU has it (detected
 /// once) and [`set_avx512`] did not turn it off, else AVX2 + FMA if it has
-/// those; `None` without either or when [`with_microkernel`] or
-/// [`set_microkernel`] turned the microkernel off.
+/// those and [`set_avx2_microkernel`] opted in; `None` otherwise or when
+/// [`with_microkernel`] or [`set_microkernel`] turned the microkernel off.
 pub(crate) fn isa() -> Option<Isa> {
     static CAPS: OnceLock<(bool, bool)> = OnceLock::new();
     let &(avx512, avx2) = CAPS.get_or_init(|| {
@@ -136,7 +161,7 @@ pub(crate) fn isa() -> Option<Isa> {
         None
     } else if avx512 && AVX512.get() {
         Some(Isa::Avx512)
-    } else if avx2 {
+    } else if avx2 && AVX2.get() {
         Some(Isa::Avx2)
     } else {
         None
@@ -648,13 +673,10 @@ unsafe fn run_item(
                         if h * QC >= cols {
                             return;
                         }
-                        // The three vectors of virtual pixels `u..u + 24`
-                        // (8-aligned: the shift is a multiple of 8).
+                        // The three 8-pixel panels of virtual pixels
+                        // `u..u + 24` (the shift is a multiple of 8).
                         let u = t * NR + h * QC + pass.shift;
-                        let bv = [0, 8, 16].map(|o| {
-                            let v = u + o;
-                            bp.as_ptr().add(v / QC * kc * QC + v % QC)
-                        });
+                        let bv = [0, 8, 16].map(|o| bp.as_ptr().add((u + o) / 8 * kc * 8));
                         micro_avx2(
                             kc,
                             [ap, ap.add(a.half())],
@@ -1033,11 +1055,12 @@ unsafe fn micro(
     }
 }
 
-/// [`pack_b`] for CPUs without AVX-512, into `[tile][2][kc][NR/2]`: each
-/// tile as two panels of 24 pixels, one per column half of
-/// [`micro_avx2`]'s quarters, so each quarter reads a contiguous stream.
-/// Lanes move 8 at a time: masked loads (gathers for strided taps) that
-/// leave padding lanes zero.
+/// [`pack_b`] for CPUs without AVX-512, into `[tile][6][kc][8]`: each tile
+/// as six panels of 8 pixels, so that each of [`micro_avx2`]'s three B
+/// vectors per `k` is one contiguous stream, also when the row-shift
+/// packing starts a quarter mid-way into a 24-pixel group. Lanes move 8 at
+/// a time: masked loads (gathers for strided taps) that leave padding lanes
+/// zero.
 ///
 /// # Safety
 /// AVX2; as [`pack_b`].
@@ -1079,72 +1102,75 @@ pub(super) unsafe fn pack_b_avx2(
         let plane_ptr = x.as_ptr().add(c * plane);
         let ops = &srcs[tap * nseg..(tap + 1) * nseg];
         // Lane `l` of tile `t` at this row.
-        let at = |t: usize, l: usize| d0.add(t * kc * NR + (l / QC * kc + kk) * QC + l % QC);
+        let at = |t: usize, l: usize| d0.add(t * kc * NR + (l / 8 * kc + kk) * 8 + l % 8);
         for (sg, op) in segs.iter().zip(ops) {
             let (t, lane, len) = (sg.tile as usize, sg.lane as usize, sg.len as usize);
-            // The run's pieces within one column half: lanes i0..i1 of the run.
+            // The run's pieces within one 8-pixel panel: lanes i0..i1 of the
+            // run, lanes o..o + m of the panel.
             let mut i0 = 0;
             while i0 < len {
-                let i1 = len.min(i0 + QC - (lane + i0) % QC);
+                let o = (lane + i0) % 8;
+                let i1 = len.min(i0 + 8 - o);
                 let (d, m) = (at(t, lane + i0), i1 - i0);
                 // The kept lanes are one contiguous range `lo..hi` (padding
                 // only ever cuts a run's ends); only they form addresses.
                 let keep = (op.keep >> i0) & ((1u64 << m) - 1);
+                // Lane 0's address may lie outside the plane; it is only
+                // formed (wrapping), and masked-off lanes are never read.
+                let src = plane_ptr.wrapping_offset(op.off as isize + (i0 * s) as isize);
+                if s == 1 && m == 8 && keep == 0xff {
+                    // The common case: a whole vector, no padding.
+                    _mm256_storeu_ps(d, _mm256_loadu_ps(src));
+                    i0 = i1;
+                    continue;
+                }
                 let (lo, hi) = if keep == 0 {
                     (0, 0)
                 } else {
                     (
-                        keep.trailing_zeros() as i32,
-                        64 - keep.leading_zeros() as i32,
+                        o as i32 + keep.trailing_zeros() as i32,
+                        o as i32 + 64 - keep.leading_zeros() as i32,
                     )
                 };
-                // Lane 0's address may lie outside the plane; it is only
-                // formed (wrapping), and masked-off lanes are never read.
-                let src = plane_ptr.wrapping_offset(op.off as isize + (i0 * s) as isize);
-                if s == 1 && lo == 0 && hi as usize == m && m % 8 == 0 {
-                    // The common case: whole vectors, no padding.
-                    for j in 0..m / 8 {
-                        _mm256_storeu_ps(d.add(8 * j), _mm256_loadu_ps(src.add(8 * j)));
-                    }
-                    i0 = i1;
-                    continue;
-                }
-                for j in 0..m.div_ceil(8) {
-                    let l = _mm256_add_epi32(lanes, _mm256_set1_epi32(8 * j as i32));
-                    let kept = _mm256_and_si256(
-                        _mm256_cmpgt_epi32(l, _mm256_set1_epi32(lo - 1)),
-                        _mm256_cmpgt_epi32(_mm256_set1_epi32(hi), l),
+                // In panel lanes: this piece owns o..o + m, reads lo..hi.
+                let kept = _mm256_and_si256(
+                    _mm256_cmpgt_epi32(lanes, _mm256_set1_epi32(lo - 1)),
+                    _mm256_cmpgt_epi32(_mm256_set1_epi32(hi), lanes),
+                );
+                let src = src.wrapping_sub(o * s);
+                let v = if _mm256_testz_si256(kept, kept) == 1 {
+                    _mm256_setzero_ps()
+                } else if s == 1 {
+                    _mm256_maskload_ps(src, kept)
+                } else {
+                    _mm256_mask_i32gather_ps::<4>(
+                        _mm256_setzero_ps(),
+                        src,
+                        step,
+                        _mm256_castsi256_ps(kept),
+                    )
+                };
+                let row = d.sub(o);
+                let v = if m == 8 {
+                    v
+                } else {
+                    // Blend into the panel row instead of a masked store
+                    // (slow on AMD); the other lanes are other pieces'.
+                    let owned = _mm256_and_si256(
+                        _mm256_cmpgt_epi32(lanes, _mm256_set1_epi32(o as i32 - 1)),
+                        _mm256_cmpgt_epi32(_mm256_set1_epi32((o + m) as i32), lanes),
                     );
-                    let v = if _mm256_testz_si256(kept, kept) == 1 {
-                        _mm256_setzero_ps()
-                    } else if s == 1 {
-                        _mm256_maskload_ps(src.wrapping_add(8 * j), kept)
-                    } else {
-                        _mm256_mask_i32gather_ps::<4>(
-                            _mm256_setzero_ps(),
-                            src.wrapping_add(8 * j * s),
-                            step,
-                            _mm256_castsi256_ps(kept),
-                        )
-                    };
-                    let dj = d.add(8 * j);
-                    if 8 * j + 8 <= m {
-                        _mm256_storeu_ps(dj, v);
-                    } else {
-                        let live = _mm256_cmpgt_epi32(_mm256_set1_epi32(m as i32), l);
-                        _mm256_maskstore_ps(dj, live, v);
-                    }
-                }
+                    _mm256_blendv_ps(_mm256_loadu_ps(row), v, _mm256_castsi256_ps(owned))
+                };
+                _mm256_storeu_ps(row, v);
                 i0 = i1;
             }
         }
         if tail != 0 {
-            // Lanes past the last pixel, in each column half.
-            for h in 0..2 {
-                let lo = tail.max(h * QC);
-                if lo < (h + 1) * QC {
-                    std::ptr::write_bytes(at(last, lo), 0, (h + 1) * QC - lo);
-                }
+            // Lanes past the last pixel.
+            for l0 in (tail / 8 * 8..NR).step_by(8) {
+                let lo = tail.max(l0);
+                std::ptr::write_bytes(at(last, lo), 0, l0 + 8 - lo);
             }
         }
         kx += 1;
@@ -1168,9 +1194,9 @@ const QC: usize = NR / 2;
 /// `MR × NR` tile: two `4 × 24` quarters of 12 ymm accumulators each (16
 /// registers in all; two FMAs per cycle with 4-cycle latency want at least
 /// 8 in flight). `a` holds the block's two `[kc][4]` channel halves (see
-/// [`PackedA::at`]), `b` the three 8-pixel columns of B, each stepping 24
-/// floats per `k` (see [`pack_b_avx2`]); `c` is the half's output and its
-/// row stride, `cols ≤ 24`.
+/// [`PackedA::at`]), `b` the three `[kc][8]` panels of B (see
+/// [`pack_b_avx2`]); `c` is the half's output and its row stride,
+/// `cols ≤ 24`.
 ///
 /// # Safety
 /// AVX2 + FMA; as [`micro`].
@@ -1205,7 +1231,7 @@ unsafe fn micro_avx2(
 }
 
 /// One `4 × 24` quarter of [`micro_avx2`]'s tile: `a` is `[kc][4]`, `b`
-/// three columns of `[kc]` 8-float vectors 24 floats apart. Rows past `rows` are computed (the weights are
+/// three `[kc][8]` panels. Rows past `rows` are computed (the weights are
 /// zero there) but not stored.
 #[allow(clippy::too_many_arguments)]
 #[inline]
@@ -1221,16 +1247,18 @@ unsafe fn quarter_avx2(
     accumulate: bool,
     epi: Option<TileEpi>,
 ) {
-    if accumulate || epi.is_some_and(|e| e.residual.is_some()) {
-        for i in 0..rows {
-            for p in [c.add(i * ldc)].into_iter().chain(
-                epi.and_then(|e| e.residual)
-                    .map(|r| r.add(i * ldc) as *mut f32),
-            ) {
-                let p = p as *const i8;
-                _mm_prefetch(p, _MM_HINT_T0);
-                _mm_prefetch(p.add(4 * 24 - 4), _MM_HINT_T0);
-            }
+    // The output rows are read (accumulation) or at least written: fetch
+    // them, and the residual's, now rather than stall on them after the
+    // loop. Output written once (one K block) otherwise misses on every
+    // line at the store, up to DRAM for layer1's 20 MB maps.
+    for i in 0..rows {
+        for p in [c.add(i * ldc)].into_iter().chain(
+            epi.and_then(|e| e.residual)
+                .map(|r| r.add(i * ldc) as *mut f32),
+        ) {
+            let p = p as *const i8;
+            _mm_prefetch(p, _MM_HINT_T0);
+            _mm_prefetch(p.add(4 * 24 - 4), _MM_HINT_T0);
         }
     }
     let z = _mm256_setzero_ps();
@@ -1274,7 +1302,7 @@ unsafe fn quarter_avx2(
             b2 = inout(reg) b[2] => _,
             k = inout(reg) kc => _,
             sa = const QR * 4,
-            sb = const QC * 4,
+            sb = const 8 * 4,
             inout("ymm0") c0, inout("ymm1") c1, inout("ymm2") c2,
             inout("ymm3") c3, inout("ymm4") c4, inout("ymm5") c5,
             inout("ymm6") c6, inout("ymm7") c7, inout("ymm8") c8,

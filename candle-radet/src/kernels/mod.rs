@@ -14,6 +14,7 @@ mod igemm;
 mod norm;
 mod pool;
 mod resize;
+mod winograd;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -45,8 +46,16 @@ impl Switch {
     pub(crate) const fn new(
         local: &'static std::thread::LocalKey<std::cell::Cell<Option<bool>>>,
     ) -> Self {
+        Self::new_default(local, true)
+    }
+
+    /// A switch that starts `on`.
+    pub(crate) const fn new_default(
+        local: &'static std::thread::LocalKey<std::cell::Cell<Option<bool>>>,
+        on: bool,
+    ) -> Self {
         Self {
-            global: AtomicBool::new(true),
+            global: AtomicBool::new(on),
             local,
         }
     }
@@ -126,13 +135,13 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
 #[doc(hidden)]
 pub use amx::{amx_supported, set_amx, set_amx_kc, set_amx_rows, with_amx};
 #[doc(hidden)]
-pub use conv::set_band_pixels;
+pub use conv::{set_band_pixels, set_winograd, with_winograd};
 pub use conv::{PackedConv, PackedConvSum};
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
 pub use igemm::{
-    set_avx2_rows, set_avx512, set_band_max, set_kc, set_microkernel, set_profile,
-    take_layer_times, with_avx512, with_microkernel,
+    set_avx2_microkernel, set_avx2_rows, set_avx512, set_band_max, set_kc, set_microkernel,
+    set_profile, take_layer_times, with_avx2_microkernel, with_avx512, with_microkernel,
 };
 pub use norm::FusedGroupNorm;
 pub use pool::{max_pool2d, max_pool2d_candle};
