@@ -86,7 +86,6 @@ pub(super) unsafe fn conv_image(
             let wp = 2 * tw + 2;
             let mut row = vec![0f32; wp];
             let mut d = vec![0f32; 16 * tw];
-            let mut v = vec![0f32; 16 * tw];
             for ty in 0..th {
                 for i in 0..4 {
                     let y = (2 * ty + i) as isize - 1;
@@ -101,25 +100,20 @@ pub(super) unsafe fn conv_image(
                         }
                     }
                 }
-                transform_in(&d, &mut v, tw);
-                for xi in 0..P {
-                    // SAFETY: row (ξ, c) of V, tiles of row `ty`; tasks own
-                    // their channel.
-                    unsafe {
-                        std::ptr::copy_nonoverlapping(
-                            v[xi * tw..].as_ptr(),
-                            vp.get().add((xi * ci + c) * t + ty * tw),
-                            tw,
-                        )
-                    };
-                }
+                // SAFETY: rows (ξ, c) of V, tiles of row `ty`: disjoint for
+                // the 16 ξ, and tasks own their channel.
+                let v: [&mut [f32]; P] = std::array::from_fn(|xi| unsafe {
+                    std::slice::from_raw_parts_mut(vp.get().add((xi * ci + c) * t + ty * tw), tw)
+                });
+                transform_in(&d, v, tw);
             }
         });
         with_scratch(2, P * co * t, |m| {
             let mp = SendPtr(m.as_mut_ptr());
-            // The 16 GEMMs, split further by output channels so that both
-            // cores get equal work: M[ξ][Co][tile].
-            let chunks = co.div_ceil(64).max(1);
+            // The 16 GEMMs, split further by output channels only when there
+            // are more threads than GEMMs (each split packs V[ξ] again):
+            // M[ξ][Co][tile].
+            let chunks = rayon::current_num_threads().div_ceil(P).clamp(1, co);
             (0..P * chunks).into_par_iter().for_each(|i| {
                 let (xi, ch) = (i / chunks, i % chunks);
                 let (o0, o1) = (co * ch / chunks, co * (ch + 1) / chunks);
@@ -150,20 +144,14 @@ pub(super) unsafe fn conv_image(
                 let res = epi.residual.map(|r| &r[o * n..(o + 1) * n]);
                 // SAFETY: this task writes channel `o` of the output only.
                 let y = unsafe { std::slice::from_raw_parts_mut(dst.get().add(o * n), n) };
-                let mut mrow = vec![0f32; 16 * tw];
                 let mut yv = vec![0f32; 4 * tw];
                 for ty in 0..th {
-                    for xi in 0..P {
-                        // SAFETY: row (ξ, o) of M, tiles of row `ty`.
-                        let src = unsafe {
-                            std::slice::from_raw_parts(
-                                mp.get().add((xi * co + o) * t + ty * tw),
-                                tw,
-                            )
-                        };
-                        mrow[xi * tw..][..tw].copy_from_slice(src);
-                    }
-                    transform_out(&mrow, &mut yv, tw);
+                    // SAFETY: rows (ξ, o) of M, tiles of row `ty`; complete
+                    // (the GEMMs are done).
+                    let m: [&[f32]; P] = std::array::from_fn(|xi| unsafe {
+                        std::slice::from_raw_parts(mp.get().add((xi * co + o) * t + ty * tw), tw)
+                    });
+                    transform_out(m, &mut yv, tw);
                     for i in 0..2 {
                         let yy = 2 * ty + i;
                         if yy >= h {
@@ -191,9 +179,9 @@ pub(super) unsafe fn conv_image(
 }
 
 /// `V = Bᵀ d B` for `n` tiles at once: `d[(i·4 + j)·n + k]` is element
-/// `(i, j)` of tile `k`'s input, `v` likewise its transform.
+/// `(i, j)` of tile `k`'s input, `v[i·4 + j][k]` that of its transform.
 /// `Bᵀ = [[1, 0, −1, 0], [0, 1, 1, 0], [0, −1, 1, 0], [0, 1, 0, −1]]`.
-fn transform_in(d: &[f32], v: &mut [f32], n: usize) {
+fn transform_in(d: &[f32], mut v: [&mut [f32]; P], n: usize) {
     let e = |i: usize, j: usize| &d[(i * 4 + j) * n..][..n];
     let mut t = vec![0f32; 16 * n];
     // t = Bᵀ d, per column j.
@@ -216,13 +204,11 @@ fn transform_in(d: &[f32], v: &mut [f32], n: usize) {
         }
     }
     // v = t B, per row i.
-    for i in 0..4 {
+    for (i, vi) in v.chunks_exact_mut(4).enumerate() {
         let r = |j: usize| &t[(i * 4 + j) * n..][..n];
         let (r0, r1, r2, r3) = (r(0), r(1), r(2), r(3));
-        let out = &mut v[i * 4 * n..][..4 * n];
-        let (v01, v23) = out.split_at_mut(2 * n);
-        let (v0, v1) = v01.split_at_mut(n);
-        let (v2, v3) = v23.split_at_mut(n);
+        let [v0, v1, v2, v3] = vi else { unreachable!() };
+        let (v0, v1, v2, v3) = (&mut v0[..n], &mut v1[..n], &mut v2[..n], &mut v3[..n]);
         for k in 0..n {
             v0[k] = r0[k] - r2[k];
             v1[k] = r1[k] + r2[k];
@@ -232,10 +218,11 @@ fn transform_in(d: &[f32], v: &mut [f32], n: usize) {
     }
 }
 
-/// `Y = Aᵀ m A` for `n` tiles at once (layout as [`transform_in`]; `y` is
-/// `[2 × 2][n]`). `Aᵀ = [[1, 1, 1, 0], [0, 1, −1, −1]]`.
-fn transform_out(m: &[f32], y: &mut [f32], n: usize) {
-    let e = |i: usize, j: usize| &m[(i * 4 + j) * n..][..n];
+/// `Y = Aᵀ m A` for `n` tiles at once: `m[i·4 + j][k]` is element `(i, j)`
+/// of tile `k`'s products, `y` is `[2 × 2][n]`.
+/// `Aᵀ = [[1, 1, 1, 0], [0, 1, −1, −1]]`.
+fn transform_out(m: [&[f32]; P], y: &mut [f32], n: usize) {
+    let e = |i: usize, j: usize| &m[i * 4 + j][..n];
     // t = Aᵀ m: 2 × 4.
     let mut t = vec![0f32; 8 * n];
     for j in 0..4 {
