@@ -55,10 +55,7 @@ const GROUP: usize = PLANES * TILE;
 /// Fewest output channels a convolution needs to run on AMX.
 pub(crate) const MIN_CO: usize = 32;
 
-thread_local! {
-    static OVERRIDE: Cell<Option<bool>> = const { Cell::new(None) };
-}
-static ENABLED: super::Switch = super::Switch::new(&OVERRIDE);
+switch! { static ENABLED = true; }
 /// Largest `K` per packed block (a multiple of [`KG`]); see [`set_amx_kc`].
 static KC_MAX: AtomicUsize = AtomicUsize::new(256);
 

@@ -1,10 +1,14 @@
 //! A fast CPU 2-D convolution for f32 NCHW tensors, as a candle custom op.
 //!
 //! candle's own `conv2d` gathers patches element by element and reorders
-//! layouts on one thread (~43 GFLOP/s here). This lowers every convolution to
-//! large GEMMs on the `gemm` crate's AVX-512 kernels, with the weights packed
-//! once at load:
+//! layouts on one thread (~43 GFLOP/s here). On x86-64 with AVX-512 every
+//! convolution runs on our microkernels (`igemm`, `amx`). Elsewhere (AVX2
+//! CPUs such as AMD Zen 3, unless the AVX2 microkernel is opted in, and other
+//! architectures) this lowers it to large GEMMs on the `gemm` crate's
+//! kernels, with the weights packed once at load:
 //!
+//! - 3x3, stride 1, padding 1 (8+ channels in and out): Winograd
+//!   F(2×2, 3×3), 16 GEMMs with 4/9 of the multiply-adds (`winograd`).
 //! - 1x1, stride 1: one GEMM `W[Co×Ci] · X[Ci×HW]`, no copy of the input.
 //! - 1x1, stride s: subsample the input, then the same GEMM.
 //! - kxk, stride 1: "shifted GEMM". The input is zero-padded once into
@@ -610,10 +614,7 @@ impl SendPtr {
     }
 }
 
-thread_local! {
-    static WINOGRAD_OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
-}
-static WINOGRAD: super::Switch = super::Switch::new(&WINOGRAD_OVERRIDE);
+switch! { static WINOGRAD = true; }
 
 /// Testing and benchmarking knob: while off, 3x3 stride-1 convolutions on
 /// the `gemm`-crate path (CPUs without AVX-512) are lowered to shifted GEMMs

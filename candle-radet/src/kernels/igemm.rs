@@ -82,10 +82,7 @@ impl Isa {
     }
 }
 
-thread_local! {
-    static OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
-}
-static ENABLED: super::Switch = super::Switch::new(&OVERRIDE);
+switch! { static ENABLED = true; }
 
 /// Testing and benchmarking knob: convolutions packed while this is off use
 /// the `gemm`-crate lowering instead of the microkernel (the path of CPUs
@@ -103,10 +100,7 @@ pub fn with_microkernel<R>(on: bool, f: impl FnOnce() -> R) -> R {
     ENABLED.with(on, f)
 }
 
-thread_local! {
-    static AVX512_OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
-}
-static AVX512: super::Switch = super::Switch::new(&AVX512_OVERRIDE);
+switch! { static AVX512 = true; }
 
 /// Testing and benchmarking knob: while off, convolutions packed on a CPU
 /// with AVX-512 use the AVX2 microkernel (and no AMX), as on a CPU without
@@ -122,10 +116,7 @@ pub fn with_avx512<R>(on: bool, f: impl FnOnce() -> R) -> R {
     AVX512.with(on, f)
 }
 
-thread_local! {
-    static AVX2_OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
-}
-static AVX2: super::Switch = super::Switch::new_default(&AVX2_OVERRIDE, false);
+switch! { static AVX2 = false; }
 
 /// Opts in to the AVX2 microkernel on CPUs without AVX-512 (or with
 /// [`set_avx512`] off); by default (off) they use the `gemm`-crate

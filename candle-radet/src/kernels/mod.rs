@@ -3,8 +3,28 @@
 //! ReLU ([`FusedGroupNorm`]), the stem's padded max pool ([`max_pool2d`]) and
 //! the FPN's nearest upsampling ([`upsample_nearest`]).
 //!
+//! Which convolution runs, chosen per CPU when the weights are packed:
+//! AMX tiles (bf16x6, f32 accuracy) where the CPU and OS allow them, else
+//! the AVX-512 microkernel; on CPUs without AVX-512 (AMD Zen 3 and other
+//! AVX2 parts, and non-x86) the `gemm`-crate lowering with Winograd
+//! F(2×2, 3×3) for the 3x3 convs, or our AVX2 microkernel if opted in.
+//!
 //! The fast paths cover f32 tensors on the CPU; everything else falls back
 //! to candle's own ops, so other devices keep working.
+
+/// `static NAME = on;` declares a [`Switch`] starting `on`, with its own
+/// thread-local override.
+macro_rules! switch {
+    ($(#[$m:meta])* static $name:ident = $on:expr;) => {
+        $(#[$m])*
+        static $name: $crate::kernels::Switch = {
+            thread_local! {
+                static LOCAL: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+            }
+            $crate::kernels::Switch::new(&LOCAL, $on)
+        };
+    };
+}
 
 #[cfg(target_arch = "x86_64")]
 mod amx;
@@ -43,14 +63,8 @@ pub(crate) struct Switch {
 }
 
 impl Switch {
+    /// A switch that starts `on`; see the `switch!` macro.
     pub(crate) const fn new(
-        local: &'static std::thread::LocalKey<std::cell::Cell<Option<bool>>>,
-    ) -> Self {
-        Self::new_default(local, true)
-    }
-
-    /// A switch that starts `on`.
-    pub(crate) const fn new_default(
         local: &'static std::thread::LocalKey<std::cell::Cell<Option<bool>>>,
         on: bool,
     ) -> Self {
