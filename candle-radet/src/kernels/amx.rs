@@ -55,33 +55,28 @@ const GROUP: usize = PLANES * TILE;
 /// Fewest output channels a convolution needs to run on AMX.
 pub(crate) const MIN_CO: usize = 32;
 
-switch! { static ENABLED = true; }
+switch! {
+    static ENABLED = true;
+    /// Testing and benchmarking knob: convolutions packed while this is off
+    /// use the f32 AVX-512 microkernel even where AMX is available. Read
+    /// when a convolution is created. `RADET_NO_AMX=1` in the environment
+    /// turns AMX off for the whole process.
+    pub fn set_amx;
+    /// Runs `f` with AMX switched on or off for the convolutions it creates
+    /// on this thread only (tests compare both paths side by side without
+    /// racing on the process-wide [`set_amx`]). Turning it on cannot add AMX
+    /// to a CPU without it: see [`amx_supported`].
+    pub fn with_amx;
+}
+
 /// Largest `K` per packed block (a multiple of [`KG`]); see [`set_amx_kc`].
 static KC_MAX: AtomicUsize = AtomicUsize::new(256);
-
-/// Testing and benchmarking knob: convolutions packed while this is off use
-/// the f32 AVX-512 microkernel even where AMX is available. Read when a
-/// convolution is created. `RADET_NO_AMX=1` in the environment turns AMX off
-/// for the whole process.
-#[doc(hidden)]
-pub fn set_amx(on: bool) {
-    ENABLED.set(on);
-}
 
 /// Tuning knob for benchmarks: the largest number of `K` rows packed per
 /// block (rounded up to a multiple of 32; default 256). Speed only.
 #[doc(hidden)]
 pub fn set_amx_kc(kc: usize) {
     KC_MAX.store(kc.div_ceil(KG).max(1) * KG, Ordering::Relaxed);
-}
-
-/// Runs `f` with AMX switched on or off for the convolutions it creates on
-/// this thread only (tests compare both paths side by side without racing
-/// on the process-wide [`set_amx`]). Turning it on cannot add AMX to a CPU
-/// without it: see [`amx_supported`].
-#[doc(hidden)]
-pub fn with_amx<R>(on: bool, f: impl FnOnce() -> R) -> R {
-    ENABLED.with(on, f)
 }
 
 /// Whether this CPU and OS can run the AMX kernel and `RADET_NO_AMX` does

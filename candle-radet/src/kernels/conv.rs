@@ -614,20 +614,15 @@ impl SendPtr {
     }
 }
 
-switch! { static WINOGRAD = true; }
-
-/// Testing and benchmarking knob: while off, 3x3 stride-1 convolutions on
-/// the `gemm`-crate path (CPUs without AVX-512) are lowered to shifted GEMMs
-/// instead of Winograd F(2×2, 3×3). Read when a [`PackedConv`] is created.
-#[doc(hidden)]
-pub fn set_winograd(on: bool) {
-    WINOGRAD.set(on);
-}
-
-/// [`set_winograd`] for the convolutions `f` creates on this thread only.
-#[doc(hidden)]
-pub fn with_winograd<R>(on: bool, f: impl FnOnce() -> R) -> R {
-    WINOGRAD.with(on, f)
+switch! {
+    static WINOGRAD = true;
+    /// Testing and benchmarking knob: while off, 3x3 stride-1 convolutions
+    /// on the `gemm`-crate path (CPUs without AVX-512) are lowered to
+    /// shifted GEMMs instead of Winograd F(2×2, 3×3). Read when a
+    /// [`PackedConv`] is created.
+    pub fn set_winograd;
+    /// [`set_winograd`] for the convolutions `f` creates on this thread only.
+    pub fn with_winograd;
 }
 
 /// Target output pixels per band (0: never band); see [`set_band_pixels`].

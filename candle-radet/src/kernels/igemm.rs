@@ -82,58 +82,41 @@ impl Isa {
     }
 }
 
-switch! { static ENABLED = true; }
-
-/// Testing and benchmarking knob: convolutions packed while this is off use
-/// the `gemm`-crate lowering instead of the microkernel (the path of CPUs
-/// without AVX-512). Read when a [`super::PackedConv`] is created.
-#[doc(hidden)]
-pub fn set_microkernel(on: bool) {
-    ENABLED.set(on);
+switch! {
+    static ENABLED = true;
+    /// Testing and benchmarking knob: convolutions packed while this is off
+    /// use the `gemm`-crate lowering instead of the microkernels (the path of
+    /// CPUs without AVX-512). Read when a [`super::PackedConv`] is created.
+    pub fn set_microkernel;
+    /// Runs `f` with the microkernel switched on or off for the convolutions
+    /// it creates on this thread only, so tests can compare paths without
+    /// racing on the process-wide [`set_microkernel`].
+    pub fn with_microkernel;
 }
 
-/// Runs `f` with the microkernel switched on or off for the convolutions it
-/// creates on this thread only, so tests can compare paths without racing
-/// on the process-wide [`set_microkernel`].
-#[doc(hidden)]
-pub fn with_microkernel<R>(on: bool, f: impl FnOnce() -> R) -> R {
-    ENABLED.with(on, f)
+switch! {
+    static AVX512 = true;
+    /// Testing and benchmarking knob: while off, convolutions packed on a
+    /// CPU with AVX-512 take the path of a CPU without it (no AMX; the
+    /// `gemm` lowering, or the AVX2 microkernel if opted in). Read when a
+    /// [`super::PackedConv`] is created.
+    pub fn set_avx512;
+    /// [`set_avx512`] for the convolutions `f` creates on this thread only.
+    pub fn with_avx512;
 }
 
-switch! { static AVX512 = true; }
-
-/// Testing and benchmarking knob: while off, convolutions packed on a CPU
-/// with AVX-512 use the AVX2 microkernel (and no AMX), as on a CPU without
-/// it. Read when a [`super::PackedConv`] is created.
-#[doc(hidden)]
-pub fn set_avx512(on: bool) {
-    AVX512.set(on);
-}
-
-/// [`set_avx512`] for the convolutions `f` creates on this thread only.
-#[doc(hidden)]
-pub fn with_avx512<R>(on: bool, f: impl FnOnce() -> R) -> R {
-    AVX512.with(on, f)
-}
-
-switch! { static AVX2 = false; }
-
-/// Opts in to the AVX2 microkernel on CPUs without AVX-512 (or with
-/// [`set_avx512`] off); by default (off) they use the `gemm`-crate
-/// lowering, which measured as fast or faster on AMD Zen 3: the whole R50
-/// at 640x480 took 1.02–1.06x the `gemm` lowering's time end to end (3
-/// rounds each, several tunings), 1.02–1.03x as the sum of isolated layers.
-/// Read when a [`super::PackedConv`] is created.
-#[doc(hidden)]
-pub fn set_avx2_microkernel(on: bool) {
-    AVX2.set(on);
-}
-
-/// [`set_avx2_microkernel`] for the convolutions `f` creates on this thread
-/// only.
-#[doc(hidden)]
-pub fn with_avx2_microkernel<R>(on: bool, f: impl FnOnce() -> R) -> R {
-    AVX2.with(on, f)
+switch! {
+    static AVX2 = false;
+    /// Opts in to the AVX2 microkernel on CPUs without AVX-512 (or with
+    /// [`set_avx512`] off); by default (off) they use the `gemm`-crate
+    /// lowering, which measured as fast or faster on AMD Zen 3: the whole
+    /// R50 at 640x480 took 1.02–1.06x the `gemm` lowering's time end to end
+    /// (3 rounds each, several tunings), 1.02–1.03x as the sum of isolated
+    /// layers. Read when a [`super::PackedConv`] is created.
+    pub fn set_avx2_microkernel;
+    /// [`set_avx2_microkernel`] for the convolutions `f` creates on this
+    /// thread only.
+    pub fn with_avx2_microkernel;
 }
 
 /// The microkernel new convolutions use: AVX-512F if the CPU has it (detected

@@ -13,7 +13,9 @@
 //! to candle's own ops, so other devices keep working.
 
 /// `static NAME = on;` declares a [`Switch`] starting `on`, with its own
-/// thread-local override.
+/// thread-local override. Followed by `pub fn set_x; pub fn with_x;` (each
+/// with its doc comment), it also declares the hidden process-wide setter
+/// `set_x(on)` and the thread-local `with_x(on, f)` that tests use.
 macro_rules! switch {
     ($(#[$m:meta])* static $name:ident = $on:expr;) => {
         $(#[$m])*
@@ -23,6 +25,21 @@ macro_rules! switch {
             }
             $crate::kernels::Switch::new(&LOCAL, $on)
         };
+    };
+    ($(#[$m:meta])* static $name:ident = $on:expr;
+     $(#[$sm:meta])* pub fn $set:ident;
+     $(#[$wm:meta])* pub fn $with:ident;) => {
+        switch! { $(#[$m])* static $name = $on; }
+        $(#[$sm])*
+        #[doc(hidden)]
+        pub fn $set(on: bool) {
+            $name.set(on);
+        }
+        $(#[$wm])*
+        #[doc(hidden)]
+        pub fn $with<R>(on: bool, f: impl FnOnce() -> R) -> R {
+            $name.with(on, f)
+        }
     };
 }
 
