@@ -351,8 +351,9 @@ impl PackedConv {
                 residual,
                 relu,
             };
-            // SAFETY: the microkernel was chosen at pack time because the CPU
-            // has AVX-512F; `out` holds this image's `Co·Ho·Wo` outputs.
+            // SAFETY: the microkernel was chosen at pack time for an ISA the
+            // CPU has (AVX-512F, or AVX2 + FMA); `out` holds this image's
+            // `Co·Ho·Wo` outputs.
             unsafe { super::igemm::conv_image(&g, a, x, out.get(), epi) };
             return;
         }
@@ -1167,7 +1168,7 @@ impl CustomOp2 for SumOp<'_> {
             relu: self.relu,
         };
         // SAFETY: the fused weights exist only when both convs chose the
-        // microkernel (the CPU has AVX-512F); `conv_parts` writes all
+        // same microkernel (for an ISA the CPU has); `conv_parts` writes all
         // `out_img` elements of its image.
         let out = unsafe {
             per_image_output(b, out_img, |i, dst| {
