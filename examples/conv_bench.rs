@@ -48,9 +48,8 @@ struct Args {
     #[arg(long)]
     band_max: Option<usize>,
 
-    /// Also time the `gemm`-crate lowering (the path of CPUs without
-    /// AVX2 + FMA, and of other architectures), interleaved with the
-    /// microkernel.
+    /// Also time the `gemm`-crate lowering (the default path of CPUs without
+    /// AVX-512, and of other architectures), interleaved with ours.
     #[arg(long)]
     gemm: bool,
 

@@ -351,9 +351,9 @@ fn max_pool_matches_candle_with_neg_inf_padding() {
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn both_lowerings_match_candle() {
-    // On x86-64 with AVX-512 or AVX2 convolutions run on our microkernels;
-    // others (and this switch) use the `gemm`-crate lowering. Both must match candle on the
-    // same awkward shapes, including K split into several blocks (K > 192),
+    // On x86-64 with AVX-512 (or the opt-in AVX2 kernel) convolutions run
+    // on our microkernels; others (and this switch) use the `gemm`-crate
+    // lowering. Both must match candle on the same awkward shapes, including K split into several blocks (K > 192),
     // a last tile of fewer than 48 pixels and fewer than 8 output channels.
     let cases = [
         case(1, 300, 13, 7, 9, (1, 1), 1, 0),

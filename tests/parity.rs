@@ -65,46 +65,48 @@ fn check_features(model: &RadetModel, x: &Tensor, r: &HashMap<String, Tensor>) -
     worst.0
 }
 
-#[test]
-fn features_match_reference_on_reference_input() {
-    let dir = common::tmpdir("parity-features");
-    let det = converted("checkpoint.pth", &dir);
+/// The feature parity of the fixture checkpoint converted and loaded inside
+/// `on_path`, which picks the kernel path with the thread-local switches.
+fn check_features_on(tag: &str, on_path: impl FnOnce(&dyn Fn() -> Detector) -> Detector) {
+    let dir = common::tmpdir(tag);
+    let det = on_path(&|| converted("checkpoint.pth", &dir));
     let r = reference();
     check_features(det.model(), &r["input"], &r);
+}
+
+#[test]
+fn features_match_reference_on_reference_input() {
+    check_features_on("parity-features", |load| load());
 }
 
 /// The same on the f32 AVX-512 microkernel where the default is AMX (on
 /// CPUs without AMX both tests take the same path).
 #[test]
 fn features_match_reference_without_amx() {
-    let dir = common::tmpdir("parity-features-f32");
-    let det = candle_radet::kernels::with_amx(false, || converted("checkpoint.pth", &dir));
-    let r = reference();
-    check_features(det.model(), &r["input"], &r);
+    check_features_on("parity-features-f32", |load| {
+        candle_radet::kernels::with_amx(false, load)
+    });
 }
 
 /// The same on the (opt-in) AVX2 microkernel, also where AVX-512 is
-/// present, and on the `gemm`-crate lowering, the default path of CPUs
-/// without AVX-512.
+/// present.
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn features_match_reference_on_avx2() {
     use candle_radet::kernels::{with_avx2_microkernel, with_avx512};
-    let dir = common::tmpdir("parity-features-avx2");
-    let det = with_avx512(false, || {
-        with_avx2_microkernel(true, || converted("checkpoint.pth", &dir))
+    check_features_on("parity-features-avx2", |load| {
+        with_avx512(false, || with_avx2_microkernel(true, load))
     });
-    let r = reference();
-    check_features(det.model(), &r["input"], &r);
 }
 
+/// The same on the `gemm`-crate lowering (with Winograd for the 3x3 convs),
+/// the default path of CPUs without AVX-512.
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn features_match_reference_on_the_gemm_lowering() {
-    let dir = common::tmpdir("parity-features-gemm");
-    let det = candle_radet::kernels::with_microkernel(false, || converted("checkpoint.pth", &dir));
-    let r = reference();
-    check_features(det.model(), &r["input"], &r);
+    check_features_on("parity-features-gemm", |load| {
+        candle_radet::kernels::with_microkernel(false, load)
+    });
 }
 
 #[test]

@@ -357,25 +357,20 @@ impl PackedConv {
             unsafe { super::igemm::conv_image(&g, a, x, out.get(), epi) };
             return;
         }
-        if p.algo == Algo::Winograd {
-            let epi = super::winograd::Epi {
-                bias: p.bias.as_deref(),
-                residual,
-                relu,
-            };
-            // SAFETY: `out` holds this image's `Co·H·W` outputs (stride 1,
-            // padding 1: `Ho, Wo = H, W`).
-            unsafe {
-                super::winograd::conv_image(&p.w, x, (self.c_in, h, w), self.c_out, out.get(), epi)
-            };
-            return;
-        }
         let epi = Epilogue {
             bias: p.bias.as_deref(),
             residual,
             relu,
             n,
         };
+        if p.algo == Algo::Winograd {
+            // SAFETY: `out` holds this image's `Co·H·W` outputs (stride 1,
+            // padding 1: `Ho, Wo = H, W`).
+            unsafe {
+                super::winograd::conv_image(&p.w, x, (self.c_in, h, w), self.c_out, out.get(), &epi)
+            };
+            return;
+        }
         let threads = rayon::current_num_threads().max(1);
         let band_rows = band_rows(ho, wo, threads);
         let img = Image { x, h, w, ho, wo };
@@ -695,7 +690,7 @@ fn pad_input(x: &[f32], (h, w): (usize, usize), pad: usize, xp: &mut [f32], ci: 
 }
 
 /// Bias, residual add and ReLU after the GEMM, on `[Co × n]` outputs.
-struct Epilogue<'a> {
+pub(super) struct Epilogue<'a> {
     bias: Option<&'a [f32]>,
     residual: Option<&'a [f32]>,
     relu: bool,
@@ -710,7 +705,7 @@ impl Epilogue<'_> {
     /// `dst[i] = relu?(src[i] + bias[c] + residual[c][start + i])`; `src` may
     /// be `dst` itself (`None`).
     #[inline(always)]
-    fn segment(&self, c: usize, start: usize, src: Option<&[f32]>, dst: &mut [f32]) {
+    pub(super) fn segment(&self, c: usize, start: usize, src: Option<&[f32]>, dst: &mut [f32]) {
         let b = self.bias.map_or(0.0, |b| b[c]);
         let len = dst.len();
         let r = self

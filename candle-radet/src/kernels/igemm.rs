@@ -554,25 +554,34 @@ unsafe fn run_item(
     let n = g0.ho * g0.wo;
     let kc_cap = a.isa.kc_cap();
     let n_item = p1 - p0;
-    // What each part packs: its geometry, its B rows and the virtual
-    // pixels of the band, and the tiles of scratch its packing needs.
-    let packs: Vec<(Geom, usize, usize, usize)> = parts
+    let packs: Vec<PartPack> = parts
         .iter()
         .map(|p| {
             let g = p.g;
             if row_shift(a.isa, &g) {
                 // The `1 × kw` im2col of the band's rows plus `kh − 1`; a
                 // 24-pixel quarter reads up to `kh − 1` rows past its start.
-                let g1 = Geom {
-                    kh: 1,
-                    ho: g.ho + g.kh - 1,
-                    ..g
-                };
                 let extra = (g.kh - 1) * g.wo;
                 let reach = n_item.div_ceil(QC) * QC + extra;
-                (g1, g.ci * g.kw, n_item + extra, reach.div_ceil(NR))
+                PartPack {
+                    g: Geom {
+                        kh: 1,
+                        ho: g.ho + g.kh - 1,
+                        ..g
+                    },
+                    k: g.ci * g.kw,
+                    n_pix: n_item + extra,
+                    tiles: reach.div_ceil(NR),
+                    shifts: g.kh,
+                }
             } else {
-                (g, g.ci * g.kh * g.kw, n_item, n_item.div_ceil(NR))
+                PartPack {
+                    g,
+                    k: g.ci * g.kh * g.kw,
+                    n_pix: n_item,
+                    tiles: n_item.div_ceil(NR),
+                    shifts: 1,
+                }
             }
         })
         .collect();
@@ -580,8 +589,7 @@ unsafe fn run_item(
     let mut passes = Vec::new();
     let mut k_off = 0;
     for (pi, p) in parts.iter().enumerate() {
-        let kb_len = packs[pi].1;
-        let shifts = if packs[pi].0.kh == p.g.kh { 1 } else { p.g.kh };
+        let (kb_len, shifts) = (packs[pi].k, packs[pi].shifts);
         let nb = kb_len.div_ceil(kc_cap);
         for kb in 0..nb {
             let (k0, k1) = (kb * kb_len / nb, (kb + 1) * kb_len / nb);
@@ -599,10 +607,10 @@ unsafe fn run_item(
     }
     let kc_max = passes.iter().map(|p| p.k.1 - p.k.0).max().unwrap_or(0);
     let tiles = n_item.div_ceil(NR);
-    let scratch_tiles = packs.iter().map(|p| p.3).max().unwrap_or(0);
+    let scratch_tiles = packs.iter().map(|p| p.tiles).max().unwrap_or(0);
     let segs: Vec<Segments> = packs
         .iter()
-        .map(|&(g, _, n_pix, _)| segments(&g, (p0, p0 + n_pix)))
+        .map(|p| segments(&p.g, (p0, p0 + p.n_pix)))
         .collect();
     // 64-byte aligned micro-panels: 16 spare floats for the alignment.
     let len = scratch_tiles * kc_max * NR;
@@ -613,11 +621,15 @@ unsafe fn run_item(
             let (k0, k1) = pass.k;
             let kc = k1 - k0;
             if pass.pack {
-                let (g, _, n_pix, st) = packs[pass.pi];
-                let (x, dst) = (parts[pass.pi].x, &mut bp[..st * kc * NR]);
+                let pp = &packs[pass.pi];
+                let (x, sg, dst) = (
+                    parts[pass.pi].x,
+                    &segs[pass.pi],
+                    &mut bp[..pp.tiles * kc * NR],
+                );
                 match a.isa {
-                    Isa::Avx512 => pack_b(&g, x, &segs[pass.pi], n_pix, (k0, k1), dst),
-                    Isa::Avx2 => pack_b_avx2(&g, x, &segs[pass.pi], n_pix, (k0, k1), dst),
+                    Isa::Avx512 => pack_b(&pp.g, x, sg, pp.n_pix, (k0, k1), dst),
+                    Isa::Avx2 => pack_b_avx2(&pp.g, x, sg, pp.n_pix, (k0, k1), dst),
                 }
             }
             let (first, last) = (pass_i == 0, pass_i + 1 == passes.len());
@@ -691,6 +703,18 @@ unsafe fn run_item(
     });
 }
 
+/// What one part of a work item packs: the geometry `g` of its im2col (a
+/// `kh = 1` one of `kh − 1` more rows with the row-shift packing), its `k`
+/// rows and `n_pix` (virtual) pixels, the `tiles` of scratch its panels and
+/// their reads need, and the `shifts` (tap rows) each packed block serves.
+struct PartPack {
+    g: Geom,
+    k: usize,
+    n_pix: usize,
+    tiles: usize,
+    shifts: usize,
+}
+
 /// One pass of an item's K loop: rows `k` of part `pi`'s B (packed first
 /// when `pack`), against weight rows from `w0`, read `shift` virtual pixels
 /// further (the row-shift packing's tap rows; 0 otherwise).
@@ -716,8 +740,8 @@ pub fn set_avx2_rows(on: bool) {
 ///
 /// Its `kh` tap rows then read one `1 × kw` im2col panel of the band's
 /// rows plus `kh − 1`, tap row `ky` being `ky · wo` pixels further, which
-/// packs `kh` times less. The shift must keep the 8-lane vectors aligned
-/// within the 24-pixel panels.
+/// packs `kh` times less. The shift must be a whole number of the 8-pixel
+/// panels of [`pack_b_avx2`].
 fn row_shift(isa: Isa, g: &Geom) -> bool {
     isa == Isa::Avx2
         && g.stride == 1
@@ -1107,10 +1131,7 @@ pub(super) unsafe fn pack_b_avx2(
                     )
                 };
                 // In panel lanes: this piece owns o..o + m, reads lo..hi.
-                let kept = _mm256_and_si256(
-                    _mm256_cmpgt_epi32(lanes, _mm256_set1_epi32(lo - 1)),
-                    _mm256_cmpgt_epi32(_mm256_set1_epi32(hi), lanes),
-                );
+                let kept = lane_range(lanes, lo, hi);
                 let src = src.wrapping_sub(o * s);
                 let v = if _mm256_testz_si256(kept, kept) == 1 {
                     _mm256_setzero_ps()
@@ -1130,10 +1151,7 @@ pub(super) unsafe fn pack_b_avx2(
                 } else {
                     // Blend into the panel row instead of a masked store
                     // (slow on AMD); the other lanes are other pieces'.
-                    let owned = _mm256_and_si256(
-                        _mm256_cmpgt_epi32(lanes, _mm256_set1_epi32(o as i32 - 1)),
-                        _mm256_cmpgt_epi32(_mm256_set1_epi32((o + m) as i32), lanes),
-                    );
+                    let owned = lane_range(lanes, o as i32, (o + m) as i32);
                     _mm256_blendv_ps(_mm256_loadu_ps(row), v, _mm256_castsi256_ps(owned))
                 };
                 _mm256_storeu_ps(row, v);
@@ -1157,6 +1175,16 @@ pub(super) unsafe fn pack_b_avx2(
             }
         }
     }
+}
+
+/// All-ones in lanes `lo..hi` of the `0..8` in `lanes`.
+#[inline]
+#[target_feature(enable = "avx2")]
+fn lane_range(lanes: __m256i, lo: i32, hi: i32) -> __m256i {
+    _mm256_and_si256(
+        _mm256_cmpgt_epi32(lanes, _mm256_set1_epi32(lo - 1)),
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(hi), lanes),
+    )
 }
 
 /// Rows (output channels) of one quarter of an AVX2 tile.

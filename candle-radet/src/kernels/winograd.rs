@@ -12,7 +12,7 @@
 
 use rayon::prelude::*;
 
-use super::conv::{sgemm, with_scratch, SendPtr};
+use super::conv::{sgemm, with_scratch, Epilogue, SendPtr};
 
 /// Transform positions per tile.
 const P: usize = 16;
@@ -45,18 +45,10 @@ pub(super) fn transform_weights(oihw: &[f32], co: usize, ci: usize) -> Vec<f32> 
     u
 }
 
-/// What is applied to each output before it is stored.
-#[derive(Clone, Copy)]
-pub(super) struct Epi<'a> {
-    pub bias: Option<&'a [f32]>,
-    /// `[Co × H·W]`, the output's layout.
-    pub residual: Option<&'a [f32]>,
-    pub relu: bool,
-}
-
 /// `out[Co × H·W] = epi(conv3x3(x))` (stride 1, padding 1) for one image
 /// `x` of `[Ci, H, W]`, from weights `u` of [`transform_weights`]. `out` may
-/// be uninitialised: every element is written.
+/// be uninitialised: every element is written. `epi` is applied to each
+/// output row as it is formed.
 ///
 /// # Safety
 /// `out` must hold `co · h · w` elements and not alias `x` or the residual.
@@ -66,7 +58,7 @@ pub(super) unsafe fn conv_image(
     (ci, h, w): (usize, usize, usize),
     co: usize,
     out: *mut f32,
-    epi: Epi,
+    epi: &Epilogue,
 ) {
     let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
     let t = th * tw;
@@ -85,7 +77,7 @@ pub(super) unsafe fn conv_image(
             // zeros right for the last tile.
             let wp = 2 * tw + 2;
             let mut row = vec![0f32; wp];
-            let mut d = vec![0f32; 16 * tw];
+            let (mut d, mut tmp) = (vec![0f32; 16 * tw], vec![0f32; 16 * tw]);
             for ty in 0..th {
                 for i in 0..4 {
                     let y = (2 * ty + i) as isize - 1;
@@ -105,7 +97,7 @@ pub(super) unsafe fn conv_image(
                 let v: [&mut [f32]; P] = std::array::from_fn(|xi| unsafe {
                     std::slice::from_raw_parts_mut(vp.get().add((xi * ci + c) * t + ty * tw), tw)
                 });
-                transform_in(&d, v, tw);
+                transform_in(&d, v, &mut tmp, tw);
             }
         });
         with_scratch(2, P * co * t, |m| {
@@ -140,37 +132,27 @@ pub(super) unsafe fn conv_image(
             let dst = SendPtr(out);
             (0..co).into_par_iter().for_each(|o| {
                 let n = h * w;
-                let b = epi.bias.map_or(0.0, |b| b[o]);
-                let res = epi.residual.map(|r| &r[o * n..(o + 1) * n]);
                 // SAFETY: this task writes channel `o` of the output only.
                 let y = unsafe { std::slice::from_raw_parts_mut(dst.get().add(o * n), n) };
-                let mut yv = vec![0f32; 4 * tw];
+                let (mut yv, mut tmp) = (vec![0f32; 4 * tw], vec![0f32; 8 * tw]);
+                let mut row = vec![0f32; w];
                 for ty in 0..th {
                     // SAFETY: rows (ξ, o) of M, tiles of row `ty`; complete
                     // (the GEMMs are done).
                     let m: [&[f32]; P] = std::array::from_fn(|xi| unsafe {
                         std::slice::from_raw_parts(mp.get().add((xi * co + o) * t + ty * tw), tw)
                     });
-                    transform_out(m, &mut yv, tw);
+                    transform_out(m, &mut yv, &mut tmp, tw);
                     for i in 0..2 {
                         let yy = 2 * ty + i;
                         if yy >= h {
                             break;
                         }
-                        let out_row = &mut y[yy * w..(yy + 1) * w];
-                        let r_row = res.map(|r| &r[yy * w..(yy + 1) * w]);
-                        for (xx, d) in out_row.iter_mut().enumerate() {
-                            let (k, j) = (xx / 2, xx % 2);
-                            let mut v = yv[(i * 2 + j) * tw + k] + b;
-                            if let Some(r) = r_row {
-                                v += r[xx];
-                            }
-                            if epi.relu {
-                                // As the other paths: NaN → 0.
-                                v = if v > 0.0 { v } else { 0.0 };
-                            }
-                            *d = v;
+                        // Columns 2k and 2k + 1 come from tile k's (i, 0), (i, 1).
+                        for (xx, e) in row.iter_mut().enumerate() {
+                            *e = yv[(i * 2 + xx % 2) * tw + xx / 2];
                         }
+                        epi.segment(o, yy * w, Some(&row), &mut y[yy * w..(yy + 1) * w]);
                     }
                 }
             });
@@ -179,11 +161,11 @@ pub(super) unsafe fn conv_image(
 }
 
 /// `V = Bᵀ d B` for `n` tiles at once: `d[(i·4 + j)·n + k]` is element
-/// `(i, j)` of tile `k`'s input, `v[i·4 + j][k]` that of its transform.
+/// `(i, j)` of tile `k`'s input, `v[i·4 + j][k]` that of its transform;
+/// `t` is scratch of `16·n`.
 /// `Bᵀ = [[1, 0, −1, 0], [0, 1, 1, 0], [0, −1, 1, 0], [0, 1, 0, −1]]`.
-fn transform_in(d: &[f32], mut v: [&mut [f32]; P], n: usize) {
+fn transform_in(d: &[f32], mut v: [&mut [f32]; P], t: &mut [f32], n: usize) {
     let e = |i: usize, j: usize| &d[(i * 4 + j) * n..][..n];
-    let mut t = vec![0f32; 16 * n];
     // t = Bᵀ d, per column j.
     for j in 0..4 {
         let (d0, d1, d2, d3) = (e(0, j), e(1, j), e(2, j), e(3, j));
@@ -219,12 +201,11 @@ fn transform_in(d: &[f32], mut v: [&mut [f32]; P], n: usize) {
 }
 
 /// `Y = Aᵀ m A` for `n` tiles at once: `m[i·4 + j][k]` is element `(i, j)`
-/// of tile `k`'s products, `y` is `[2 × 2][n]`.
+/// of tile `k`'s products, `y` is `[2 × 2][n]`; `t` is scratch of `8·n`.
 /// `Aᵀ = [[1, 1, 1, 0], [0, 1, −1, −1]]`.
-fn transform_out(m: [&[f32]; P], y: &mut [f32], n: usize) {
+fn transform_out(m: [&[f32]; P], y: &mut [f32], t: &mut [f32], n: usize) {
     let e = |i: usize, j: usize| &m[i * 4 + j][..n];
     // t = Aᵀ m: 2 × 4.
-    let mut t = vec![0f32; 8 * n];
     for j in 0..4 {
         let (m0, m1, m2, m3) = (e(0, j), e(1, j), e(2, j), e(3, j));
         let (ta, tb) = t.split_at_mut(4 * n);
