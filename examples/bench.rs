@@ -62,9 +62,12 @@ struct Args {
     #[arg(long)]
     avx2_micro: bool,
     /// On the `gemm`-crate path (CPUs without AVX-512), lower 3x3 convs to
-    /// shifted GEMMs instead of Winograd F(2x2, 3x3).
+    /// shifted GEMMs instead of Winograd.
     #[arg(long)]
     no_winograd: bool,
+    /// On the `gemm`-crate path, Winograd F(2x2, 3x3) instead of F(4x4, 3x3).
+    #[arg(long)]
+    winograd_f2: bool,
     /// Tuning: pack the full im2col of stride-1 convs (no row shift), on
     /// AMX and AVX2.
     #[arg(long, hide = true, alias = "amx-no-rows")]
@@ -145,6 +148,7 @@ fn main() -> Result<()> {
         k::set_avx512(!args.no_avx512);
         k::set_avx2_microkernel(args.avx2_micro);
         k::set_winograd(!args.no_winograd);
+        k::set_winograd_f4(!args.winograd_f2);
         k::set_amx_rows(!args.no_rows);
         k::set_avx2_rows(!args.no_rows);
         if let Some(kc) = args.kc {

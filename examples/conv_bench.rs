@@ -84,9 +84,18 @@ struct Args {
     #[arg(long)]
     avx2_micro: bool,
 
-    /// No Winograd F(2x2, 3x3) on the `gemm`-crate path.
+    /// No Winograd on the `gemm`-crate path.
     #[arg(long)]
     no_winograd: bool,
+
+    /// Winograd F(2x2, 3x3) instead of F(4x4, 3x3) on the `gemm`-crate path.
+    #[arg(long)]
+    winograd_f2: bool,
+
+    /// Also time ours with Winograd F(2x2, 3x3), interleaved with the
+    /// default (F(4x4, 3x3)), on the `gemm`-crate path.
+    #[arg(long)]
+    f2: bool,
 
     /// Tuning: no row-shift packing on the AVX2 kernel.
     #[arg(long, hide = true)]
@@ -355,6 +364,7 @@ fn main() -> Result<()> {
     candle_radet::kernels::set_avx512(!args.no_avx512);
     candle_radet::kernels::set_avx2_microkernel(args.avx2_micro);
     candle_radet::kernels::set_winograd(!args.no_winograd);
+    candle_radet::kernels::set_winograd_f4(!args.winograd_f2);
     candle_radet::kernels::set_avx2_rows(!args.no_rows);
     if let Some(kc) = args.kc {
         set_kc(kc);
@@ -391,6 +401,9 @@ fn main() -> Result<()> {
     if let Some(b) = args.band {
         names.push(format!("ours band={b}"));
     }
+    if args.f2 {
+        names.push("ours F2".into());
+    }
     if args.gemm {
         names.push("gemm".into());
     }
@@ -423,6 +436,9 @@ fn main() -> Result<()> {
         let conv_gemm = PackedConv::new(&wt, Some(&b), s.stride, s.k / 2);
         set_microkernel(true);
         let conv_gemm = conv_gemm?;
+        let conv_f2 = candle_radet::kernels::with_winograd_f4(false, || {
+            PackedConv::new(&wt, Some(&b), s.stride, s.k / 2)
+        })?;
         let mut fs: Vec<Box<dyn FnMut() -> Result<()>>> = vec![Box::new(|| {
             conv.forward(&x, true, None)?;
             Ok(())
@@ -434,6 +450,12 @@ fn main() -> Result<()> {
                 let r = conv.forward(x, true, None);
                 set_band_pixels(DEFAULT_BAND);
                 r?;
+                Ok(())
+            }));
+        }
+        if args.f2 {
+            fs.push(Box::new(|| {
+                conv_f2.forward(&x, true, None)?;
                 Ok(())
             }));
         }

@@ -84,17 +84,29 @@ fn check_path(c: &Case, amx: bool) {
 }
 
 /// The `gemm`-crate lowering (no microkernel, so no AMX either), with
-/// Winograd for 3x3 stride-1 padding-1 convs of 8+ channels, and with that
-/// switched off.
+/// Winograd for 3x3 stride-1 padding-1 convs of 8+ channels: F(4x4, 3x3) on
+/// images of 64+ 4x4 tiles with 32+ output channels, else F(2x2, 3x3); then
+/// F(2x2, 3x3) only, then no Winograd.
 #[cfg(target_arch = "x86_64")]
 fn check_lowering(c: &Case) {
-    check_epilogues(c, false, "gemm lowering");
+    use candle_radet::kernels::{with_winograd, with_winograd_f4};
     let wt = Tensor::zeros((c.co, c.ci, c.k.0, c.k.1), DType::F32, &Device::Cpu).unwrap();
-    let conv = PackedConv::new(&wt, None, c.stride, c.pad).unwrap();
+    let tile = |f4: bool| {
+        with_winograd_f4(f4, || {
+            let conv = PackedConv::new(&wt, None, c.stride, c.pad).unwrap();
+            conv.winograd_tile(c.h, c.w)
+        })
+    };
     let winograd = c.k == (3, 3) && c.stride == 1 && c.pad == 1 && c.ci >= 8 && c.co >= 8;
-    assert_eq!(conv.uses_winograd(), winograd);
+    let f4 = winograd && c.co >= 32 && c.h.div_ceil(4) * c.w.div_ceil(4) >= 64;
+    assert_eq!(tile(true), winograd.then_some(if f4 { 4 } else { 2 }));
+    check_epilogues(c, false, "gemm lowering");
     if winograd {
-        candle_radet::kernels::with_winograd(false, || {
+        assert_eq!(tile(false), Some(2));
+        if f4 {
+            with_winograd_f4(false, || check_epilogues(c, false, "gemm lowering, F(2x2)"));
+        }
+        with_winograd(false, || {
             let conv = PackedConv::new(&wt, None, c.stride, c.pad).unwrap();
             assert!(!conv.uses_winograd());
             check_epilogues(c, false, "gemm lowering, shifted GEMMs");
@@ -361,6 +373,12 @@ fn both_lowerings_match_candle() {
         // Winograd F(2x2, 3x3) on this path: odd sizes (partial tiles),
         // 1xN / Nx1 / 1x1 images, batch 2, K split into several blocks.
         case(2, 33, 17, 13, 17, (3, 3), 1, 1),
+        // F(4x4, 3x3): partial tiles both ways, batch 2, 256 channels in
+        // (its rounding grows with the sum's length), and 1xN / Nx1.
+        case(1, 40, 48, 29, 35, (3, 3), 1, 1),
+        case(2, 256, 32, 32, 37, (3, 3), 1, 1),
+        case(1, 24, 40, 1, 1000, (3, 3), 1, 1),
+        case(1, 24, 40, 1001, 1, (3, 3), 1, 1),
         case(1, 16, 40, 1, 7, (3, 3), 1, 1),
         case(1, 20, 24, 6, 1, (3, 3), 1, 1),
         case(1, 8, 8, 1, 1, (3, 3), 1, 1),

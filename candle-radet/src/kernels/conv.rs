@@ -8,7 +8,8 @@
 //! kernels, with the weights packed once at load:
 //!
 //! - 3x3, stride 1, padding 1 (8+ channels in and out): Winograd
-//!   F(2×2, 3×3), 16 GEMMs with 4/9 of the multiply-adds (`winograd`).
+//!   F(4×4, 3×3) on large images (36 GEMMs with 1/4 of the multiply-adds),
+//!   F(2×2, 3×3) on small ones (16 GEMMs, 4/9) (`winograd`).
 //! - 1x1, stride 1: one GEMM `W[Co×Ci] · X[Ci×HW]`, no copy of the input.
 //! - 1x1, stride s: subsample the input, then the same GEMM.
 //! - kxk, stride 1: "shifted GEMM". The input is zero-padded once into
@@ -79,8 +80,8 @@ enum Algo {
     Shifted,
     /// Anything else: im2col + one GEMM.
     Im2col,
-    /// 3x3, stride 1, padding 1: Winograd F(2×2, 3×3), 16 GEMMs with 4/9 of
-    /// the multiply-adds (`winograd.rs`).
+    /// 3x3, stride 1, padding 1: Winograd F(2×2, 3×3) or F(4×4, 3×3), 16
+    /// or 36 GEMMs with 4/9 or 1/4 of the multiply-adds (`winograd.rs`).
     Winograd,
     /// Any shape: implicit GEMM on our own AVX-512 or AVX2 microkernel
     /// (`igemm`).
@@ -103,11 +104,13 @@ impl Algo {
 struct Packed {
     /// `Pointwise`/`Im2col`: `[Co, Ci·kh·kw]` (OIHW order);
     /// `Shifted`: `[kh·kw, Co, Ci]`, one contiguous matrix per tap;
-    /// `Winograd`: `[16, Co, Ci]` (`winograd::transform_weights`);
+    /// `Winograd`: empty (the weights are in `winograd`);
     /// `Micro`: empty (the weights are in `micro`).
     w: Vec<f32>,
     #[cfg(target_arch = "x86_64")]
     micro: Option<super::igemm::PackedA>,
+    /// `Winograd`: the transformed weights per tile size (empty otherwise).
+    winograd: super::winograd::Transformed,
     bias: Option<Vec<f32>>,
     algo: Algo,
 }
@@ -177,9 +180,11 @@ impl PackedConv {
                     }
                     w
                 }
+                // Winograd transforms the weights on first use per tile
+                // size, from `weight`.
                 #[cfg(target_arch = "x86_64")]
                 Algo::Micro(_) => Vec::new(),
-                Algo::Winograd => super::winograd::transform_weights(&oihw, c_out, c_in),
+                Algo::Winograd => Vec::new(),
                 _ => oihw,
             };
             let bias = match bias {
@@ -190,6 +195,7 @@ impl PackedConv {
                 w,
                 #[cfg(target_arch = "x86_64")]
                 micro,
+                winograd: super::winograd::Transformed::new(WINOGRAD_F4.get()),
                 bias,
                 algo,
             })
@@ -219,11 +225,22 @@ impl PackedConv {
         self.bias.as_ref()
     }
 
-    /// Whether the fast path runs this conv as Winograd F(2×2, 3×3). For
-    /// tests and benchmarks.
+    /// Whether the fast path runs this conv as Winograd. For tests and
+    /// benchmarks.
     #[doc(hidden)]
     pub fn uses_winograd(&self) -> bool {
         matches!(&self.packed, Some(p) if p.algo == Algo::Winograd)
+    }
+
+    /// The output tile `m` of the Winograd F(m×m, 3×3) the fast path runs
+    /// this conv with on an `h × w` input (2 or 4), if it uses Winograd. For
+    /// tests and benchmarks.
+    #[doc(hidden)]
+    pub fn winograd_tile(&self, h: usize, w: usize) -> Option<usize> {
+        match &self.packed {
+            Some(p) if p.algo == Algo::Winograd => Some(p.winograd.tile(self.c_out, h, w).m()),
+            _ => None,
+        }
     }
 
     /// Whether the fast path runs this conv on AMX tiles (bf16x6, see
@@ -364,11 +381,14 @@ impl PackedConv {
             n,
         };
         if p.algo == Algo::Winograd {
+            let (tr, shape) = (&p.winograd, (self.c_in, h, w));
+            let oihw = || {
+                let w = self.weight.flatten_all().and_then(|w| w.to_vec1::<f32>());
+                w.expect("a packed weight is a CPU f32 tensor (checked when packed)")
+            };
             // SAFETY: `out` holds this image's `Co·H·W` outputs (stride 1,
             // padding 1: `Ho, Wo = H, W`).
-            unsafe {
-                super::winograd::conv_image(&p.w, x, (self.c_in, h, w), self.c_out, out.get(), &epi)
-            };
+            unsafe { super::winograd::conv_image(tr, oihw, x, shape, self.c_out, out.get(), &epi) };
             return;
         }
         let threads = rayon::current_num_threads().max(1);
@@ -614,11 +634,22 @@ switch! {
     static WINOGRAD = true;
     /// Testing and benchmarking knob: while off, 3x3 stride-1 convolutions
     /// on the `gemm`-crate path (CPUs without AVX-512) are lowered to
-    /// shifted GEMMs instead of Winograd F(2×2, 3×3). Read when a
+    /// shifted GEMMs instead of Winograd. Read when a
     /// [`PackedConv`] is created.
     pub fn set_winograd;
     /// [`set_winograd`] for the convolutions `f` creates on this thread only.
     pub fn with_winograd;
+}
+
+switch! {
+    static WINOGRAD_F4 = true;
+    /// Testing and benchmarking knob: while off, Winograd convolutions use
+    /// F(2×2, 3×3) instead of F(4×4, 3×3). Read when a [`PackedConv`] is
+    /// created.
+    pub fn set_winograd_f4;
+    /// [`set_winograd_f4`] for the convolutions `f` creates on this thread
+    /// only.
+    pub fn with_winograd_f4;
 }
 
 /// Target output pixels per band (0: never band); see [`set_band_pixels`].
@@ -691,10 +722,10 @@ fn pad_input(x: &[f32], (h, w): (usize, usize), pad: usize, xp: &mut [f32], ci: 
 
 /// Bias, residual add and ReLU after the GEMM, on `[Co × n]` outputs.
 pub(super) struct Epilogue<'a> {
-    bias: Option<&'a [f32]>,
-    residual: Option<&'a [f32]>,
-    relu: bool,
-    n: usize,
+    pub(super) bias: Option<&'a [f32]>,
+    pub(super) residual: Option<&'a [f32]>,
+    pub(super) relu: bool,
+    pub(super) n: usize,
 }
 
 impl Epilogue<'_> {

@@ -7,7 +7,8 @@
 //! AMX tiles (bf16x6, f32 accuracy) where the CPU and OS allow them, else
 //! the AVX-512 microkernel; on CPUs without AVX-512 (AMD Zen 3 and other
 //! AVX2 parts, and non-x86) the `gemm`-crate lowering with Winograd
-//! F(2×2, 3×3) for the 3x3 convs, or our AVX2 microkernel if opted in.
+//! F(4×4, 3×3) or F(2×2, 3×3) for the 3x3 convs, or our AVX2 microkernel if
+//! opted in.
 //!
 //! The fast paths cover f32 tensors on the CPU; everything else falls back
 //! to candle's own ops, so other devices keep working.
@@ -166,7 +167,7 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
 #[doc(hidden)]
 pub use amx::{amx_supported, set_amx, set_amx_kc, set_amx_rows, with_amx};
 #[doc(hidden)]
-pub use conv::{set_band_pixels, set_winograd, with_winograd};
+pub use conv::{set_band_pixels, set_winograd, set_winograd_f4, with_winograd, with_winograd_f4};
 pub use conv::{PackedConv, PackedConvSum};
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]

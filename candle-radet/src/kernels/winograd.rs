@@ -1,43 +1,236 @@
-//! Winograd F(2×2, 3×3) convolution for stride-1, padding-1 3x3 convs on the
-//! `gemm`-crate path (CPUs without AVX-512).
+//! Winograd convolution for stride-1, padding-1 3x3 convs on the
+//! `gemm`-crate path (CPUs without AVX-512): F(2×2, 3×3) and F(4×4, 3×3).
 //!
-//! Each 2×2 block of outputs is computed from a 4×4 input tile with 16
-//! products instead of 36: the input tiles are transformed (`V = Bᵀ d B`),
-//! multiplied per transform position `ξ` with the transformed weights
-//! (`M[ξ] = U[ξ] · V[ξ]`, 16 GEMMs of `[Co × Ci] · [Ci × tiles]`), and the
-//! products transformed back (`Y = Aᵀ m A`). The GEMMs hold 4/9 of the direct
-//! convolution's multiply-adds. F(2,3)'s matrices hold only 0, ±1 and ±½, so
-//! the transforms are exact up to f32 rounding of a few additions: the
-//! result differs from the direct convolution by a few ulps of the sums.
+//! Each `m × m` block of outputs is computed from an `a × a` input tile
+//! (`a = m + 2`) with `a²` products instead of `9 m²`: the input tiles are
+//! transformed (`V = Bᵀ d B`), multiplied per transform position `ξ` with
+//! the transformed weights (`M[ξ] = U[ξ] · V[ξ]`, `a²` GEMMs of
+//! `[Co × Ci] · [Ci × tiles]`), and the products transformed back
+//! (`Y = Aᵀ m A`). The GEMMs hold 4/9 (F(2×2)) or 1/4 (F(4×4)) of the
+//! direct convolution's multiply-adds.
+//!
+//! F(2, 3)'s matrices hold only 0, ±1 and ±½, so its result differs from
+//! the direct convolution by a few ulps of the sums. F(4, 3) (points 0, ±1,
+//! ½, −2) scales by up to 8 on the way back, so it rounds more (about
+//! 4e-6 of the largest output at 256 input channels, against 5e-7).
+
+use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
 use super::conv::{sgemm, with_scratch, Epilogue, SendPtr};
 
-/// Transform positions per tile.
-const P: usize = 16;
+/// The output tile size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Tile {
+    /// F(2×2, 3×3): 4×4 input tiles, 16 GEMMs.
+    F2,
+    /// F(4×4, 3×3): 6×6 input tiles, 36 GEMMs with 4/9 of F(2×2)'s
+    /// multiply-adds. Its points are 0, ±1, ½ and −2 (Barabasz et al.,
+    /// "Error analysis and improving the accuracy of Winograd convolution
+    /// for deep neural networks", 2020): the usual 0, ±1, ±2 rounded 2.5x
+    /// worse, 1e-5 of the largest output for 256 input channels in f32.
+    F4,
+}
 
-/// `U[ξ][Co][Ci] = (G g Gᵀ)[ξ]` for every `[3, 3]` kernel `g` of the OIHW
-/// weights, `G = [[1, 0, 0], [½, ½, ½], [½, −½, ½], [0, 0, 1]]`.
-pub(super) fn transform_weights(oihw: &[f32], co: usize, ci: usize) -> Vec<f32> {
-    let mut u = vec![0f32; P * co * ci];
-    let gm = |g: [f32; 3]| {
+impl Tile {
+    /// Outputs per tile side.
+    pub(super) fn m(self) -> usize {
+        match self {
+            Tile::F2 => 2,
+            Tile::F4 => 4,
+        }
+    }
+}
+
+/// One F(m, 3) in one dimension: the three transforms of vectors of
+/// `a = m + 2` (or `m`) elements.
+trait Transform<const M: usize, const A: usize> {
+    /// `G g` for one 3-tap kernel (in f64: the weights are transformed once).
+    fn g(g: [f64; 3]) -> [f64; A];
+    /// `Bᵀ d`.
+    fn bt(d: [f32; A]) -> [f32; A];
+    /// `Aᵀ m`.
+    fn at(m: [f32; A]) -> [f32; M];
+}
+
+/// `dst[·][k] = f(src[·][k])` for `k < n`, eight lanes at a time: all loads
+/// of a block come before its stores, so the loop vectorises although the
+/// slices could alias as far as the compiler knows.
+#[inline(always)]
+fn lanes<const I: usize, const O: usize>(
+    src: [&[f32]; I],
+    dst: [&mut [f32]; O],
+    n: usize,
+    f: impl Fn([f32; I]) -> [f32; O],
+) {
+    const L: usize = 8;
+    let src = src.map(|s| &s[..n]);
+    let dst = dst.map(|s| &mut s[..n]);
+    let mut k = 0;
+    while k + L <= n {
+        let x: [[f32; L]; I] = std::array::from_fn(|i| src[i][k..k + L].try_into().unwrap());
+        let mut y = [[0f32; L]; O];
+        for l in 0..L {
+            let r = f(std::array::from_fn(|i| x[i][l]));
+            for o in 0..O {
+                y[o][l] = r[o];
+            }
+        }
+        for o in 0..O {
+            dst[o][k..k + L].copy_from_slice(&y[o]);
+        }
+        k += L;
+    }
+    for k in k..n {
+        let r = f(std::array::from_fn(|i| src[i][k]));
+        for o in 0..O {
+            dst[o][k] = r[o];
+        }
+    }
+}
+
+struct F2;
+struct F4;
+
+impl Transform<2, 4> for F2 {
+    /// `G = [[1, 0, 0], [½, ½, ½], [½, −½, ½], [0, 0, 1]]`.
+    fn g(g: [f64; 3]) -> [f64; 4] {
         [
             g[0],
             0.5 * (g[0] + g[1] + g[2]),
             0.5 * (g[0] - g[1] + g[2]),
             g[2],
         ]
-    };
+    }
+
+    /// `Bᵀ = [[1, 0, −1, 0], [0, 1, 1, 0], [0, −1, 1, 0], [0, 1, 0, −1]]`.
+    #[inline(always)]
+    fn bt([d0, d1, d2, d3]: [f32; 4]) -> [f32; 4] {
+        [d0 - d2, d1 + d2, d2 - d1, d1 - d3]
+    }
+
+    /// `Aᵀ = [[1, 1, 1, 0], [0, 1, −1, −1]]`.
+    #[inline(always)]
+    fn at([m0, m1, m2, m3]: [f32; 4]) -> [f32; 2] {
+        [m0 + m1 + m2, m1 - m2 - m3]
+    }
+}
+
+impl Transform<4, 6> for F4 {
+    /// `G = [[1, 0, 0], [⅓, ⅓, ⅓], [−⅓, ⅓, −⅓], [−16⁄15, −8⁄15, −4⁄15],
+    /// [1⁄15, −2⁄15, 4⁄15], [0, 0, 1]]`.
+    fn g(g: [f64; 3]) -> [f64; 6] {
+        let (s, d) = (g[0] + g[2], g[1]);
+        [
+            g[0],
+            (s + d) / 3.0,
+            (d - s) / 3.0,
+            -(16.0 * g[0] + 8.0 * g[1] + 4.0 * g[2]) / 15.0,
+            (g[0] - 2.0 * g[1] + 4.0 * g[2]) / 15.0,
+            g[2],
+        ]
+    }
+
+    /// `Bᵀ = [[1, −3⁄2, −2, 3⁄2, 1, 0], [0, −1, ½, 5⁄2, 1, 0],
+    /// [0, 1, −5⁄2, ½, 1, 0], [0, −2, −1, 2, 1, 0], [0, ½, −1, −½, 1, 0],
+    /// [0, 1, −3⁄2, −2, 3⁄2, 1]]`.
+    #[inline(always)]
+    fn bt([d0, d1, d2, d3, d4, d5]: [f32; 6]) -> [f32; 6] {
+        [
+            d0 - 1.5 * d1 - 2.0 * d2 + 1.5 * d3 + d4,
+            0.5 * d2 - d1 + 2.5 * d3 + d4,
+            d1 - 2.5 * d2 + 0.5 * d3 + d4,
+            2.0 * (d3 - d1) - d2 + d4,
+            0.5 * (d1 - d3) - d2 + d4,
+            d1 - 1.5 * d2 - 2.0 * d3 + 1.5 * d4 + d5,
+        ]
+    }
+
+    /// `Aᵀ = [[1, 1, 1, 1, 1, 0], [0, 1, −1, ½, −2, 0], [0, 1, 1, ¼, 4, 0],
+    /// [0, 1, −1, ⅛, −8, 1]]`.
+    #[inline(always)]
+    fn at([m0, m1, m2, m3, m4, m5]: [f32; 6]) -> [f32; 4] {
+        let (s12, d12) = (m1 + m2, m1 - m2);
+        [
+            m0 + s12 + m3 + m4,
+            d12 + 0.5 * m3 - 2.0 * m4,
+            s12 + 0.25 * m3 + 4.0 * m4,
+            d12 + 0.125 * m3 - 8.0 * m4 + m5,
+        ]
+    }
+}
+
+/// F(4×4, 3×3) runs on images of at least this many 4×4 tiles with at least
+/// [`F4_MIN_CO`] output channels; smaller ones run F(2×2, 3×3). Below that,
+/// F(4×4)'s GEMMs are too narrow and its transforms cost more than it saves
+/// (measured with `conv_bench --f2` on the R50 shapes: F(4×4) took 0.79–0.86x
+/// F(2×2)'s time at 30x40 and larger, 1.2–2.2x at 15x20 and smaller, and
+/// 1.06–1.3x with 21 output channels).
+const F4_MIN_TILES: usize = 64;
+/// See [`F4_MIN_TILES`].
+const F4_MIN_CO: usize = 32;
+
+/// One conv's transformed weights, made on first use for each tile size (the
+/// head's convs run on five pyramid levels, large and small).
+#[derive(Debug, Clone, Default)]
+pub(super) struct Transformed {
+    /// Whether F(4×4, 3×3) may be used ([`super::set_winograd_f4`] at pack time).
+    f4: bool,
+    /// `U` for [`Tile::F2`] and [`Tile::F4`].
+    u: [OnceLock<Vec<f32>>; 2],
+}
+
+impl Transformed {
+    pub(super) fn new(f4: bool) -> Self {
+        Self {
+            f4,
+            u: Default::default(),
+        }
+    }
+
+    /// The tile size for an `h × w` image with `co` output channels.
+    pub(super) fn tile(&self, co: usize, h: usize, w: usize) -> Tile {
+        if self.f4 && co >= F4_MIN_CO && h.div_ceil(4) * w.div_ceil(4) >= F4_MIN_TILES {
+            Tile::F4
+        } else {
+            Tile::F2
+        }
+    }
+
+    /// `U` for `tile` from the OIHW weights (asked for on first use only).
+    fn u(&self, tile: Tile, oihw: impl FnOnce() -> Vec<f32>, co: usize, ci: usize) -> &[f32] {
+        self.u[tile as usize].get_or_init(|| transform_weights(tile, &oihw(), co, ci))
+    }
+}
+
+/// `U[ξ][Co][Ci] = (G g Gᵀ)[ξ]` for every `[3, 3]` kernel `g` of the OIHW
+/// weights.
+fn transform_weights(tile: Tile, oihw: &[f32], co: usize, ci: usize) -> Vec<f32> {
+    match tile {
+        Tile::F2 => weights::<F2, 2, 4>(oihw, co, ci),
+        Tile::F4 => weights::<F4, 4, 6>(oihw, co, ci),
+    }
+}
+
+fn weights<T: Transform<M, A>, const M: usize, const A: usize>(
+    oihw: &[f32],
+    co: usize,
+    ci: usize,
+) -> Vec<f32> {
+    let mut u = vec![0f32; A * A * co * ci];
     for o in 0..co {
         for c in 0..ci {
-            let g = &oihw[(o * ci + c) * 9..][..9];
-            // G g: 4 rows of 3, then (G g) Gᵀ: 4 × 4.
-            let cols: [[f32; 4]; 3] = std::array::from_fn(|j| gm([g[j], g[3 + j], g[6 + j]]));
-            for i in 0..4 {
-                let row = gm([cols[0][i], cols[1][i], cols[2][i]]);
+            let g: Vec<f64> = oihw[(o * ci + c) * 9..][..9]
+                .iter()
+                .map(|&v| v as f64)
+                .collect();
+            // G g per kernel column j, then (G g) Gᵀ per row i.
+            let cols: [[f64; A]; 3] = std::array::from_fn(|j| T::g([g[j], g[3 + j], g[6 + j]]));
+            for i in 0..A {
+                let row = T::g([cols[0][i], cols[1][i], cols[2][i]]);
                 for (j, &v) in row.iter().enumerate() {
-                    u[((i * 4 + j) * co + o) * ci + c] = v;
+                    u[((i * A + j) * co + o) * ci + c] = v as f32;
                 }
             }
         }
@@ -46,13 +239,38 @@ pub(super) fn transform_weights(oihw: &[f32], co: usize, ci: usize) -> Vec<f32> 
 }
 
 /// `out[Co × H·W] = epi(conv3x3(x))` (stride 1, padding 1) for one image
-/// `x` of `[Ci, H, W]`, from weights `u` of [`transform_weights`]. `out` may
-/// be uninitialised: every element is written. `epi` is applied to each
-/// output row as it is formed.
+/// `x` of `[Ci, H, W]` and the OIHW weights `oihw()`, on the tile size
+/// [`Transformed::tile`] picks (its weights transformed on first use).
+/// `out` may be uninitialised: every element is written. `epi` is applied
+/// to each output row as it is formed.
 ///
 /// # Safety
 /// `out` must hold `co · h · w` elements and not alias `x` or the residual.
 pub(super) unsafe fn conv_image(
+    tr: &Transformed,
+    oihw: impl FnOnce() -> Vec<f32>,
+    x: &[f32],
+    shape: (usize, usize, usize),
+    co: usize,
+    out: *mut f32,
+    epi: &Epilogue,
+) {
+    let tile = tr.tile(co, shape.1, shape.2);
+    let u = tr.u(tile, oihw, co, shape.0);
+    // SAFETY: the caller's promise.
+    unsafe {
+        match tile {
+            Tile::F2 => conv::<F2, 2, 4>(u, x, shape, co, out, epi),
+            Tile::F4 => conv::<F4, 4, 6>(u, x, shape, co, out, epi),
+        }
+    }
+}
+
+/// [`conv_image`] for one F(M, 3), `A = M + 2`.
+///
+/// # Safety
+/// As [`conv_image`].
+unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     u: &[f32],
     x: &[f32],
     (ci, h, w): (usize, usize, usize),
@@ -60,53 +278,44 @@ pub(super) unsafe fn conv_image(
     out: *mut f32,
     epi: &Epilogue,
 ) {
-    let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
-    let t = th * tw;
+    let p = A * A;
+    let g = Grid {
+        h,
+        w,
+        th: h.div_ceil(M),
+        tw: w.div_ceil(M),
+    };
+    let t = g.th * g.tw;
     if t == 0 || co == 0 {
         return;
     }
-    with_scratch(0, P * ci * t, |v| {
+    let avx2 = has_avx2();
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = avx2;
+    with_scratch(0, p * ci * t, |v| {
         let vp = SendPtr(v.as_mut_ptr());
-        // Input transform, one channel per task: V[ξ][c][tile]. Per tile
-        // row, the 16 tile elements of all `tw` tiles are gathered into
-        // contiguous arrays first, so the transform is elementwise over
-        // tiles (vectorised) and each V row is written as one run.
+        // Input transform, one channel per task: V[ξ][c][tile].
         (0..ci).into_par_iter().for_each(|c| {
             let plane = &x[c * h * w..(c + 1) * h * w];
-            // Row `y` of the plane padded by one column left and enough
-            // zeros right for the last tile.
-            let wp = 2 * tw + 2;
-            let mut row = vec![0f32; wp];
-            let (mut d, mut tmp) = (vec![0f32; 16 * tw], vec![0f32; 16 * tw]);
-            for ty in 0..th {
-                for i in 0..4 {
-                    let y = (2 * ty + i) as isize - 1;
-                    row.fill(0.0);
-                    if y >= 0 && (y as usize) < h {
-                        row[1..1 + w].copy_from_slice(&plane[y as usize * w..][..w]);
-                    }
-                    for j in 0..4 {
-                        let dst = &mut d[(i * 4 + j) * tw..][..tw];
-                        for (k, e) in dst.iter_mut().enumerate() {
-                            *e = row[2 * k + j];
-                        }
-                    }
-                }
-                // SAFETY: rows (ξ, c) of V, tiles of row `ty`: disjoint for
-                // the 16 ξ, and tasks own their channel.
-                let v: [&mut [f32]; P] = std::array::from_fn(|xi| unsafe {
-                    std::slice::from_raw_parts_mut(vp.get().add((xi * ci + c) * t + ty * tw), tw)
-                });
-                transform_in(&d, v, &mut tmp, tw);
+            // SAFETY: rows (ξ, c) of V, tiles of row `ty`: disjoint for
+            // the A² ξ, and tasks own their channel.
+            let vrow = |xi: usize, ty: usize| unsafe {
+                std::slice::from_raw_parts_mut(vp.get().add((xi * ci + c) * t + ty * g.tw), g.tw)
+            };
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the CPU has AVX2.
+                return unsafe { input_plane_avx2::<T, M, A>(plane, &g, vrow) };
             }
+            input_plane::<T, M, A>(plane, &g, vrow)
         });
-        with_scratch(2, P * co * t, |m| {
+        with_scratch(2, p * co * t, |m| {
             let mp = SendPtr(m.as_mut_ptr());
-            // The 16 GEMMs, split further by output channels only when there
+            // The A² GEMMs, split further by output channels only when there
             // are more threads than GEMMs (each split packs V[ξ] again):
             // M[ξ][Co][tile].
-            let chunks = rayon::current_num_threads().div_ceil(P).clamp(1, co);
-            (0..P * chunks).into_par_iter().for_each(|i| {
+            let chunks = rayon::current_num_threads().div_ceil(p).clamp(1, co);
+            (0..p * chunks).into_par_iter().for_each(|i| {
                 let (xi, ch) = (i / chunks, i % chunks);
                 let (o0, o1) = (co * ch / chunks, co * (ch + 1) / chunks);
                 // SAFETY: U[ξ], V[ξ] and rows o0..o1 of M[ξ] lie within their
@@ -127,101 +336,287 @@ pub(super) unsafe fn conv_image(
                     )
                 };
             });
-            // Output transform and epilogue, one channel per task, a row of
-            // tiles at a time (elementwise over tiles, as the input's).
+            // Output transform and epilogue, one channel per task.
             let dst = SendPtr(out);
             (0..co).into_par_iter().for_each(|o| {
                 let n = h * w;
                 // SAFETY: this task writes channel `o` of the output only.
                 let y = unsafe { std::slice::from_raw_parts_mut(dst.get().add(o * n), n) };
-                let (mut yv, mut tmp) = (vec![0f32; 4 * tw], vec![0f32; 8 * tw]);
-                let mut row = vec![0f32; w];
-                for ty in 0..th {
-                    // SAFETY: rows (ξ, o) of M, tiles of row `ty`; complete
-                    // (the GEMMs are done).
-                    let m: [&[f32]; P] = std::array::from_fn(|xi| unsafe {
-                        std::slice::from_raw_parts(mp.get().add((xi * co + o) * t + ty * tw), tw)
-                    });
-                    transform_out(m, &mut yv, &mut tmp, tw);
-                    for i in 0..2 {
-                        let yy = 2 * ty + i;
-                        if yy >= h {
-                            break;
-                        }
-                        // Columns 2k and 2k + 1 come from tile k's (i, 0), (i, 1).
-                        for (xx, e) in row.iter_mut().enumerate() {
-                            *e = yv[(i * 2 + xx % 2) * tw + xx / 2];
-                        }
-                        epi.segment(o, yy * w, Some(&row), &mut y[yy * w..(yy + 1) * w]);
-                    }
+                // SAFETY: rows (ξ, o) of M, tiles of row `ty`; complete (the
+                // GEMMs are done).
+                let mrow = |xi: usize, ty: usize| unsafe {
+                    std::slice::from_raw_parts(mp.get().add((xi * co + o) * t + ty * g.tw), g.tw)
+                };
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY: the CPU has AVX2.
+                    return unsafe { output_plane_avx2::<T, M, A>(mrow, &g, o, epi, y) };
                 }
+                output_plane::<T, M, A>(mrow, &g, o, epi, y)
             });
         });
     });
 }
 
-/// `V = Bᵀ d B` for `n` tiles at once: `d[(i·4 + j)·n + k]` is element
-/// `(i, j)` of tile `k`'s input, `v[i·4 + j][k]` that of its transform;
-/// `t` is scratch of `16·n`.
-/// `Bᵀ = [[1, 0, −1, 0], [0, 1, 1, 0], [0, −1, 1, 0], [0, 1, 0, −1]]`.
-fn transform_in(d: &[f32], mut v: [&mut [f32]; P], t: &mut [f32], n: usize) {
-    let e = |i: usize, j: usize| &d[(i * 4 + j) * n..][..n];
-    // t = Bᵀ d, per column j.
-    for j in 0..4 {
-        let (d0, d1, d2, d3) = (e(0, j), e(1, j), e(2, j), e(3, j));
-        let (t01, t23) = t.split_at_mut(8 * n);
-        let (t0, t1) = t01.split_at_mut(4 * n);
-        let (t2, t3) = t23.split_at_mut(4 * n);
-        let (t0, t1, t2, t3) = (
-            &mut t0[j * n..][..n],
-            &mut t1[j * n..][..n],
-            &mut t2[j * n..][..n],
-            &mut t3[j * n..][..n],
-        );
-        for k in 0..n {
-            t0[k] = d0[k] - d2[k];
-            t1[k] = d1[k] + d2[k];
-            t2[k] = d2[k] - d1[k];
-            t3[k] = d1[k] - d3[k];
+/// An image of `h × w` in `th × tw` tiles.
+struct Grid {
+    h: usize,
+    w: usize,
+    th: usize,
+    tw: usize,
+}
+
+/// Whether the transforms may use AVX2 (they are elementwise over tiles: 8
+/// lanes instead of SSE's 4).
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// [`input_plane`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn input_plane_avx2<'a, T: Transform<M, A>, const M: usize, const A: usize>(
+    plane: &[f32],
+    g: &Grid,
+    vrow: impl FnMut(usize, usize) -> &'a mut [f32],
+) {
+    input_plane::<T, M, A>(plane, g, vrow)
+}
+
+/// [`output_plane`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn output_plane_avx2<'a, T: Transform<M, A>, const M: usize, const A: usize>(
+    mrow: impl Fn(usize, usize) -> &'a [f32],
+    g: &Grid,
+    o: usize,
+    epi: &Epilogue,
+    y: &mut [f32],
+) {
+    output_plane::<T, M, A>(mrow, g, o, epi, y)
+}
+
+/// `V = Bᵀ d B` for every tile of one input channel: `vrow(ξ, ty)` is row
+/// `ty`'s tiles of position `ξ`.
+///
+/// Per tile row, the A padded input rows are transformed vertically first
+/// (contiguous, over the whole row), then split into their M column phases:
+/// element `j < M` of tile `k` is phase `j` at `k`, and element `M + j` is
+/// phase `j` at `k + 1` (tiles overlap by two columns). The horizontal
+/// transform then reads the phases as `tw`-long runs.
+#[inline(always)]
+fn input_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
+    plane: &[f32],
+    g: &Grid,
+    mut vrow: impl FnMut(usize, usize) -> &'a mut [f32],
+) {
+    let (h, w, tw) = (g.h, g.w, g.tw);
+    // Rows padded by one column left and zeros right, a whole number of
+    // phases long (the last tile reads up to column M·tw + 1).
+    let wp = M * (tw + 1);
+    let n = tw + 1;
+    let mut rows = vec![0f32; A * wp];
+    let mut vert = vec![0f32; A * wp];
+    let mut ph = vec![0f32; M * n];
+    for ty in 0..g.th {
+        // As in `output_plane`: the next tile row's short runs of V.
+        if ty + 1 < g.th {
+            for xi in 0..A * A {
+                prefetch(vrow(xi, ty + 1));
+            }
         }
-    }
-    // v = t B, per row i.
-    for (i, vi) in v.chunks_exact_mut(4).enumerate() {
-        let r = |j: usize| &t[(i * 4 + j) * n..][..n];
-        let (r0, r1, r2, r3) = (r(0), r(1), r(2), r(3));
-        let [v0, v1, v2, v3] = vi else { unreachable!() };
-        let (v0, v1, v2, v3) = (&mut v0[..n], &mut v1[..n], &mut v2[..n], &mut v3[..n]);
-        for k in 0..n {
-            v0[k] = r0[k] - r2[k];
-            v1[k] = r1[k] + r2[k];
-            v2[k] = r2[k] - r1[k];
-            v3[k] = r1[k] - r3[k];
+        for (i, r) in rows.chunks_exact_mut(wp).enumerate() {
+            let y = (M * ty + i) as isize - 1;
+            r.fill(0.0);
+            if y >= 0 && (y as usize) < h {
+                r[1..1 + w].copy_from_slice(&plane[y as usize * w..][..w]);
+            }
+        }
+        {
+            let mut src = rows.chunks_exact(wp);
+            let mut dst = vert.chunks_exact_mut(wp);
+            lanes(
+                std::array::from_fn(|_| src.next().unwrap()),
+                std::array::from_fn(|_| dst.next().unwrap()),
+                wp,
+                T::bt,
+            );
+        }
+        for (i, vi) in vert.chunks_exact(wp).enumerate() {
+            {
+                let mut phases = ph.chunks_exact_mut(n);
+                let phases: [&mut [f32]; M] = std::array::from_fn(|_| phases.next().unwrap());
+                // Eight tiles at a time as a fixed-size transpose (shuffles).
+                const L: usize = 8;
+                let mut blocks = vi.chunks_exact(M * L);
+                let mut k = 0;
+                for e in &mut blocks {
+                    let t: [[f32; L]; M] =
+                        std::array::from_fn(|j| std::array::from_fn(|l| e[l * M + j]));
+                    for j in 0..M {
+                        phases[j][k..k + L].copy_from_slice(&t[j]);
+                    }
+                    k += L;
+                }
+                for (k, e) in (k..).zip(blocks.remainder().chunks_exact(M)) {
+                    for j in 0..M {
+                        phases[j][k] = e[j];
+                    }
+                }
+            }
+            let src: [&[f32]; A] = std::array::from_fn(|j| {
+                let (phase, k0) = if j < M { (j, 0) } else { (j - M, 1) };
+                &ph[phase * n + k0..][..tw]
+            });
+            lanes(src, std::array::from_fn(|j| vrow(i * A + j, ty)), tw, T::bt);
         }
     }
 }
 
-/// `Y = Aᵀ m A` for `n` tiles at once: `m[i·4 + j][k]` is element `(i, j)`
-/// of tile `k`'s products, `y` is `[2 × 2][n]`; `t` is scratch of `8·n`.
-/// `Aᵀ = [[1, 1, 1, 0], [0, 1, −1, −1]]`.
-fn transform_out(m: [&[f32]; P], y: &mut [f32], t: &mut [f32], n: usize) {
-    let e = |i: usize, j: usize| &m[i * 4 + j][..n];
-    // t = Aᵀ m: 2 × 4.
-    for j in 0..4 {
-        let (m0, m1, m2, m3) = (e(0, j), e(1, j), e(2, j), e(3, j));
-        let (ta, tb) = t.split_at_mut(4 * n);
-        let (ta, tb) = (&mut ta[j * n..][..n], &mut tb[j * n..][..n]);
-        for k in 0..n {
-            ta[k] = m0[k] + m1[k] + m2[k];
-            tb[k] = m1[k] - m2[k] - m3[k];
+/// Asks for the cache lines of `s` (a hint; no-op off x86-64).
+#[inline(always)]
+fn prefetch(s: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let (p, bytes) = (s.as_ptr() as *const i8, std::mem::size_of_val(s));
+        // Every line from the first byte to the last.
+        let mut o = 0;
+        while o < bytes {
+            // SAFETY: a prefetch does not fault.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(o)) };
+            o += 64;
+        }
+        if bytes > 0 {
+            // SAFETY: as above.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(bytes - 1)) };
         }
     }
-    for i in 0..2 {
-        let r = |j: usize| &t[(i * 4 + j) * n..][..n];
-        let (r0, r1, r2, r3) = (r(0), r(1), r(2), r(3));
-        let (ya, yb) = y[i * 2 * n..][..2 * n].split_at_mut(n);
-        for k in 0..n {
-            ya[k] = r0[k] + r1[k] + r2[k];
-            yb[k] = r1[k] - r2[k] - r3[k];
+}
+
+/// `Y = Aᵀ m A` for every tile of one output channel `o` (`mrow(ξ, ty)` is
+/// row `ty`'s products of position `ξ`), through the epilogue into `y`
+/// (`[H × W]`).
+#[inline(always)]
+fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
+    mrow: impl Fn(usize, usize) -> &'a [f32],
+    g: &Grid,
+    o: usize,
+    epi: &Epilogue,
+    y: &mut [f32],
+) {
+    let (h, w, tw) = (g.h, g.w, g.tw);
+    let mut vert = vec![0f32; M * A * tw];
+    let mut yv = vec![0f32; M * M * tw];
+    let mut row = vec![0f32; w];
+    for ty in 0..g.th {
+        // The A² rows of products are short runs (`tw` values) of A² streams,
+        // too short for the hardware prefetcher: fetch the next tile row's
+        // while this one is transformed.
+        if ty + 1 < g.th {
+            for xi in 0..A * A {
+                prefetch(mrow(xi, ty + 1));
+            }
+        }
+        // vert = Aᵀ m: M × A, per column j (rows r·A + j).
+        for j in 0..A {
+            let mut dst = vert.chunks_exact_mut(tw).skip(j).step_by(A);
+            lanes(
+                std::array::from_fn(|i| mrow(i * A + j, ty)),
+                std::array::from_fn(|_| dst.next().unwrap()),
+                tw,
+                T::at,
+            );
+        }
+        for r in 0..M {
+            let yy = M * ty + r;
+            if yy >= h {
+                break;
+            }
+            // yv = vert A, per row r: M columns of `tw` tiles.
+            let mut src = vert[r * A * tw..(r + 1) * A * tw].chunks_exact(tw);
+            let mut dst = yv.chunks_exact_mut(tw);
+            let dst: [&mut [f32]; M] = std::array::from_fn(|_| dst.next().unwrap());
+            lanes(std::array::from_fn(|_| src.next().unwrap()), dst, tw, T::at);
+            // Column M·k + c comes from tile k's column c.
+            for (k, e) in row.chunks_mut(M).enumerate() {
+                for (c, e) in e.iter_mut().enumerate() {
+                    *e = yv[c * tw + k];
+                }
+            }
+            epi.segment(o, yy * w, Some(&row), &mut y[yy * w..(yy + 1) * w]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Direct 3x3 correlation of one channel at `(y, x)` with zero padding 1.
+    fn direct(x: &[f32], h: usize, w: usize, g: &[f32], y: usize, xx: usize) -> f64 {
+        let mut s = 0f64;
+        for ky in 0..3 {
+            for kx in 0..3 {
+                let (iy, ix) = (y as isize + ky as isize - 1, xx as isize + kx as isize - 1);
+                if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                    s += (x[iy as usize * w + ix as usize] * g[ky * 3 + kx]) as f64;
+                }
+            }
+        }
+        s
+    }
+
+    #[test]
+    fn both_tiles_compute_the_convolution() {
+        // Small integers: every intermediate is exact in f32 for F(2, 3); F(4, 3)'s
+        // ⅙ and 1⁄24 are not, so it is compared within rounding.
+        let (ci, co, h, w) = (9, 10, 7, 11);
+        let x: Vec<f32> = (0..ci * h * w)
+            .map(|i| ((i * 7 % 11) as f32) - 5.0)
+            .collect();
+        let g: Vec<f32> = (0..co * ci * 9)
+            .map(|i| ((i * 5 % 7) as f32) - 3.0)
+            .collect();
+        let epi = Epilogue {
+            bias: None,
+            residual: None,
+            relu: false,
+            n: h * w,
+        };
+        for tile in [Tile::F2, Tile::F4] {
+            let u = transform_weights(tile, &g, co, ci);
+            let mut out = vec![f32::NAN; co * h * w];
+            // SAFETY: `out` holds co·h·w elements.
+            unsafe {
+                match tile {
+                    Tile::F2 => conv::<F2, 2, 4>(&u, &x, (ci, h, w), co, out.as_mut_ptr(), &epi),
+                    Tile::F4 => conv::<F4, 4, 6>(&u, &x, (ci, h, w), co, out.as_mut_ptr(), &epi),
+                }
+            };
+            for o in 0..co {
+                for y in 0..h {
+                    for xx in 0..w {
+                        let want: f64 = (0..ci)
+                            .map(|c| direct(&x[c * h * w..], h, w, &g[(o * ci + c) * 9..], y, xx))
+                            .sum();
+                        let got = out[(o * h + y) * w + xx] as f64;
+                        assert!(
+                            (got - want).abs() <= 1e-3,
+                            "{tile:?} {o} {y} {xx}: {got} {want}"
+                        );
+                    }
+                }
+            }
         }
     }
 }
