@@ -547,8 +547,22 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
             let mut dst = yv.chunks_exact_mut(tw);
             let dst: [&mut [f32]; M] = std::array::from_fn(|_| dst.next().unwrap());
             lanes(std::array::from_fn(|_| src.next().unwrap()), dst, tw, T::at);
-            // Column M·k + c comes from tile k's column c.
-            for (k, e) in row.chunks_mut(M).enumerate() {
+            // Column M·k + c comes from tile k's column c: eight tiles at a
+            // time as a fixed-size transpose, then the rest.
+            const L: usize = 8;
+            let mut k = 0;
+            let mut blocks = row.chunks_exact_mut(M * L);
+            for e in &mut blocks {
+                let t: [[f32; L]; M] =
+                    std::array::from_fn(|c| yv[c * tw + k..][..L].try_into().unwrap());
+                for (l, e) in e.chunks_exact_mut(M).enumerate() {
+                    for c in 0..M {
+                        e[c] = t[c][l];
+                    }
+                }
+                k += L;
+            }
+            for (k, e) in (k..).zip(blocks.into_remainder().chunks_mut(M)) {
                 for (c, e) in e.iter_mut().enumerate() {
                     *e = yv[c * tw + k];
                 }
