@@ -279,28 +279,35 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     epi: &Epilogue,
 ) {
     let p = A * A;
-    let g = Grid {
-        h,
-        w,
-        th: h.div_ceil(M),
-        tw: w.div_ceil(M),
+    let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
+    // Rows of at least one vector are padded to whole vectors; shorter
+    // ones (pyramid levels of 4x5 and 8x10) ran faster unpadded.
+    let tv = if tw >= LANES {
+        tw.next_multiple_of(LANES)
+    } else {
+        tw
     };
-    let t = g.th * g.tw;
+    let g = Grid { h, w, th, tv };
+    let t = th * tw;
     if t == 0 || co == 0 {
         return;
     }
+    // Rows of V and M hold `t` tiles and `tv − tw` of padding, so that the
+    // last tile row's vector blocks stay inside.
+    let ts = t + tv - tw;
     let avx2 = has_avx2();
     #[cfg(not(target_arch = "x86_64"))]
     let _ = avx2;
-    with_scratch(0, p * ci * t, |v| {
+    with_scratch(0, p * ci * ts, |v| {
         let vp = SendPtr(v.as_mut_ptr());
         // Input transform, one channel per task: V[ξ][c][tile].
         (0..ci).into_par_iter().for_each(|c| {
             let plane = &x[c * h * w..(c + 1) * h * w];
-            // SAFETY: rows (ξ, c) of V, tiles of row `ty`: disjoint for
-            // the A² ξ, and tasks own their channel.
+            // SAFETY: rows (ξ, c) of V from tile row `ty`, `tv` tiles: within
+            // the row and its padding; the tasks own their channel, and
+            // `input_plane` uses one such slice at a time.
             let vrow = |xi: usize, ty: usize| unsafe {
-                std::slice::from_raw_parts_mut(vp.get().add((xi * ci + c) * t + ty * g.tw), g.tw)
+                std::slice::from_raw_parts_mut(vp.get().add((xi * ci + c) * ts + ty * tw), tv)
             };
             #[cfg(target_arch = "x86_64")]
             if avx2 {
@@ -309,7 +316,7 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
             }
             input_plane::<T, M, A>(plane, &g, vrow)
         });
-        with_scratch(2, p * co * t, |m| {
+        with_scratch(2, p * co * ts, |m| {
             let mp = SendPtr(m.as_mut_ptr());
             // The A² GEMMs, split further by output channels only when there
             // are more threads than GEMMs (each split packs V[ξ] again):
@@ -325,14 +332,14 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
                         o1 - o0,
                         t,
                         ci,
-                        mp.get().add((xi * co + o0) * t),
-                        t,
+                        mp.get().add((xi * co + o0) * ts),
+                        ts,
                         false,
                         u.as_ptr().add((xi * co + o0) * ci),
                         ci,
                         1,
-                        vp.get().add(xi * ci * t),
-                        t,
+                        vp.get().add(xi * ci * ts),
+                        ts,
                     )
                 };
             });
@@ -342,10 +349,11 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
                 let n = h * w;
                 // SAFETY: this task writes channel `o` of the output only.
                 let y = unsafe { std::slice::from_raw_parts_mut(dst.get().add(o * n), n) };
-                // SAFETY: rows (ξ, o) of M, tiles of row `ty`; complete (the
-                // GEMMs are done).
+                // SAFETY: rows (ξ, o) of M from tile row `ty`, `tv` tiles:
+                // within the row and its padding (initialised memory, of no
+                // use past `tw`); complete (the GEMMs are done).
                 let mrow = |xi: usize, ty: usize| unsafe {
-                    std::slice::from_raw_parts(mp.get().add((xi * co + o) * t + ty * g.tw), g.tw)
+                    std::slice::from_raw_parts(mp.get().add((xi * co + o) * ts + ty * tw), tv)
                 };
                 #[cfg(target_arch = "x86_64")]
                 if avx2 {
@@ -358,12 +366,17 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     });
 }
 
-/// An image of `h × w` in `th × tw` tiles.
+/// The transforms' vector width: they run on `LANES` tiles at a time.
+const LANES: usize = 8;
+
+/// An image of `h × w` in `th` rows of tiles; the transforms run on `tv`
+/// tiles per row (the row's tiles, rounded up to [`LANES`] if more), so they
+/// have no scalar tails.
 struct Grid {
     h: usize,
     w: usize,
     th: usize,
-    tw: usize,
+    tv: usize,
 }
 
 /// Whether the transforms may use AVX2 (they are elementwise over tiles: 8
@@ -419,11 +432,12 @@ fn input_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
     g: &Grid,
     mut vrow: impl FnMut(usize, usize) -> &'a mut [f32],
 ) {
-    let (h, w, tw) = (g.h, g.w, g.tw);
-    // Rows padded by one column left and zeros right, a whole number of
-    // phases long (the last tile reads up to column M·tw + 1).
-    let wp = M * (tw + 1);
-    let n = tw + 1;
+    let (h, w, tv) = (g.h, g.w, g.tv);
+    // Rows padded by one column left and zeros right: `n = tv + 1` tiles of
+    // M columns (the last tile reads up to column M·tv + 1), rounded up to
+    // whole vectors.
+    let n = tv + 1;
+    let wp = (M * n).next_multiple_of(LANES);
     let mut rows = vec![0f32; A * wp];
     let mut vert = vec![0f32; A * wp];
     let mut ph = vec![0f32; M * n];
@@ -456,8 +470,8 @@ fn input_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
                 let mut phases = ph.chunks_exact_mut(n);
                 let phases: [&mut [f32]; M] = std::array::from_fn(|_| phases.next().unwrap());
                 // Eight tiles at a time as a fixed-size transpose (shuffles).
-                const L: usize = 8;
-                let mut blocks = vi.chunks_exact(M * L);
+                const L: usize = LANES;
+                let mut blocks = vi[..M * n].chunks_exact(M * L);
                 let mut k = 0;
                 for e in &mut blocks {
                     let t: [[f32; L]; M] =
@@ -475,9 +489,9 @@ fn input_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
             }
             let src: [&[f32]; A] = std::array::from_fn(|j| {
                 let (phase, k0) = if j < M { (j, 0) } else { (j - M, 1) };
-                &ph[phase * n + k0..][..tw]
+                &ph[phase * n + k0..][..tv]
             });
-            lanes(src, std::array::from_fn(|j| vrow(i * A + j, ty)), tw, T::bt);
+            lanes(src, std::array::from_fn(|j| vrow(i * A + j, ty)), tv, T::bt);
         }
     }
 }
@@ -514,12 +528,12 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
     epi: &Epilogue,
     y: &mut [f32],
 ) {
-    let (h, w, tw) = (g.h, g.w, g.tw);
-    let mut vert = vec![0f32; M * A * tw];
-    let mut yv = vec![0f32; M * M * tw];
+    let (h, w, tv) = (g.h, g.w, g.tv);
+    let mut vert = vec![0f32; M * A * tv];
+    let mut yv = vec![0f32; M * M * tv];
     let mut row = vec![0f32; w];
     for ty in 0..g.th {
-        // The A² rows of products are short runs (`tw` values) of A² streams,
+        // The A² rows of products are short runs (`tv` values) of A² streams,
         // too short for the hardware prefetcher: fetch the next tile row's
         // while this one is transformed.
         if ty + 1 < g.th {
@@ -529,11 +543,11 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
         }
         // vert = Aᵀ m: M × A, per column j (rows r·A + j).
         for j in 0..A {
-            let mut dst = vert.chunks_exact_mut(tw).skip(j).step_by(A);
+            let mut dst = vert.chunks_exact_mut(tv).skip(j).step_by(A);
             lanes(
                 std::array::from_fn(|i| mrow(i * A + j, ty)),
                 std::array::from_fn(|_| dst.next().unwrap()),
-                tw,
+                tv,
                 T::at,
             );
         }
@@ -542,11 +556,11 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
             if yy >= h {
                 break;
             }
-            // yv = vert A, per row r: M columns of `tw` tiles.
-            let mut src = vert[r * A * tw..(r + 1) * A * tw].chunks_exact(tw);
-            let mut dst = yv.chunks_exact_mut(tw);
+            // yv = vert A, per row r: M columns of `tv` tiles.
+            let mut src = vert[r * A * tv..(r + 1) * A * tv].chunks_exact(tv);
+            let mut dst = yv.chunks_exact_mut(tv);
             let dst: [&mut [f32]; M] = std::array::from_fn(|_| dst.next().unwrap());
-            lanes(std::array::from_fn(|_| src.next().unwrap()), dst, tw, T::at);
+            lanes(std::array::from_fn(|_| src.next().unwrap()), dst, tv, T::at);
             // Column M·k + c comes from tile k's column c: eight tiles at a
             // time as a fixed-size transpose, then the rest.
             const L: usize = 8;
@@ -554,7 +568,7 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
             let mut blocks = row.chunks_exact_mut(M * L);
             for e in &mut blocks {
                 let t: [[f32; L]; M] =
-                    std::array::from_fn(|c| yv[c * tw + k..][..L].try_into().unwrap());
+                    std::array::from_fn(|c| yv[c * tv + k..][..L].try_into().unwrap());
                 for (l, e) in e.chunks_exact_mut(M).enumerate() {
                     for c in 0..M {
                         e[c] = t[c][l];
@@ -564,7 +578,7 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
             }
             for (k, e) in (k..).zip(blocks.into_remainder().chunks_mut(M)) {
                 for (c, e) in e.iter_mut().enumerate() {
-                    *e = yv[c * tw + k];
+                    *e = yv[c * tv + k];
                 }
             }
             epi.segment(o, yy * w, Some(&row), &mut y[yy * w..(yy + 1) * w]);
