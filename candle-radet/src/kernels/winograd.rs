@@ -606,42 +606,49 @@ mod tests {
 
     #[test]
     fn both_tiles_compute_the_convolution() {
-        // Small integers: every intermediate is exact in f32 for F(2, 3); F(4, 3)'s
-        // ⅙ and 1⁄24 are not, so it is compared within rounding.
-        let (ci, co, h, w) = (9, 10, 7, 11);
-        let x: Vec<f32> = (0..ci * h * w)
-            .map(|i| ((i * 7 % 11) as f32) - 5.0)
-            .collect();
-        let g: Vec<f32> = (0..co * ci * 9)
-            .map(|i| ((i * 5 % 7) as f32) - 3.0)
-            .collect();
-        let epi = Epilogue {
-            bias: None,
-            residual: None,
-            relu: false,
-            n: h * w,
-        };
-        for tile in [Tile::F2, Tile::F4] {
-            let u = transform_weights(tile, &g, co, ci);
-            let mut out = vec![f32::NAN; co * h * w];
-            // SAFETY: `out` holds co·h·w elements.
-            unsafe {
-                match tile {
-                    Tile::F2 => conv::<F2, 2, 4>(&u, &x, (ci, h, w), co, out.as_mut_ptr(), &epi),
-                    Tile::F4 => conv::<F4, 4, 6>(&u, &x, (ci, h, w), co, out.as_mut_ptr(), &epi),
-                }
+        // Small integers: every intermediate is exact in f32 for F(2, 3);
+        // F(4, 3)'s ⅓ and 1⁄15 are not, so it is compared within rounding.
+        // 7x11 has rows of fewer tiles than a vector; 5x37 has longer,
+        // padded rows with a partial last vector.
+        let (ci, co) = (9, 10);
+        for (h, w) in [(7, 11), (5, 37)] {
+            let x: Vec<f32> = (0..ci * h * w)
+                .map(|i| ((i * 7 % 11) as f32) - 5.0)
+                .collect();
+            let g: Vec<f32> = (0..co * ci * 9)
+                .map(|i| ((i * 5 % 7) as f32) - 3.0)
+                .collect();
+            let epi = Epilogue {
+                bias: None,
+                residual: None,
+                relu: false,
+                n: h * w,
             };
-            for o in 0..co {
-                for y in 0..h {
-                    for xx in 0..w {
-                        let want: f64 = (0..ci)
-                            .map(|c| direct(&x[c * h * w..], h, w, &g[(o * ci + c) * 9..], y, xx))
-                            .sum();
-                        let got = out[(o * h + y) * w + xx] as f64;
-                        assert!(
-                            (got - want).abs() <= 1e-3,
-                            "{tile:?} {o} {y} {xx}: {got} {want}"
-                        );
+            for tile in [Tile::F2, Tile::F4] {
+                let u = transform_weights(tile, &g, co, ci);
+                let mut out = vec![f32::NAN; co * h * w];
+                let shape = (ci, h, w);
+                // SAFETY: `out` holds co·h·w elements.
+                unsafe {
+                    match tile {
+                        Tile::F2 => conv::<F2, 2, 4>(&u, &x, shape, co, out.as_mut_ptr(), &epi),
+                        Tile::F4 => conv::<F4, 4, 6>(&u, &x, shape, co, out.as_mut_ptr(), &epi),
+                    }
+                };
+                for o in 0..co {
+                    for y in 0..h {
+                        for xx in 0..w {
+                            let want: f64 = (0..ci)
+                                .map(|c| {
+                                    direct(&x[c * h * w..], h, w, &g[(o * ci + c) * 9..], y, xx)
+                                })
+                                .sum();
+                            let got = out[(o * h + y) * w + xx] as f64;
+                            assert!(
+                                (got - want).abs() <= 1e-3,
+                                "{tile:?} {h}x{w} {o} {y} {xx}: {got} {want}"
+                            );
+                        }
                     }
                 }
             }
