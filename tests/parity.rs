@@ -109,6 +109,17 @@ fn features_match_reference_on_the_gemm_lowering() {
     });
 }
 
+/// The `gemm`-crate lowering with Winograd F(2x2, 3x3) on every level (the
+/// default runs F(4x4, 3x3) on the large ones).
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn features_match_reference_with_winograd_f2_only() {
+    use candle_radet::kernels::{with_microkernel, with_winograd_f4};
+    check_features_on("parity-features-gemm-f2", |load| {
+        with_microkernel(false, || with_winograd_f4(false, load))
+    });
+}
+
 #[test]
 fn end_to_end_matches_reference() {
     let dir = common::tmpdir("parity-e2e");
