@@ -54,7 +54,7 @@ trait Transform<const M: usize, const A: usize> {
     fn at(m: [f32; A]) -> [f32; M];
 }
 
-/// `dst[·][k] = f(src[·][k])` for `k < n`, eight lanes at a time: all loads
+/// `dst[·][k] = f(src[·][k])` for `k < n`, [`LANES`] at a time: all loads
 /// of a block come before its stores, so the loop vectorises although the
 /// slices could alias as far as the compiler knows.
 #[inline(always)]
@@ -64,7 +64,7 @@ fn lanes<const I: usize, const O: usize>(
     n: usize,
     f: impl Fn([f32; I]) -> [f32; O],
 ) {
-    const L: usize = 8;
+    const L: usize = LANES;
     let src = src.map(|s| &s[..n]);
     let dst = dst.map(|s| &mut s[..n]);
     let mut k = 0;
@@ -563,7 +563,7 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
             lanes(std::array::from_fn(|_| src.next().unwrap()), dst, tv, T::at);
             // Column M·k + c comes from tile k's column c: eight tiles at a
             // time as a fixed-size transpose, then the rest.
-            const L: usize = 8;
+            const L: usize = LANES;
             let mut k = 0;
             let mut blocks = row.chunks_exact_mut(M * L);
             for e in &mut blocks {
