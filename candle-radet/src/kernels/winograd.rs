@@ -292,9 +292,12 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     if t == 0 || co == 0 {
         return;
     }
-    // Rows of V and M hold `t` tiles and `tv − tw` of padding, so that the
-    // last tile row's vector blocks stay inside.
-    let ts = t + tv - tw;
+    // The GEMMs run on `tn` columns: `t` rounded up to the `gemm` kernel's
+    // 16 rows (it computes the transposed product) where that costs little,
+    // so its narrow edge kernel does not run. Rows of V and M hold those and
+    // enough padding for the last tile row's vector blocks.
+    let tn = if t >= 64 { t.next_multiple_of(16) } else { t };
+    let ts = (t + tv - tw).max(tn);
     let avx2 = has_avx2();
     #[cfg(not(target_arch = "x86_64"))]
     let _ = avx2;
@@ -309,12 +312,31 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
             let vrow = |xi: usize, ty: usize| unsafe {
                 std::slice::from_raw_parts_mut(vp.get().add((xi * ci + c) * ts + ty * tw), tv)
             };
-            #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: the CPU has AVX2.
-                return unsafe { input_plane_avx2::<T, M, A>(plane, &g, vrow) };
+            let transform = || {
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY: the CPU has AVX2.
+                    return unsafe { input_plane_avx2::<T, M, A>(plane, &g, vrow) };
+                }
+                input_plane::<T, M, A>(plane, &g, vrow)
+            };
+            transform();
+            // Columns the GEMMs read past the last tile row's blocks: zeros
+            // (their products land in columns of M nobody reads).
+            let written = t + tv - tw;
+            if tn > written {
+                for xi in 0..p {
+                    // SAFETY: columns written..tn of row (ξ, c) of V, owned by
+                    // this task.
+                    unsafe {
+                        std::slice::from_raw_parts_mut(
+                            vp.get().add((xi * ci + c) * ts + written),
+                            tn - written,
+                        )
+                    }
+                    .fill(0.0);
+                }
             }
-            input_plane::<T, M, A>(plane, &g, vrow)
         });
         with_scratch(2, p * co * ts, |m| {
             let mp = SendPtr(m.as_mut_ptr());
@@ -330,7 +352,7 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
                 unsafe {
                     sgemm(
                         o1 - o0,
-                        t,
+                        tn,
                         ci,
                         mp.get().add((xi * co + o0) * ts),
                         ts,
