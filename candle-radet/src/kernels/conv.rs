@@ -585,6 +585,20 @@ impl PackedConv {
                 if s == 1 {
                     let ix0 = x_lo + kx - pad;
                     drow[x_lo..x_hi].copy_from_slice(&srow[ix0..ix0 + (x_hi - x_lo)]);
+                } else if s == 2 {
+                    // Every other element, 8 at a time from 16 (shuffles),
+                    // then the rest.
+                    let src = &srow[x_lo * 2 + kx - pad..];
+                    let d = &mut drow[x_lo..x_hi];
+                    let full = (d.len() / 8).min(src.len() / 16);
+                    for b in 0..full {
+                        let c: &[f32; 16] = src[16 * b..16 * b + 16].try_into().unwrap();
+                        d[8 * b..8 * b + 8]
+                            .copy_from_slice(&std::array::from_fn::<f32, 8, _>(|l| c[2 * l]));
+                    }
+                    for (i, e) in d.iter_mut().enumerate().skip(8 * full) {
+                        *e = src[2 * i];
+                    }
                 } else {
                     let base = x_lo * s + kx - pad;
                     for (i, d) in drow[x_lo..x_hi].iter_mut().enumerate() {
