@@ -768,6 +768,32 @@ impl Epilogue<'_> {
         if self.is_noop() {
             return;
         }
+        #[cfg(target_arch = "x86_64")]
+        if super::has_avx2() {
+            // SAFETY: the CPU has AVX2.
+            return unsafe { self.apply_avx2(dst, col0, nb, chans) };
+        }
+        self.apply_on(dst, col0, nb, chans)
+    }
+
+    /// [`Self::apply_on`] compiled for AVX2 (8 lanes instead of SSE's 4).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn apply_avx2(
+        &self,
+        dst: SendPtr,
+        col0: usize,
+        nb: usize,
+        chans: std::ops::Range<usize>,
+    ) {
+        self.apply_on(dst, col0, nb, chans)
+    }
+
+    #[inline(always)]
+    fn apply_on(&self, dst: SendPtr, col0: usize, nb: usize, chans: std::ops::Range<usize>) {
         for c in chans {
             // SAFETY: the caller owns these columns of row `c`.
             let seg =

@@ -298,7 +298,7 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     // enough padding for the last tile row's vector blocks.
     let tn = if t >= 64 { t.next_multiple_of(16) } else { t };
     let ts = (t + tv - tw).max(tn);
-    let avx2 = has_avx2();
+    let avx2 = super::has_avx2();
     #[cfg(not(target_arch = "x86_64"))]
     let _ = avx2;
     with_scratch(0, p * ci * ts, |v| {
@@ -399,15 +399,6 @@ struct Grid {
     w: usize,
     th: usize,
     tv: usize,
-}
-
-/// Whether the transforms may use AVX2 (they are elementwise over tiles: 8
-/// lanes instead of SSE's 4).
-fn has_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return std::arch::is_x86_feature_detected!("avx2");
-    #[cfg(not(target_arch = "x86_64"))]
-    false
 }
 
 /// [`input_plane`] compiled for AVX2.
