@@ -118,37 +118,28 @@ impl CustomOp1 for GnOp<'_> {
         let mut out: Vec<f32> = Vec::with_capacity(x.len());
         let eps = self.gn.eps;
         let relu = self.relu;
+        let avx2 = super::has_avx2();
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = avx2;
         if group_len > 0 {
             out.spare_capacity_mut()[..x.len()]
                 .par_chunks_mut(group_len)
                 .zip(x.par_chunks(group_len))
                 .enumerate()
                 .for_each(|(i, (o, xs))| {
-                    let n = xs.len() as f64;
-                    let mean = sum_f64(xs, |v| v as f64) / n;
-                    let var = sum_f64(xs, |v| {
-                        let d = v as f64 - mean;
-                        d * d
-                    }) / n;
-                    let rstd = 1.0 / (var + eps).sqrt();
-                    let c0 = (i % g) * cg;
-                    // y = (x − μ)·a + β with a = γ/σ: subtracting first keeps
-                    // precision when |μ| ≫ σ.
-                    let m = mean as f32;
-                    for (j, (orow, xrow)) in o.chunks_mut(hw).zip(xs.chunks(hw)).enumerate() {
-                        let a = (gamma[c0 + j] as f64 * rstd) as f32;
-                        let b = beta[c0 + j];
-                        if relu {
-                            for (d, &v) in orow.iter_mut().zip(xrow) {
-                                let y = (v - m) * a + b;
-                                d.write(if y > 0.0 { y } else { 0.0 });
-                            }
-                        } else {
-                            for (d, &v) in orow.iter_mut().zip(xrow) {
-                                d.write((v - m) * a + b);
-                            }
-                        }
+                    let grp = Group {
+                        gamma: &gamma[(i % g) * cg..][..cg],
+                        beta: &beta[(i % g) * cg..][..cg],
+                        hw,
+                        eps,
+                        relu,
+                    };
+                    #[cfg(target_arch = "x86_64")]
+                    if avx2 {
+                        // SAFETY: the CPU has AVX2.
+                        return unsafe { grp.run_avx2(xs, o) };
                     }
+                    grp.run(xs, o)
                 });
         }
         // SAFETY: the groups cover all `x.len()` elements, each written above
@@ -158,10 +149,62 @@ impl CustomOp1 for GnOp<'_> {
     }
 }
 
+/// One group's channels: their affine parameters and the options.
+struct Group<'a> {
+    gamma: &'a [f32],
+    beta: &'a [f32],
+    hw: usize,
+    eps: f64,
+    relu: bool,
+}
+
+impl Group<'_> {
+    /// [`Self::run`] compiled for AVX2 (the same operations, so the same
+    /// results, on wider vectors).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_avx2(&self, xs: &[f32], o: &mut [std::mem::MaybeUninit<f32>]) {
+        self.run(xs, o)
+    }
+
+    /// Normalises the group `xs` (`channels × hw`) into `o`, every element.
+    #[inline(always)]
+    fn run(&self, xs: &[f32], o: &mut [std::mem::MaybeUninit<f32>]) {
+        let (hw, relu) = (self.hw, self.relu);
+        let n = xs.len() as f64;
+        let mean = sum_f64(xs, |v| v as f64) / n;
+        let var = sum_f64(xs, |v| {
+            let d = v as f64 - mean;
+            d * d
+        }) / n;
+        let rstd = 1.0 / (var + self.eps).sqrt();
+        // y = (x − μ)·a + β with a = γ/σ: subtracting first keeps precision
+        // when |μ| ≫ σ.
+        let m = mean as f32;
+        for (j, (orow, xrow)) in o.chunks_mut(hw).zip(xs.chunks(hw)).enumerate() {
+            let a = (self.gamma[j] as f64 * rstd) as f32;
+            let b = self.beta[j];
+            if relu {
+                for (d, &v) in orow.iter_mut().zip(xrow) {
+                    let y = (v - m) * a + b;
+                    d.write(if y > 0.0 { y } else { 0.0 });
+                }
+            } else {
+                for (d, &v) in orow.iter_mut().zip(xrow) {
+                    d.write((v - m) * a + b);
+                }
+            }
+        }
+    }
+}
+
 /// `Σ f(x)` in f64 over 16 independent partial sums: a single running f64
 /// sum is a chain of dependent adds (4 cycles each); independent lanes
 /// vectorise. The order differs from a sequential sum only in rounding.
-#[inline]
+#[inline(always)]
 fn sum_f64(xs: &[f32], f: impl Fn(f32) -> f64) -> f64 {
     let mut acc = [0f64; 16];
     let chunks = xs.chunks_exact(16);
