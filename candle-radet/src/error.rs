@@ -164,7 +164,7 @@ impl Error {
     }
 }
 
-/// "missing: a, b; unexpected: c; wrong shape: d: [1], expected [2]"
+/// `"missing: a, b; unexpected: c; wrong shape: d: [1], expected [2]"`
 fn mismatch_text(missing: &[String], unexpected: &[String], wrong_shape: &[String]) -> String {
     let mut parts = Vec::new();
     for (what, list) in [
