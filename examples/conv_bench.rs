@@ -18,7 +18,7 @@ use std::collections::HashMap;
 use candle_core::DType;
 use candle_radet::kernels::{
     max_pool2d, set_band_max, set_band_pixels, set_fast_path, set_kc, set_microkernel,
-    FusedGroupNorm, PackedConv,
+    with_microkernel, with_winograd_f4, FusedGroupNorm, PackedConv,
 };
 use candle_radet::{Config, RadetModel, VarBuilder};
 
@@ -432,13 +432,6 @@ fn main() -> Result<()> {
         let wt = Tensor::randn(0f32, 0.05, (s.co, s.ci, s.k, s.k), &dev)?;
         let b = Tensor::randn(0f32, 0.1, s.co, &dev)?;
         let conv = PackedConv::new(&wt, Some(&b), s.stride, s.k / 2)?;
-        set_microkernel(false);
-        let conv_gemm = PackedConv::new(&wt, Some(&b), s.stride, s.k / 2);
-        set_microkernel(true);
-        let conv_gemm = conv_gemm?;
-        let conv_f2 = candle_radet::kernels::with_winograd_f4(false, || {
-            PackedConv::new(&wt, Some(&b), s.stride, s.k / 2)
-        })?;
         let mut fs: Vec<Box<dyn FnMut() -> Result<()>>> = vec![Box::new(|| {
             conv.forward(&x, true, None)?;
             Ok(())
@@ -453,15 +446,19 @@ fn main() -> Result<()> {
                 Ok(())
             }));
         }
+        // The variants are packed only when asked for.
+        let pack = || PackedConv::new(&wt, Some(&b), s.stride, s.k / 2);
         if args.f2 {
-            fs.push(Box::new(|| {
-                conv_f2.forward(&x, true, None)?;
+            let (c, x) = (with_winograd_f4(false, pack)?, &x);
+            fs.push(Box::new(move || {
+                c.forward(x, true, None)?;
                 Ok(())
             }));
         }
         if args.gemm {
-            fs.push(Box::new(|| {
-                conv_gemm.forward(&x, true, None)?;
+            let (c, x) = (with_microkernel(false, pack)?, &x);
+            fs.push(Box::new(move || {
+                c.forward(x, true, None)?;
                 Ok(())
             }));
         }

@@ -564,33 +564,17 @@ impl PackedConv {
     /// = `x[c][oy·s + ky − p][ox·s + kx − p]` (0 outside) for output pixel
     /// `j = (oy − y0)·wo + ox`. Every element is written (stale scratch).
     fn im2col(&self, img: &Image, panel: &mut [f32], y0: usize, y1: usize, parallel: bool) {
-        let (kh, kw, s, pad) = (self.kh, self.kw, self.stride, self.padding);
-        let (h, w, wo) = (img.h, img.w, img.wo);
-        let nb = (y1 - y0) * wo;
+        let k = (self.kh, self.kw, self.stride, self.padding);
+        let nb = (y1 - y0) * img.wo;
         let avx2 = super::has_avx2();
         let fill = |r: usize, dst: &mut [f32]| {
-            let c = r / (kh * kw);
-            let (ky, kx) = ((r / kw) % kh, r % kw);
-            let src = &img.x[c * h * w..(c + 1) * h * w];
-            let row = Im2colRow {
-                src,
-                h,
-                w,
-                wo,
-                ky,
-                kx,
-                s,
-                pad,
-                y0,
-                y1,
-            };
             #[cfg(target_arch = "x86_64")]
             if avx2 {
                 // SAFETY: the CPU has AVX2.
-                return unsafe { row.fill_avx2(dst) };
+                return unsafe { im2col_row_avx2(img, k, r, (y0, y1), dst) };
             }
             let _ = avx2;
-            row.fill(dst)
+            im2col_row(img, k, r, (y0, y1), dst)
         };
         if parallel {
             panel
@@ -606,80 +590,69 @@ impl PackedConv {
     }
 }
 
-/// One row of an im2col panel: tap `(ky, kx)` of one input channel `src`
-/// (`h × w`) for output rows `y0..y1` of width `wo`.
-struct Im2colRow<'a> {
-    src: &'a [f32],
-    h: usize,
-    w: usize,
-    wo: usize,
-    ky: usize,
-    kx: usize,
-    s: usize,
-    pad: usize,
-    y0: usize,
-    y1: usize,
+/// [`im2col_row`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn im2col_row_avx2(
+    img: &Image,
+    k: (usize, usize, usize, usize),
+    r: usize,
+    rows: (usize, usize),
+    dst: &mut [f32],
+) {
+    im2col_row(img, k, r, rows, dst)
 }
 
-impl Im2colRow<'_> {
-    /// [`Self::fill`] compiled for AVX2.
-    ///
-    /// # Safety
-    /// The CPU must have AVX2.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn fill_avx2(&self, dst: &mut [f32]) {
-        self.fill(dst)
-    }
-
-    /// Writes every element of `dst` (`(y1 − y0) · wo`).
-    #[inline(always)]
-    fn fill(&self, dst: &mut [f32]) {
-        let Im2colRow {
-            src,
-            h,
-            w,
-            wo,
-            ky,
-            kx,
-            s,
-            pad,
-            y0,
-            y1,
-        } = *self;
-        let (x_lo, x_hi) = valid_range(wo, w, kx, pad, s);
-        for oy in y0..y1 {
-            let drow = &mut dst[(oy - y0) * wo..(oy - y0 + 1) * wo];
-            let iy = (oy * s + ky) as isize - pad as isize;
-            if iy < 0 || iy >= h as isize {
-                drow.fill(0.0);
-                continue;
+/// Row `r` of the im2col panel of output rows `rows` (see
+/// [`PackedConv::im2col`]) for kernel `(kh, kw, stride, padding)`: every
+/// element of `dst`.
+#[inline(always)]
+fn im2col_row(
+    img: &Image,
+    (kh, kw, s, pad): (usize, usize, usize, usize),
+    r: usize,
+    (y0, y1): (usize, usize),
+    dst: &mut [f32],
+) {
+    let (h, w, wo) = (img.h, img.w, img.wo);
+    let c = r / (kh * kw);
+    let (ky, kx) = ((r / kw) % kh, r % kw);
+    let src = &img.x[c * h * w..(c + 1) * h * w];
+    let (x_lo, x_hi) = valid_range(wo, w, kx, pad, s);
+    for oy in y0..y1 {
+        let drow = &mut dst[(oy - y0) * wo..(oy - y0 + 1) * wo];
+        let iy = (oy * s + ky) as isize - pad as isize;
+        if iy < 0 || iy >= h as isize {
+            drow.fill(0.0);
+            continue;
+        }
+        let srow = &src[iy as usize * w..(iy as usize + 1) * w];
+        drow[..x_lo].fill(0.0);
+        drow[x_hi..].fill(0.0);
+        if s == 1 {
+            let ix0 = x_lo + kx - pad;
+            drow[x_lo..x_hi].copy_from_slice(&srow[ix0..ix0 + (x_hi - x_lo)]);
+        } else if s == 2 {
+            // Every other element, 8 at a time from 16 (shuffles),
+            // then the rest.
+            let src = &srow[x_lo * 2 + kx - pad..];
+            let d = &mut drow[x_lo..x_hi];
+            let full = (d.len() / 8).min(src.len() / 16);
+            for b in 0..full {
+                let c: &[f32; 16] = src[16 * b..16 * b + 16].try_into().unwrap();
+                d[8 * b..8 * b + 8]
+                    .copy_from_slice(&std::array::from_fn::<f32, 8, _>(|l| c[2 * l]));
             }
-            let srow = &src[iy as usize * w..(iy as usize + 1) * w];
-            drow[..x_lo].fill(0.0);
-            drow[x_hi..].fill(0.0);
-            if s == 1 {
-                let ix0 = x_lo + kx - pad;
-                drow[x_lo..x_hi].copy_from_slice(&srow[ix0..ix0 + (x_hi - x_lo)]);
-            } else if s == 2 {
-                // Every other element, 8 at a time from 16 (shuffles),
-                // then the rest.
-                let src = &srow[x_lo * 2 + kx - pad..];
-                let d = &mut drow[x_lo..x_hi];
-                let full = (d.len() / 8).min(src.len() / 16);
-                for b in 0..full {
-                    let c: &[f32; 16] = src[16 * b..16 * b + 16].try_into().unwrap();
-                    d[8 * b..8 * b + 8]
-                        .copy_from_slice(&std::array::from_fn::<f32, 8, _>(|l| c[2 * l]));
-                }
-                for (i, e) in d.iter_mut().enumerate().skip(8 * full) {
-                    *e = src[2 * i];
-                }
-            } else {
-                let base = x_lo * s + kx - pad;
-                for (i, d) in drow[x_lo..x_hi].iter_mut().enumerate() {
-                    *d = srow[base + i * s];
-                }
+            for (i, e) in d.iter_mut().enumerate().skip(8 * full) {
+                *e = src[2 * i];
+            }
+        } else {
+            let base = x_lo * s + kx - pad;
+            for (i, d) in drow[x_lo..x_hi].iter_mut().enumerate() {
+                *d = srow[base + i * s];
             }
         }
     }

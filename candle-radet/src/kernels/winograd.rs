@@ -173,7 +173,7 @@ const F4_MIN_CO: usize = 32;
 
 /// One conv's transformed weights, made on first use for each tile size (the
 /// head's convs run on five pyramid levels, large and small).
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub(super) struct Transformed {
     /// Whether F(4×4, 3×3) may be used ([`super::set_winograd_f4`] at pack time).
     f4: bool,
