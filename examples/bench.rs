@@ -47,7 +47,7 @@ struct Args {
     #[arg(long)]
     json: Option<PathBuf>,
     /// Also print every convolution's median wall time inside the network
-    /// (x86-64 microkernel paths only).
+    /// (x86-64: all fast-path lowerings, named).
     #[arg(long)]
     layers: bool,
     /// Run the f32 AVX-512 microkernel even where AMX is available.
@@ -272,13 +272,13 @@ fn main() -> Result<()> {
         Ok(())
     })?;
     if !layer_ns.is_empty() {
-        println!("{:<4} {:<28} {:>9}", "#", "conv (in-network)", "median ms");
+        println!("{:<4} {:<44} {:>9}", "#", "conv (in-network)", "median ms");
         let mut sum = 0.0;
         for (i, (d, ns)) in layer_ns.iter().enumerate() {
             let ms: Vec<f64> = ns.iter().map(|&n| n as f64 * 1e-6).collect();
             let m = median(&ms);
             sum += m;
-            println!("{i:<4} {d:<28} {m:>9.2}");
+            println!("{i:<4} {d:<44} {m:>9.2}");
         }
         println!("sum of conv medians {sum:.1} ms");
     }

@@ -32,7 +32,8 @@ use std::cell::RefCell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use candle_core::{
-    bail, CpuStorage, CustomOp1, CustomOp2, DType, Layout, Module, Result, Shape, Tensor,
+    bail, CpuStorage, CustomOp1, CustomOp2, DType, InplaceOp2, Layout, Module, Result, Shape,
+    Tensor,
 };
 
 use super::{contiguous_f32, cpu_f32};
@@ -317,6 +318,56 @@ impl PackedConv {
         }
     }
 
+    /// `relu(acc + conv(x) + bias)`, written into `acc`'s buffer where the
+    /// fast path can (the `gemm` lowering of 1x1 and strided convs, whose
+    /// GEMM then accumulates onto `acc`); elsewhere the same as
+    /// `forward(x, relu, Some(&acc))`.
+    ///
+    /// This saves the output allocation of a residual block's last conv:
+    /// the fresh pages of a 20 MB output cost more page faults than its
+    /// GEMM costs time. The sums are in the order `(acc + conv) + bias`.
+    ///
+    /// The caller must hold no other handle to `acc`'s storage (a clone of
+    /// `acc` would see the result): hence crate-private.
+    pub(crate) fn forward_add(&self, x: &Tensor, acc: Tensor, relu: bool) -> Result<Tensor> {
+        let in_place = match &self.packed {
+            Some(p) => {
+                Self::accumulates(p)
+                    && super::fast_path()
+                    && cpu_f32(x)
+                    && cpu_f32(&acc)
+                    && acc.is_contiguous()
+            }
+            None => false,
+        };
+        if !in_place {
+            return self.forward(x, relu, Some(&acc));
+        }
+        let (b, c_in, h, w) = x.dims4()?;
+        if c_in != self.c_in {
+            bail!(
+                "PackedConv: input has {c_in} channels, the weight expects {}",
+                self.c_in
+            );
+        }
+        let (ho, wo) = self.out_hw(h, w)?;
+        if acc.dims() != [b, self.c_out, ho, wo] {
+            bail!(
+                "PackedConv: residual shape {:?} does not match the output {:?}",
+                acc.dims(),
+                [b, self.c_out, ho, wo]
+            );
+        }
+        acc.inplace_op2(&x.contiguous()?, &AccOp { conv: self, relu })?;
+        Ok(acc)
+    }
+
+    /// Whether [`Self::run_image`] can accumulate with packing `p`: the
+    /// lowerings that end in one GEMM per band plus a separate epilogue.
+    fn accumulates(p: &Packed) -> bool {
+        matches!(p.algo, Algo::Pointwise | Algo::Im2col)
+    }
+
     /// The same computation with candle's own ops (the reference, and the
     /// path for other devices and dtypes).
     pub fn forward_candle(
@@ -339,7 +390,9 @@ impl PackedConv {
     }
 
     /// One image: `x` is `[Ci, H, W]`, `out` is `[Co, Ho, Wo]` (possibly
-    /// uninitialised: every element is written).
+    /// uninitialised: every element is written), or with `accumulate` the
+    /// initialised values the convolution is added to (only for the
+    /// lowerings [`Self::accumulates`] names).
     ///
     /// Large outputs are cut into bands of whole output rows processed in
     /// parallel, one GEMM (or one per tap) per band on one core, so the band's
@@ -355,11 +408,13 @@ impl PackedConv {
         (ho, wo): (usize, usize),
         residual: Option<&[f32]>,
         relu: bool,
+        accumulate: bool,
     ) {
         let n = ho * wo;
         if n == 0 || self.c_out == 0 {
             return;
         }
+        debug_assert!(!accumulate || (Self::accumulates(p) && residual.is_none()));
         #[cfg(target_arch = "x86_64")]
         if let Some(a) = &p.micro {
             let g = self.geom((h, w), (ho, wo));
@@ -396,12 +451,12 @@ impl PackedConv {
         let img = Image { x, h, w, ho, wo };
         let dst = out;
         let run = |xp: Option<&[f32]>| match band_rows {
-            None => self.run_band(p, &img, xp, dst, 0, ho, &epi, true),
+            None => self.run_band(p, &img, xp, dst, (0, ho), &epi, true, accumulate),
             Some(rows) => {
                 let bands = ho.div_ceil(rows);
                 (0..bands).into_par_iter().for_each(|b| {
                     let (y0, y1) = (b * rows, ((b + 1) * rows).min(ho));
-                    self.run_band(p, &img, xp, dst, y0, y1, &epi, false)
+                    self.run_band(p, &img, xp, dst, (y0, y1), &epi, false, accumulate)
                 });
             }
         };
@@ -424,6 +479,7 @@ impl PackedConv {
     /// operand panel is built by all threads, then each computes a slice of
     /// the output channels on its own (one fork-join per layer instead of
     /// one per GEMM call, which matters for the small layers).
+    /// `accumulate`: add to the band's values in `dst` (see [`Self::run_image`]).
     #[allow(clippy::too_many_arguments)]
     fn run_band(
         &self,
@@ -431,10 +487,10 @@ impl PackedConv {
         img: &Image,
         xp: Option<&[f32]>,
         dst: SendPtr,
-        y0: usize,
-        y1: usize,
+        (y0, y1): (usize, usize),
         epi: &Epilogue,
         parallel: bool,
+        accumulate: bool,
     ) {
         let (co, ci) = (self.c_out, self.c_in);
         let (n, wo) = (img.ho * img.wo, img.wo);
@@ -475,7 +531,7 @@ impl PackedConv {
                             ci,
                             out(c0),
                             n,
-                            false,
+                            accumulate,
                             p.w.as_ptr().add(c0 * ci),
                             ci,
                             1,
@@ -499,7 +555,7 @@ impl PackedConv {
                                 k,
                                 out(c0),
                                 n,
-                                false,
+                                accumulate,
                                 p.w.as_ptr().add(c0 * k),
                                 k,
                                 1,
@@ -956,27 +1012,35 @@ pub(super) unsafe fn sgemm(
 }
 
 thread_local! {
-    /// Per-thread scratch buffers, reused across calls (see the module docs).
-    static SCRATCH: [RefCell<Vec<f32>>; 3] = const {
+    /// Per-thread scratch buffers, reused across calls (see the module docs):
+    /// a stack per slot, one buffer per level of nesting.
+    static SCRATCH: [RefCell<Vec<Vec<f32>>>; 3] = const {
         [RefCell::new(Vec::new()), RefCell::new(Vec::new()), RefCell::new(Vec::new())]
     };
 }
 
+/// Most buffers kept per slot and thread (levels of re-entrant nesting).
+const SCRATCH_DEPTH: usize = 4;
+
 /// Runs `f` on `len` elements of scratch buffer `slot` (stale contents).
 ///
-/// The buffer is taken out of its slot for the duration, so a re-entrant call
-/// on the same thread (rayon work stealing) gets a fresh one instead of a
-/// `RefCell` panic.
+/// The buffer is popped off its slot's stack for the duration, so a
+/// re-entrant call on the same thread (rayon work stealing, as when the
+/// head's two towers run side by side) takes the next buffer instead of a
+/// `RefCell` panic, and finds it there again next time: a fresh 10 MB buffer
+/// per nested call cost its zeroing and page faults (~3 ms each).
 pub(super) fn with_scratch<R>(slot: usize, len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    let mut buf = SCRATCH.with(|s| s[slot].take());
+    let mut buf = SCRATCH
+        .with(|s| s[slot].borrow_mut().pop())
+        .unwrap_or_default();
     if buf.len() < len {
         buf.resize(len, 0.0);
     }
     let r = f(&mut buf[..len]);
     SCRATCH.with(|s| {
-        let mut cur = s[slot].borrow_mut();
-        if buf.len() > cur.len() {
-            *cur = buf;
+        let mut stack = s[slot].borrow_mut();
+        if stack.len() < SCRATCH_DEPTH {
+            stack.push(buf);
         }
     });
     r
@@ -1037,6 +1101,8 @@ impl ConvOp<'_> {
             }
         }
         let (in_img, out_img) = (ci * h * w, c.c_out * ho * wo);
+        #[cfg(target_arch = "x86_64")]
+        let t = (super::igemm::profiling() && p.micro.is_none()).then(std::time::Instant::now);
         // SAFETY: `run_image` writes all `out_img` elements of its image.
         let out = unsafe {
             per_image_output(b, out_img, |i, dst| {
@@ -1048,9 +1114,29 @@ impl ConvOp<'_> {
                     (ho, wo),
                     residual.map(|(r, _)| &r[i * out_img..(i + 1) * out_img]),
                     self.relu,
+                    false,
                 )
             })
         };
+        #[cfg(target_arch = "x86_64")]
+        if let Some(t) = t {
+            let how = match p.algo {
+                Algo::Winograd => match c.winograd_tile(h, w) {
+                    Some(4) => "winograd-f4",
+                    _ => "winograd-f2",
+                },
+                Algo::Pointwise => "pointwise",
+                Algo::Shifted => "shifted",
+                Algo::Im2col => "im2col",
+                Algo::Micro(_) => "micro",
+            };
+            let how = if residual.is_some() {
+                format!("{how}+residual")
+            } else {
+                how.to_string()
+            };
+            super::igemm::record_layer(&[c.geom((h, w), (ho, wo))], &how, t);
+        }
         Ok((CpuStorage::F32(out), out_shape))
     }
 }
@@ -1083,6 +1169,70 @@ impl CustomOp2 for ConvOp<'_> {
             l1,
             Some((r, l2)),
         )
+    }
+}
+
+/// The in-place op of [`PackedConv::forward_add`]: the accumulator is the
+/// destination, the input the source.
+struct AccOp<'a> {
+    conv: &'a PackedConv,
+    relu: bool,
+}
+
+impl InplaceOp2 for AccOp<'_> {
+    fn name(&self) -> &'static str {
+        "radet-conv2d-accumulate"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        let c = self.conv;
+        let Some(p) = c.packed.as_ref().filter(|p| PackedConv::accumulates(p)) else {
+            bail!("PackedConv: this convolution cannot accumulate in place");
+        };
+        let x = contiguous_f32(s2, l2, "PackedConv: input")?;
+        let (b, ci, h, w) = l2.shape().dims4()?;
+        let (ho, wo) = c.out_hw(h, w)?;
+        let CpuStorage::F32(acc) = s1 else {
+            bail!("PackedConv: the accumulator is not f32");
+        };
+        let Some((start, end)) = l1.contiguous_offsets() else {
+            bail!("PackedConv: the accumulator is not contiguous");
+        };
+        let (in_img, out_img) = (ci * h * w, c.c_out * ho * wo);
+        if ci != c.c_in || l1.shape().dims() != [b, c.c_out, ho, wo] || end - start != b * out_img {
+            bail!(
+                "PackedConv: accumulator {:?} for input {:?}",
+                l1.shape().dims(),
+                l2.shape().dims()
+            );
+        }
+        let acc = &mut acc[start..end];
+        #[cfg(target_arch = "x86_64")]
+        let t = super::igemm::profiling().then(std::time::Instant::now);
+        for i in 0..b {
+            let dst = SendPtr(acc[i * out_img..].as_mut_ptr());
+            c.run_image(
+                p,
+                &x[i * in_img..(i + 1) * in_img],
+                (h, w),
+                dst,
+                (ho, wo),
+                None,
+                self.relu,
+                true,
+            );
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(t) = t {
+            super::igemm::record_layer(&[c.geom((h, w), (ho, wo))], "gemm-accumulate", t);
+        }
+        Ok(())
     }
 }
 
@@ -1228,7 +1378,7 @@ impl PackedConvSum {
             return x1.contiguous()?.apply_op2_no_bwd(&x2.contiguous()?, &op);
         }
         let r = self.second.forward(x2, false, None)?;
-        self.first.forward(x1, relu, Some(&r))
+        self.first.forward_add(x1, r, relu)
     }
 }
 
@@ -1289,5 +1439,62 @@ impl CustomOp2 for SumOp<'_> {
             })
         };
         Ok((CpuStorage::F32(out), Shape::from((b, c1.c_out, ho, wo))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// `forward_add` against `conv + bias + acc` (then ReLU) by candle's own
+    /// ops, on every lowering: the accumulating ones (1x1, strided 1x1,
+    /// im2col) must write over `acc`, the others fall back to a fresh output.
+    #[test]
+    fn forward_add_matches_candle_and_reuses_the_accumulator() -> Result<()> {
+        let dev = Device::Cpu;
+        // (batch, ci, co, h, w, k, stride, pad, accumulates in place)
+        let cases = [
+            (1, 24, 40, 9, 13, 1, 1, 0, true),
+            (2, 20, 36, 11, 7, 1, 2, 0, true),
+            (1, 12, 20, 15, 17, 3, 2, 1, true),
+            (2, 3, 16, 21, 18, 7, 2, 3, true),
+            (1, 16, 24, 12, 10, 3, 1, 1, false), // Winograd
+            (1, 8, 4, 9, 9, 3, 1, 1, false),     // shifted GEMM (4 outputs)
+        ];
+        for (b, ci, co, h, w, k, s, pad, in_place) in cases {
+            let label = format!("b{b} {ci}->{co} {h}x{w} k{k} s{s}");
+            let x = Tensor::randn(0f32, 1.0, (b, ci, h, w), &dev)?;
+            let wt = Tensor::randn(0f32, 0.2, (co, ci, k, k), &dev)?;
+            let bias = Tensor::randn(0f32, 1.0, co, &dev)?;
+            let pack = || PackedConv::new(&wt, Some(&bias), s, pad);
+            // The microkernels (AVX-512, opted-in AVX2) never accumulate.
+            #[cfg(target_arch = "x86_64")]
+            let conv = super::super::igemm::with_microkernel(false, pack)?;
+            #[cfg(not(target_arch = "x86_64"))]
+            let conv = pack()?;
+            for relu in [false, true] {
+                let y = x.conv2d(&wt, pad, s, 1, 1)?;
+                let acc = Tensor::randn(0f32, 1.0, y.dims(), &dev)?;
+                let mut want = (y.broadcast_add(&bias.reshape((1, co, 1, 1))?)? + &acc)?;
+                if relu {
+                    want = want.relu()?;
+                }
+                // A clone sees whether the result was written over `acc`
+                // (which real callers must not hold, hence the test only).
+                let witness = acc.clone();
+                let before: Vec<f32> = acc.flatten_all()?.to_vec1()?;
+                let got = conv.forward_add(&x, acc, relu)?;
+                let scale = want.abs()?.max_all()?.to_scalar::<f32>()?;
+                let diff = (&got - &want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                assert!(
+                    diff <= 1e-5 * scale,
+                    "{label} relu={relu}: {diff:e} of {scale}"
+                );
+                let after: Vec<f32> = witness.flatten_all()?.to_vec1()?;
+                assert_eq!(after != before, in_place, "{label}: in place");
+            }
+        }
+        Ok(())
     }
 }

@@ -347,51 +347,58 @@ pub(crate) unsafe fn conv_image(g: &Geom, a: &PackedA, x: &[f32], out: *mut f32,
 /// # Safety
 /// As [`conv_image`], for every part.
 pub(crate) unsafe fn conv_parts(parts: &[Part], a: &PackedA, out: *mut f32, epi: Epi) {
-    if PROFILE.load(Ordering::Relaxed) {
+    if profiling() {
         let t = std::time::Instant::now();
         conv_parts_inner(parts, a, out, epi);
-        let ns = t.elapsed().as_nanos() as u64;
-        if let Ok(mut v) = LAYER_TIMES.lock() {
-            v.push((parts.iter().map(|p| p.g).collect(), ns));
-        }
+        let gs: Vec<Geom> = parts.iter().map(|p| p.g).collect();
+        let how = if a.is_amx() { "amx" } else { "micro" };
+        record_layer(&gs, how, t);
         return;
     }
     conv_parts_inner(parts, a, out, epi)
 }
 
 static PROFILE: AtomicBool = AtomicBool::new(false);
-#[allow(clippy::type_complexity)]
-static LAYER_TIMES: std::sync::Mutex<Vec<(Vec<Geom>, u64)>> = std::sync::Mutex::new(Vec::new());
+static LAYER_TIMES: std::sync::Mutex<Vec<(String, u64)>> = std::sync::Mutex::new(Vec::new());
 
-/// Benchmarking knob: while on, every microkernel convolution records its
-/// geometry and wall time; [`take_layer_times`] drains the record.
+/// Benchmarking knob: while on, every fast-path convolution records its
+/// geometry, lowering and wall time; [`take_layer_times`] drains the record.
 #[doc(hidden)]
 pub fn set_profile(on: bool) {
     PROFILE.store(on, Ordering::Relaxed);
+}
+
+/// Whether [`set_profile`] is on.
+pub(super) fn profiling() -> bool {
+    PROFILE.load(Ordering::Relaxed)
+}
+
+/// Records one convolution (the parts of a sum) run by lowering `how`,
+/// started at `t`.
+pub(super) fn record_layer(gs: &[Geom], how: &str, t: std::time::Instant) {
+    let ns = t.elapsed().as_nanos() as u64;
+    let d: Vec<String> = gs
+        .iter()
+        .map(|g| {
+            format!(
+                "{}x{}/{} {}->{} @{}x{}",
+                g.kh, g.kw, g.stride, g.ci, g.co, g.ho, g.wo
+            )
+        })
+        .collect();
+    if let Ok(mut v) = LAYER_TIMES.lock() {
+        v.push((format!("{} {how}", d.join(" + ")), ns));
+    }
 }
 
 /// The recorded `(description, nanoseconds)` of each convolution since the
 /// last call, in call order (see [`set_profile`]).
 #[doc(hidden)]
 pub fn take_layer_times() -> Vec<(String, u64)> {
-    let v = LAYER_TIMES
+    LAYER_TIMES
         .lock()
         .map(|mut v| std::mem::take(&mut *v))
-        .unwrap_or_default();
-    v.into_iter()
-        .map(|(gs, ns)| {
-            let d: Vec<String> = gs
-                .iter()
-                .map(|g| {
-                    format!(
-                        "{}x{}/{} {}->{} @{}x{}",
-                        g.kh, g.kw, g.stride, g.ci, g.co, g.ho, g.wo
-                    )
-                })
-                .collect();
-            (d.join(" + "), ns)
-        })
-        .collect()
+        .unwrap_or_default()
 }
 
 unsafe fn conv_parts_inner(parts: &[Part], a: &PackedA, out: *mut f32, epi: Epi) {

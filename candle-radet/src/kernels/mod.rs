@@ -144,8 +144,6 @@ pub fn on_worker<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     }
 }
 
-/// Whether the fast kernels can take `t`: f32 on the CPU. (Whether they are
-/// switched on is [`fast_path`].)
 /// Whether elementwise loops may be compiled for AVX2 (8 lanes instead of
 /// SSE's 4; the crate itself is built for baseline x86-64).
 fn has_avx2() -> bool {
@@ -155,6 +153,8 @@ fn has_avx2() -> bool {
     false
 }
 
+/// Whether the fast kernels can take `t`: f32 on the CPU. (Whether they are
+/// switched on is [`fast_path`].)
 fn cpu_f32(t: &Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == DType::F32
 }

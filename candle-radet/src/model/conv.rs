@@ -146,6 +146,12 @@ impl ConvLayer {
         self.forward_impl(x, Some(residual))
     }
 
+    /// [`Self::forward_with_residual`] written over `acc` where the fast
+    /// path can (see [`PackedConv::forward_add`]; nobody else may hold `acc`).
+    pub(crate) fn forward_add(&self, x: &Tensor, acc: Tensor) -> Result<Tensor> {
+        self.packed.forward_add(x, acc, self.relu)
+    }
+
     fn forward_impl(&self, x: &Tensor, residual: Option<&Tensor>) -> Result<Tensor> {
         self.packed.forward(x, self.relu, residual)
     }

@@ -62,8 +62,16 @@ impl Fpn {
         lat.push(self.lateral_convs[n - 1].forward(&inputs[n - 1])?);
         for i in (0..n - 1).rev() {
             let (_, _, h, w) = inputs[i].dims4()?;
-            let up = upsample_nearest(lat.last().expect("coarser level"), h, w)?;
-            lat.push(self.lateral_convs[i].forward_with_residual(&inputs[i], &up)?);
+            let coarser = lat.last().expect("coarser level");
+            let (conv, x) = (&self.lateral_convs[i], &inputs[i]);
+            let sum = if coarser.dims()[2..] == [h, w] {
+                // No upsampling: `coarser` itself is the addend, and is kept.
+                conv.forward_with_residual(x, coarser)?
+            } else {
+                // The upsampled map is ours alone: the sum is written over it.
+                conv.forward_add(x, upsample_nearest(coarser, h, w)?)?
+            };
+            lat.push(sum);
         }
         lat.reverse();
         let n_in = lat.len();

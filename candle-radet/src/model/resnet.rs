@@ -46,17 +46,20 @@ impl BasicBlock {
     }
 }
 
-impl Module for BasicBlock {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+impl BasicBlock {
+    /// The block; `x_is_scratch`: see [`Block::run`].
+    fn run(&self, x: &Tensor, x_is_scratch: bool) -> Result<Tensor> {
         if let Some(t) = &self.tail {
             return t.forward(&self.conv1.forward(x)?, x, true);
         }
-        let identity = match &self.downsample {
-            Some(d) => d.forward(x)?,
-            None => x.clone(),
-        };
         let y = self.conv1.forward(x)?;
-        self.conv2.forward_with_residual(&y, &identity)
+        last_conv(&self.conv2, &y, x, self.downsample.as_ref(), x_is_scratch)
+    }
+}
+
+impl Module for BasicBlock {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.run(x, false)
     }
 }
 
@@ -111,17 +114,37 @@ impl Bottleneck {
 
 impl Module for Bottleneck {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.run(x, false)
+    }
+}
+
+impl Bottleneck {
+    /// The block; `x_is_scratch`: see [`Block::run`].
+    fn run(&self, x: &Tensor, x_is_scratch: bool) -> Result<Tensor> {
+        let y = self.conv2.forward(&self.conv1.forward(x)?)?;
         if let Some(t) = &self.tail {
-            let y = self.conv2.forward(&self.conv1.forward(x)?)?;
             return t.forward(&y, x, true);
         }
-        let identity = match &self.downsample {
-            Some(d) => d.forward(x)?,
-            None => x.clone(),
-        };
-        let y = self.conv1.forward(x)?;
-        let y = self.conv2.forward(&y)?;
-        self.conv3.forward_with_residual(&y, &identity)
+        last_conv(&self.conv3, &y, x, self.downsample.as_ref(), x_is_scratch)
+    }
+}
+
+/// A block's last conv of `y` plus its shortcut of the block input `x`. The
+/// sum is written over the shortcut's output (ours) or, if `x_is_scratch`,
+/// over `x` itself, where the conv's lowering can accumulate
+/// ([`ConvLayer::forward_add`]): no fresh output, whose page faults cost
+/// more than the GEMM in ResNet's layer1.
+fn last_conv(
+    last: &ConvLayer,
+    y: &Tensor,
+    x: &Tensor,
+    shortcut: Option<&ConvLayer>,
+    x_is_scratch: bool,
+) -> Result<Tensor> {
+    match shortcut {
+        Some(d) => last.forward_add(y, d.forward(x)?),
+        None if x_is_scratch => last.forward_add(y, x.clone()),
+        None => last.forward_with_residual(y, x),
     }
 }
 
@@ -163,12 +186,20 @@ pub enum Block {
     Bottleneck(Box<Bottleneck>),
 }
 
+impl Block {
+    /// The block. `x_is_scratch`: the caller will drop `x` unread and holds
+    /// no other handle to its storage, so the result may be written over it.
+    fn run(&self, x: &Tensor, x_is_scratch: bool) -> Result<Tensor> {
+        match self {
+            Block::Basic(b) => b.run(x, x_is_scratch),
+            Block::Bottleneck(b) => b.run(x, x_is_scratch),
+        }
+    }
+}
+
 impl Module for Block {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        match self {
-            Block::Basic(b) => b.forward(x),
-            Block::Bottleneck(b) => b.forward(x),
-        }
+        self.run(x, false)
     }
 }
 
@@ -225,8 +256,11 @@ impl ResNet {
         let mut x = self.stem(x)?;
         let mut outs = Vec::with_capacity(4);
         for stage in &self.layers {
-            for block in stage {
-                x = block.forward(&x)?;
+            for (i, block) in stage.iter().enumerate() {
+                // Past a stage's first block, `x` is the previous block's
+                // output, held by nobody else (the stage outputs are cloned
+                // below, after the last block).
+                x = block.run(&x, i > 0)?;
             }
             outs.push(x.clone());
         }
