@@ -445,3 +445,29 @@ fn load_1000_detections_from_threads() {
         "resident memory trends upwards: max {early:.0} MB over images 10-500, {late:.0} MB over 500-1000"
     );
 }
+
+/// The backbone writes residual sums over buffers it owns (the shortcut's
+/// output, or the previous block's): the caller's input must be untouched,
+/// and a second call on the same input must give bit-identical features.
+#[test]
+fn features_leave_the_input_alone_and_repeat_exactly() {
+    use candle_core::Tensor;
+    let cfg = candle_radet::Config::with_widths(50, 16, 64, vec!["a".into(); 3]);
+    let det = Detector::random(cfg, 3, &Device::Cpu).unwrap();
+    let x = Tensor::randn(0f32, 1.0, (1, 3, 96, 128), &Device::Cpu).unwrap();
+    let before: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+    let flat = |ts: &[Tensor]| -> Vec<Vec<f32>> {
+        ts.iter()
+            .map(|t| t.flatten_all().unwrap().to_vec1().unwrap())
+            .collect()
+    };
+    let (c1, p1) = det.model().features(&x).unwrap();
+    let (f1, q1) = (flat(&c1), flat(&p1));
+    let (c2, p2) = det.model().features(&x).unwrap();
+    assert_eq!(before, x.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    // The first call's tensors did not change when the second ran.
+    assert_eq!(f1, flat(&c1));
+    assert_eq!(q1, flat(&p1));
+    assert_eq!(f1, flat(&c2));
+    assert_eq!(q1, flat(&p2));
+}

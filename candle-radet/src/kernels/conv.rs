@@ -26,7 +26,9 @@
 //! residual add and ReLU are applied to each band while it is still in
 //! cache. Scratch buffers live in thread-locals and are reused across calls,
 //! and outputs are not zeroed before the GEMM writes them: fresh pages cost
-//! the kernel a zeroing pass (~21% of the network time otherwise).
+//! the kernel a zeroing pass (~21% of the network time otherwise). For the
+//! same reason a residual block's last conv can accumulate onto a buffer
+//! the model owns instead of allocating (`PackedConv::forward_add`).
 
 use std::cell::RefCell;
 use std::sync::atomic::{AtomicUsize, Ordering};
