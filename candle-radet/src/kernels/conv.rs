@@ -332,36 +332,63 @@ impl PackedConv {
     /// The caller must hold no other handle to `acc`'s storage (a clone of
     /// `acc` would see the result): hence crate-private.
     pub(crate) fn forward_add(&self, x: &Tensor, acc: Tensor, relu: bool) -> Result<Tensor> {
-        let in_place = match &self.packed {
-            Some(p) => {
-                Self::accumulates(p)
-                    && super::fast_path()
-                    && cpu_f32(x)
-                    && cpu_f32(&acc)
-                    && acc.is_contiguous()
-            }
-            None => false,
-        };
+        let in_place = self.packed.as_ref().is_some_and(Self::accumulates)
+            && super::fast_path()
+            && cpu_f32(x)
+            && cpu_f32(&acc)
+            && acc.is_contiguous();
         if !in_place {
             return self.forward(x, relu, Some(&acc));
         }
-        let (b, c_in, h, w) = x.dims4()?;
-        if c_in != self.c_in {
+        acc.inplace_op2(&x.contiguous()?, &AccOp { conv: self, relu })?;
+        Ok(acc)
+    }
+
+    /// The output size for input shape `x`, after checking `x`'s channels
+    /// and that `residual` (or the accumulator) has the output's shape.
+    fn check_shapes(&self, x: &Shape, residual: Option<&Shape>) -> Result<(usize, usize)> {
+        let (b, ci, h, w) = x.dims4()?;
+        if ci != self.c_in {
             bail!(
-                "PackedConv: input has {c_in} channels, the weight expects {}",
+                "PackedConv: input has {ci} channels, the weight expects {}",
                 self.c_in
             );
         }
         let (ho, wo) = self.out_hw(h, w)?;
-        if acc.dims() != [b, self.c_out, ho, wo] {
-            bail!(
-                "PackedConv: residual shape {:?} does not match the output {:?}",
-                acc.dims(),
-                [b, self.c_out, ho, wo]
-            );
+        if let Some(r) = residual {
+            if r.dims() != [b, self.c_out, ho, wo] {
+                bail!(
+                    "PackedConv: residual shape {:?} does not match the output {:?}",
+                    r.dims(),
+                    [b, self.c_out, ho, wo]
+                );
+            }
         }
-        acc.inplace_op2(&x.contiguous()?, &AccOp { conv: self, relu })?;
-        Ok(acc)
+        Ok((ho, wo))
+    }
+
+    /// `bench --layers`: records this conv's run from `h × w` to `ohw`,
+    /// started at `t`, under its lowering's name and `suffix`.
+    #[cfg(target_arch = "x86_64")]
+    fn record_layer(
+        &self,
+        p: &Packed,
+        (h, w): (usize, usize),
+        ohw: (usize, usize),
+        suffix: &str,
+        t: std::time::Instant,
+    ) {
+        let how = match p.algo {
+            Algo::Winograd => match p.winograd.tile(self.c_out, h, w).m() {
+                4 => "winograd-f4",
+                _ => "winograd-f2",
+            },
+            Algo::Pointwise => "pointwise",
+            Algo::Shifted => "shifted",
+            Algo::Im2col => "im2col",
+            Algo::Micro(_) => "micro",
+        };
+        super::igemm::record_layer(&[self.geom((h, w), ohw)], &format!("{how}{suffix}"), t);
     }
 
     /// Whether [`Self::run_image`] can accumulate with packing `p`: the
@@ -1085,24 +1112,10 @@ impl ConvOp<'_> {
             bail!("PackedConv: weights were not packed for the CPU");
         };
         let (b, ci, h, w) = xl.shape().dims4()?;
-        if ci != c.c_in {
-            bail!(
-                "PackedConv: input has {ci} channels, the weight expects {}",
-                c.c_in
-            );
-        }
-        let (ho, wo) = c.out_hw(h, w)?;
+        let (ho, wo) = c.check_shapes(xl.shape(), residual.map(|(_, rl)| rl.shape()))?;
         let out_shape = Shape::from((b, c.c_out, ho, wo));
-        if let Some((_, rl)) = residual {
-            if rl.shape() != &out_shape {
-                bail!(
-                    "PackedConv: residual shape {:?} does not match the output {:?}",
-                    rl.shape().dims(),
-                    out_shape.dims()
-                );
-            }
-        }
         let (in_img, out_img) = (ci * h * w, c.c_out * ho * wo);
+        // (The microkernels record their own time.)
         #[cfg(target_arch = "x86_64")]
         let t = (super::igemm::profiling() && p.micro.is_none()).then(std::time::Instant::now);
         // SAFETY: `run_image` writes all `out_img` elements of its image.
@@ -1122,22 +1135,8 @@ impl ConvOp<'_> {
         };
         #[cfg(target_arch = "x86_64")]
         if let Some(t) = t {
-            let how = match p.algo {
-                Algo::Winograd => match c.winograd_tile(h, w) {
-                    Some(4) => "winograd-f4",
-                    _ => "winograd-f2",
-                },
-                Algo::Pointwise => "pointwise",
-                Algo::Shifted => "shifted",
-                Algo::Im2col => "im2col",
-                Algo::Micro(_) => "micro",
-            };
-            let how = if residual.is_some() {
-                format!("{how}+residual")
-            } else {
-                how.to_string()
-            };
-            super::igemm::record_layer(&[c.geom((h, w), (ho, wo))], &how, t);
+            let how = if residual.is_some() { "+residual" } else { "" };
+            c.record_layer(p, (h, w), (ho, wo), how, t);
         }
         Ok((CpuStorage::F32(out), out_shape))
     }
@@ -1199,7 +1198,7 @@ impl InplaceOp2 for AccOp<'_> {
         };
         let x = contiguous_f32(s2, l2, "PackedConv: input")?;
         let (b, ci, h, w) = l2.shape().dims4()?;
-        let (ho, wo) = c.out_hw(h, w)?;
+        let (ho, wo) = c.check_shapes(l2.shape(), Some(l1.shape()))?;
         let CpuStorage::F32(acc) = s1 else {
             bail!("PackedConv: the accumulator is not f32");
         };
@@ -1207,13 +1206,6 @@ impl InplaceOp2 for AccOp<'_> {
             bail!("PackedConv: the accumulator is not contiguous");
         };
         let (in_img, out_img) = (ci * h * w, c.c_out * ho * wo);
-        if ci != c.c_in || l1.shape().dims() != [b, c.c_out, ho, wo] || end - start != b * out_img {
-            bail!(
-                "PackedConv: accumulator {:?} for input {:?}",
-                l1.shape().dims(),
-                l2.shape().dims()
-            );
-        }
         let acc = &mut acc[start..end];
         #[cfg(target_arch = "x86_64")]
         let t = super::igemm::profiling().then(std::time::Instant::now);
@@ -1232,7 +1224,7 @@ impl InplaceOp2 for AccOp<'_> {
         }
         #[cfg(target_arch = "x86_64")]
         if let Some(t) = t {
-            super::igemm::record_layer(&[c.geom((h, w), (ho, wo))], "gemm-accumulate", t);
+            c.record_layer(p, (h, w), (ho, wo), "+accumulate", t);
         }
         Ok(())
     }

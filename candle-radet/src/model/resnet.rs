@@ -44,9 +44,7 @@ impl BasicBlock {
             tail,
         })
     }
-}
 
-impl BasicBlock {
     /// The block; `x_is_scratch`: see [`Block::run`].
     fn run(&self, x: &Tensor, x_is_scratch: bool) -> Result<Tensor> {
         if let Some(t) = &self.tail {
@@ -110,15 +108,7 @@ impl Bottleneck {
             tail,
         })
     }
-}
 
-impl Module for Bottleneck {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.run(x, false)
-    }
-}
-
-impl Bottleneck {
     /// The block; `x_is_scratch`: see [`Block::run`].
     fn run(&self, x: &Tensor, x_is_scratch: bool) -> Result<Tensor> {
         let y = self.conv2.forward(&self.conv1.forward(x)?)?;
@@ -126,6 +116,12 @@ impl Bottleneck {
             return t.forward(&y, x, true);
         }
         last_conv(&self.conv3, &y, x, self.downsample.as_ref(), x_is_scratch)
+    }
+}
+
+impl Module for Bottleneck {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.run(x, false)
     }
 }
 
