@@ -68,6 +68,10 @@ struct Args {
     /// On the `gemm`-crate path, Winograd F(2x2, 3x3) instead of F(4x4, 3x3).
     #[arg(long)]
     winograd_f2: bool,
+    /// On the `gemm`-crate path, run the head's towers level by level
+    /// instead of on all pyramid levels at once.
+    #[arg(long)]
+    no_levels: bool,
     /// Tuning: pack the full im2col of stride-1 convs (no row shift), on
     /// AMX and AVX2.
     #[arg(long, hide = true, alias = "amx-no-rows")]
@@ -149,6 +153,7 @@ fn main() -> Result<()> {
         k::set_avx2_microkernel(args.avx2_micro);
         k::set_winograd(!args.no_winograd);
         k::set_winograd_f4(!args.winograd_f2);
+        k::set_levels(!args.no_levels);
         k::set_amx_rows(!args.no_rows);
         k::set_avx2_rows(!args.no_rows);
         if let Some(kc) = args.kc {

@@ -38,6 +38,10 @@ fn rel_err(got: &Tensor, want: &Tensor) -> f32 {
 fn check_features(model: &RadetModel, x: &Tensor, r: &HashMap<String, Tensor>) -> f32 {
     let (c, p) = model.features(x).unwrap();
     let h = model.head.forward(&p).unwrap();
+    // Where the head runs all levels at once, level by level too.
+    let levels = model.head.runs_levels();
+    let h1 = candle_radet::kernels::with_levels(false, || model.head.forward(&p)).unwrap();
+    eprintln!("head levels at once: {levels}");
     let mut pairs: Vec<(String, &Tensor)> = Vec::new();
     for (i, t) in c.iter().enumerate() {
         pairs.push((format!("backbone.c{}", i + 2), t));
@@ -51,10 +55,18 @@ fn check_features(model: &RadetModel, x: &Tensor, r: &HashMap<String, Tensor>) -
         pairs.push((format!("head.iou.{l}"), &h.iou[l]));
     }
     assert_eq!(pairs.len(), 4 + 5 + 15);
+    if levels {
+        for l in 0..h1.cls.len() {
+            pairs.push((format!("head.cls.{l} level by level"), &h1.cls[l]));
+            pairs.push((format!("head.reg.{l} level by level"), &h1.reg[l]));
+            pairs.push((format!("head.iou.{l} level by level"), &h1.iou[l]));
+        }
+    }
     let mut worst = (0f32, String::new());
     let mut report = String::new();
     for (name, t) in &pairs {
-        let e = rel_err(t, &r[name.as_str()]);
+        let key = name.trim_end_matches(" level by level");
+        let e = rel_err(t, &r[key]);
         report.push_str(&format!("{name}: {e:.2e}\n"));
         if e > worst.0 {
             worst = (e, name.clone());

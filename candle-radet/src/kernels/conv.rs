@@ -391,6 +391,63 @@ impl PackedConv {
         super::igemm::record_layer(&[self.geom((h, w), ohw)], &format!("{how}{suffix}"), t);
     }
 
+    /// The weights in OIHW order (for transforms made on first use).
+    fn oihw(&self) -> Vec<f32> {
+        let w = self.weight.flatten_all().and_then(|w| w.to_vec1::<f32>());
+        w.expect("a packed weight is a CPU f32 tensor (checked when packed)")
+    }
+
+    /// Whether [`Self::forward_levels`] runs its levels as one convolution
+    /// (the fast path's Winograd lowering) rather than one by one.
+    pub(crate) fn runs_levels(&self) -> bool {
+        super::fast_path() && matches!(&self.packed, Some(p) if p.algo == Algo::Winograd)
+    }
+
+    /// `relu?(conv(x) + bias)` for several images of different sizes
+    /// ("levels", `levels[l] = (h, w)`), each batch item's stored one after
+    /// another: `x` is `[B, Σ Ci·h·w]` (level 0's `[Ci, h, w]`, then level
+    /// 1's, ...), the result `[B, Σ Co·h·w]` in the same order.
+    ///
+    /// Where [`Self::runs_levels`], all levels' tiles are the columns of one
+    /// set of Winograd GEMMs: a small level then costs its share of the
+    /// multiply-adds, not a pass over the weights and a fork-join per GEMM.
+    /// Elsewhere each level runs through [`Self::forward`].
+    pub(crate) fn forward_levels(
+        &self,
+        x: &Tensor,
+        levels: &[(usize, usize)],
+        relu: bool,
+    ) -> Result<Tensor> {
+        let (b, len) = x.dims2()?;
+        let per: usize = levels.iter().map(|&(h, w)| self.c_in * h * w).sum();
+        if len != per {
+            bail!(
+                "PackedConv: levels input has {len} values per image, {levels:?} with {} channels need {per}",
+                self.c_in
+            );
+        }
+        if self.runs_levels() && cpu_f32(x) {
+            let op = LevelsOp {
+                conv: self,
+                levels,
+                relu,
+            };
+            return x.contiguous()?.apply_op1_no_bwd(&op);
+        }
+        let mut outs = Vec::with_capacity(levels.len());
+        let mut off = 0;
+        for &(h, w) in levels {
+            let xl = x
+                .narrow(1, off, self.c_in * h * w)?
+                .reshape((b, self.c_in, h, w))?;
+            off += self.c_in * h * w;
+            let y = self.forward(&xl, relu, None)?;
+            let (_, co, ho, wo) = y.dims4()?;
+            outs.push(y.reshape((b, co * ho * wo))?);
+        }
+        Tensor::cat(&outs, 1)
+    }
+
     /// Whether [`Self::run_image`] can accumulate with packing `p`: the
     /// lowerings that end in one GEMM per band plus a separate epilogue.
     fn accumulates(p: &Packed) -> bool {
@@ -465,11 +522,7 @@ impl PackedConv {
             n,
         };
         if p.algo == Algo::Winograd {
-            let (tr, shape) = (&p.winograd, (self.c_in, h, w));
-            let oihw = || {
-                let w = self.weight.flatten_all().and_then(|w| w.to_vec1::<f32>());
-                w.expect("a packed weight is a CPU f32 tensor (checked when packed)")
-            };
+            let (tr, shape, oihw) = (&p.winograd, (self.c_in, h, w), || self.oihw());
             // SAFETY: `out` holds this image's `Co·H·W` outputs (stride 1,
             // padding 1: `Ho, Wo = H, W`).
             unsafe { super::winograd::conv_image(tr, oihw, x, shape, self.c_out, out.get(), &epi) };
@@ -786,6 +839,21 @@ switch! {
     /// [`set_winograd_f4`] for the convolutions `f` creates on this thread
     /// only.
     pub fn with_winograd_f4;
+}
+
+switch! {
+    static LEVELS = true;
+    /// Testing and benchmarking knob: while off, the head runs its towers
+    /// level by level instead of on all levels at once
+    /// (`RadetHead::towers_levels`). Read when the head runs.
+    pub fn set_levels;
+    /// [`set_levels`] for head passes started on this thread only.
+    pub fn with_levels;
+}
+
+/// Whether [`set_levels`] is on (for this thread).
+pub(crate) fn levels_on() -> bool {
+    LEVELS.get()
 }
 
 /// Target output pixels per band (0: never band); see [`set_band_pixels`].
@@ -1230,6 +1298,84 @@ impl InplaceOp2 for AccOp<'_> {
     }
 }
 
+/// The op of [`PackedConv::forward_levels`] on the Winograd lowering.
+struct LevelsOp<'a> {
+    conv: &'a PackedConv,
+    levels: &'a [(usize, usize)],
+    relu: bool,
+}
+
+impl CustomOp1 for LevelsOp<'_> {
+    fn name(&self) -> &'static str {
+        "radet-conv2d-levels"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let c = self.conv;
+        let Some(p) = c.packed.as_ref().filter(|p| p.algo == Algo::Winograd) else {
+            bail!("PackedConv: this convolution does not run levels together");
+        };
+        let x = contiguous_f32(s, l, "PackedConv: levels input")?;
+        let (b, len) = l.shape().dims2()?;
+        let (mut xo, mut oo) = (0, 0);
+        let levels: Vec<super::winograd::Level> = self
+            .levels
+            .iter()
+            .map(|&(h, w)| {
+                let lv = super::winograd::Level {
+                    x: xo,
+                    out: oo,
+                    h,
+                    w,
+                };
+                (xo, oo) = (xo + c.c_in * h * w, oo + c.c_out * h * w);
+                lv
+            })
+            .collect();
+        if xo != len {
+            bail!("PackedConv: levels input has {len} values per image, the levels need {xo}");
+        }
+        #[cfg(target_arch = "x86_64")]
+        let t = super::igemm::profiling().then(std::time::Instant::now);
+        let epi = Epilogue {
+            bias: p.bias.as_deref(),
+            residual: None,
+            relu: self.relu,
+            n: 0,
+        };
+        // SAFETY: `conv_levels` writes every level's output, which together
+        // are the image's `oo` elements; the inputs lie within the image.
+        let out = unsafe {
+            per_image_output(b, oo, |i, dst| {
+                super::winograd::conv_levels(
+                    &p.winograd,
+                    || c.oihw(),
+                    &x[i * xo..(i + 1) * xo],
+                    c.c_in,
+                    &levels,
+                    c.c_out,
+                    dst.get(),
+                    &epi,
+                )
+            })
+        };
+        #[cfg(target_arch = "x86_64")]
+        if let Some(t) = t {
+            let tile = p.winograd.tile_levels(c.c_out, &levels).m();
+            let gs: Vec<_> = levels
+                .iter()
+                .map(|l| c.geom((l.h, l.w), (l.h, l.w)))
+                .collect();
+            super::igemm::record_layer(
+                &gs[..1],
+                &format!("winograd-f{tile} {} levels", gs.len()),
+                t,
+            );
+        }
+        Ok((CpuStorage::F32(out), Shape::from((b, oo))))
+    }
+}
+
 /// Without ReLU or residual, so it can stand in for a candle conv layer.
 impl Module for PackedConv {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -1488,6 +1634,90 @@ mod tests {
                 let after: Vec<f32> = witness.flatten_all()?.to_vec1()?;
                 assert_eq!(after != before, in_place, "{label}: in place");
             }
+        }
+        Ok(())
+    }
+
+    /// `forward_levels` against candle's conv2d on each level: Winograd
+    /// convs with both tile sizes (F(4×4) chosen from the total tile count,
+    /// which no single level reaches here), 1xN and 1x1 levels, batch 2,
+    /// and the per-level fallback of a conv that is not Winograd.
+    #[test]
+    fn forward_levels_matches_candle_on_each_level() -> Result<()> {
+        let dev = Device::Cpu;
+        let many = [(24, 24), (16, 20), (8, 12), (1, 7), (1, 1), (4, 4)];
+        let few = [(9, 13), (3, 5), (1, 1), (2, 1)];
+        // (batch, ci, co, kernel, levels, F(4×4) allowed)
+        type Levels<'a> = &'a [(usize, usize)];
+        let cases: [(usize, usize, usize, usize, Levels, bool); 5] = [
+            (1, 19, 40, 3, &many, true),
+            (2, 19, 40, 3, &many, false),
+            (2, 16, 21, 3, &few, true),
+            (1, 12, 8, 3, &[(5, 6)], true),
+            (2, 8, 12, 1, &few, true), // 1x1: level by level
+        ];
+        for (b, ci, co, k, levels, f4) in cases {
+            let label = format!("b{b} {ci}->{co} k{k} {levels:?} f4={f4}");
+            let wt = Tensor::randn(0f32, 0.2, (co, ci, k, k), &dev)?;
+            let bias = Tensor::randn(0f32, 1.0, co, &dev)?;
+            let pack =
+                || with_winograd_f4(f4, || PackedConv::new(&wt, Some(&bias), 1, (k - 1) / 2));
+            #[cfg(target_arch = "x86_64")]
+            let conv = super::super::igemm::with_microkernel(false, pack)?;
+            #[cfg(not(target_arch = "x86_64"))]
+            let conv = pack()?;
+            assert_eq!(conv.runs_levels(), k == 3, "{label}");
+            if k == 3 {
+                let wl: Vec<_> = levels
+                    .iter()
+                    .map(|&(h, w)| super::super::winograd::Level { x: 0, out: 0, h, w })
+                    .collect();
+                let tile = conv
+                    .packed
+                    .as_ref()
+                    .map(|p| p.winograd.tile_levels(co, &wl).m());
+                let one = levels.iter().map(|&(h, w)| conv.winograd_tile(h, w)).max();
+                if f4 && co >= 32 && levels.len() > 1 {
+                    assert_eq!((tile, one), (Some(4), Some(Some(2))), "{label}");
+                }
+            }
+            let xs: Vec<Tensor> = levels
+                .iter()
+                .map(|&(h, w)| Tensor::randn(0f32, 1.0, (b, ci, h, w), &dev))
+                .collect::<Result<_>>()?;
+            let flat: Vec<Tensor> = xs
+                .iter()
+                .map(|x| x.flatten_from(1))
+                .collect::<Result<_>>()?;
+            let x = Tensor::cat(&flat, 1)?;
+            for relu in [false, true] {
+                let got = conv.forward_levels(&x, levels, relu)?;
+                let per: usize = levels.iter().map(|&(h, w)| co * h * w).sum();
+                assert_eq!(got.dims(), [b, per], "{label}");
+                let mut off = 0;
+                for (xl, &(h, w)) in xs.iter().zip(levels) {
+                    let mut want = xl
+                        .conv2d(&wt, (k - 1) / 2, 1, 1, 1)?
+                        .broadcast_add(&bias.reshape((1, co, 1, 1))?)?;
+                    if relu {
+                        want = want.relu()?;
+                    }
+                    let g = got.narrow(1, off, co * h * w)?.reshape((b, co, h, w))?;
+                    off += co * h * w;
+                    let scale = want.abs()?.max_all()?.to_scalar::<f32>()?;
+                    let diff = (&g - &want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                    assert!(
+                        diff <= 1e-5 * scale,
+                        "{label} {h}x{w} relu={relu}: {diff:e} of {scale}"
+                    );
+                }
+            }
+            // The levels must add up to the input.
+            let short = x.narrow(1, 0, x.dim(1)? - 1)?;
+            assert!(
+                conv.forward_levels(&short, levels, false).is_err(),
+                "{label}"
+            );
         }
         Ok(())
     }

@@ -175,8 +175,12 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
 pub use amx::{amx_supported, set_amx, set_amx_kc, set_amx_rows, with_amx};
+pub(crate) use conv::levels_on;
 #[doc(hidden)]
-pub use conv::{set_band_pixels, set_winograd, set_winograd_f4, with_winograd, with_winograd_f4};
+pub use conv::{
+    set_band_pixels, set_levels, set_winograd, set_winograd_f4, with_levels, with_winograd,
+    with_winograd_f4,
+};
 pub use conv::{PackedConv, PackedConvSum};
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]

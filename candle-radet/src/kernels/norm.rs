@@ -76,10 +76,55 @@ impl FusedGroupNorm {
             );
         }
         if self.affine.is_some() && super::fast_path() && super::cpu_f32(x) {
-            x.contiguous()?.apply_op1_no_bwd(&GnOp { gn: self, relu })
+            let hw = x.dims()[2..].iter().product();
+            let op = GnOp {
+                gn: self,
+                relu,
+                hws: vec![hw],
+            };
+            x.contiguous()?.apply_op1_no_bwd(&op)
         } else {
             self.forward_candle(x, relu)
         }
+    }
+
+    /// `relu?(groupnorm(x))` of each of several images of different sizes
+    /// ("levels", `levels[l] = (h, w)`), each batch item's stored one after
+    /// another: `x` is `[B, Σ C·h·w]` (level 0's `[C, h, w]`, then level
+    /// 1's, ...), as [`PackedConv::forward_levels`](super::PackedConv)
+    /// writes them. Each level has its own statistics.
+    pub(crate) fn forward_levels(
+        &self,
+        x: &Tensor,
+        levels: &[(usize, usize)],
+        relu: bool,
+    ) -> Result<Tensor> {
+        let (b, len) = x.dims2()?;
+        let per: usize = levels.iter().map(|&(h, w)| self.channels * h * w).sum();
+        if len != per {
+            bail!(
+                "FusedGroupNorm: levels input has {len} values per image, {levels:?} with {} channels need {per}",
+                self.channels
+            );
+        }
+        if self.affine.is_some() && super::fast_path() && super::cpu_f32(x) {
+            let hws = levels.iter().map(|&(h, w)| h * w).collect();
+            let op = GnOp {
+                gn: self,
+                relu,
+                hws,
+            };
+            return x.contiguous()?.apply_op1_no_bwd(&op);
+        }
+        let mut outs = Vec::with_capacity(levels.len());
+        let mut off = 0;
+        for &(h, w) in levels {
+            let n = self.channels * h * w;
+            let xl = x.narrow(1, off, n)?.reshape((b, self.channels, h, w))?;
+            off += n;
+            outs.push(self.forward_candle(&xl, relu)?.reshape((b, n))?);
+        }
+        Tensor::cat(&outs, 1)
     }
 
     /// candle-nn's GroupNorm (+ ReLU): the reference and the other-device path.
@@ -93,9 +138,12 @@ impl FusedGroupNorm {
     }
 }
 
+/// The fused op on `[B, ...]` holding, per batch item, one `[C, hw]` block
+/// for each `hw` of `hws` (one for a plain `[B, C, H, W]`).
 struct GnOp<'a> {
     gn: &'a FusedGroupNorm,
     relu: bool,
+    hws: Vec<usize>,
 }
 
 impl CustomOp1 for GnOp<'_> {
@@ -108,42 +156,58 @@ impl CustomOp1 for GnOp<'_> {
             bail!("FusedGroupNorm: parameters are not on the CPU");
         };
         let x = super::contiguous_f32(s, l, "FusedGroupNorm: input")?;
-        let dims = l.dims();
         let (c, g) = (self.gn.channels, self.gn.groups);
-        let hw: usize = dims[2..].iter().product();
         let cg = c / g;
-        let group_len = cg * hw;
+        let per: usize = self.hws.iter().map(|hw| c * hw).sum();
+        if x.len() != l.dims()[0] * per {
+            bail!(
+                "FusedGroupNorm: {} values for {} images of {per}",
+                x.len(),
+                l.dims()[0]
+            );
+        }
         // Not zeroed: every element is written below (fresh pages are zeroed
         // by the kernel already; a second pass is pure cost).
         let mut out: Vec<f32> = Vec::with_capacity(x.len());
-        let eps = self.gn.eps;
-        let relu = self.relu;
+        // One job per (image, block, group), in memory order.
+        let mut jobs = Vec::new();
+        {
+            let (mut o, mut xs) = (&mut out.spare_capacity_mut()[..x.len()], x);
+            while !xs.is_empty() {
+                for &hw in &self.hws {
+                    for gi in 0..g {
+                        let (o1, o2) = std::mem::take(&mut o).split_at_mut(cg * hw);
+                        let (x1, x2) = xs.split_at(cg * hw);
+                        (o, xs) = (o2, x2);
+                        if hw > 0 {
+                            jobs.push((gi, hw, x1, o1));
+                        }
+                    }
+                }
+            }
+        }
+        let (eps, relu) = (self.gn.eps, self.relu);
         let avx2 = super::has_avx2();
         #[cfg(not(target_arch = "x86_64"))]
         let _ = avx2;
-        if group_len > 0 {
-            out.spare_capacity_mut()[..x.len()]
-                .par_chunks_mut(group_len)
-                .zip(x.par_chunks(group_len))
-                .enumerate()
-                .for_each(|(i, (o, xs))| {
-                    let grp = Group {
-                        gamma: &gamma[(i % g) * cg..][..cg],
-                        beta: &beta[(i % g) * cg..][..cg],
-                        hw,
-                        eps,
-                        relu,
-                    };
-                    #[cfg(target_arch = "x86_64")]
-                    if avx2 {
-                        // SAFETY: the CPU has AVX2.
-                        return unsafe { grp.run_avx2(xs, o) };
-                    }
-                    grp.run(xs, o)
-                });
-        }
-        // SAFETY: the groups cover all `x.len()` elements, each written above
-        // (`group_len > 0` whenever there are elements: `x.len() = B·G·group_len`).
+        jobs.into_par_iter().for_each(|(gi, hw, xs, o)| {
+            let grp = Group {
+                gamma: &gamma[gi * cg..][..cg],
+                beta: &beta[gi * cg..][..cg],
+                hw,
+                eps,
+                relu,
+            };
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the CPU has AVX2.
+                return unsafe { grp.run_avx2(xs, o) };
+            }
+            grp.run(xs, o)
+        });
+        // SAFETY: the jobs cover all `x.len()` elements (checked above: the
+        // blocks tile each image, and zero-sized ones hold none), each
+        // written by `Group::run`.
         unsafe { out.set_len(x.len()) };
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
@@ -216,4 +280,52 @@ fn sum_f64(xs: &[f32], f: impl Fn(f32) -> f64) -> f64 {
     }
     let tail: f64 = rest.iter().map(|&v| f(v)).sum();
     acc.iter().sum::<f64>() + tail
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// `forward_levels` normalises each level with its own statistics, as
+    /// candle-nn's GroupNorm does on each level alone.
+    #[test]
+    fn forward_levels_matches_candle_nn_per_level() -> Result<()> {
+        let dev = Device::Cpu;
+        let (c, g) = (12, 3);
+        let gamma = Tensor::randn(1f32, 0.3, c, &dev)?;
+        let beta = Tensor::randn(0f32, 0.3, c, &dev)?;
+        let gn = FusedGroupNorm::new(gamma, beta, g, 1e-5)?;
+        let levels = [(7, 9), (1, 5), (0, 3), (4, 4), (1, 1)];
+        for b in [1, 2] {
+            // Levels with different means and scales.
+            let xs: Vec<Tensor> = (levels.iter().enumerate())
+                .map(|(i, &(h, w))| Tensor::randn(i as f32, 1.0 + i as f32, (b, c, h, w), &dev))
+                .collect::<Result<_>>()?;
+            let flat: Vec<Tensor> = xs
+                .iter()
+                .map(|x| x.flatten_from(1))
+                .collect::<Result<_>>()?;
+            let x = Tensor::cat(&flat, 1)?;
+            for relu in [false, true] {
+                let got = gn.forward_levels(&x, &levels, relu)?;
+                assert_eq!(got.dims(), x.dims());
+                let mut off = 0;
+                for (xl, &(h, w)) in xs.iter().zip(&levels) {
+                    let n = c * h * w;
+                    let gl = got.narrow(1, off, n)?.reshape((b, c, h, w))?;
+                    off += n;
+                    if n == 0 {
+                        continue;
+                    }
+                    let want = gn.forward_candle(xl, relu)?;
+                    let diff = (&gl - &want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                    assert!(diff <= 1e-5, "b{b} {h}x{w} relu={relu}: {diff:e}");
+                }
+            }
+            let short = x.narrow(1, 1, x.dim(1)? - 1)?;
+            assert!(gn.forward_levels(&short, &levels, true).is_err());
+        }
+        Ok(())
+    }
 }

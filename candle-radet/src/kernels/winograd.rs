@@ -9,6 +9,12 @@
 //! (`Y = Aᵀ m A`). The GEMMs hold 4/9 (F(2×2)) or 1/4 (F(4×4)) of the
 //! direct convolution's multiply-adds.
 //!
+//! Several images of different sizes can run as one convolution
+//! ([`conv_levels`]): their tiles are the columns of one set of GEMMs. The
+//! head runs its shared-weight towers that way on all five pyramid levels,
+//! so P5-P7 (80, 20 and 6 tiles at 640x480) are no longer GEMMs too narrow
+//! to pay for a pass over the weights each.
+//!
 //! F(2, 3)'s matrices hold only 0, ±1 and ±½, so its result differs from
 //! the direct convolution by a few ulps of the sums. F(4, 3) (points 0, ±1,
 //! ½, −2) scales by up to 8 on the way back, so it rounds more (about
@@ -191,7 +197,17 @@ impl Transformed {
 
     /// The tile size for an `h × w` image with `co` output channels.
     pub(super) fn tile(&self, co: usize, h: usize, w: usize) -> Tile {
-        if self.f4 && co >= F4_MIN_CO && h.div_ceil(4) * w.div_ceil(4) >= F4_MIN_TILES {
+        self.tile_levels(co, &[Level { x: 0, out: 0, h, w }])
+    }
+
+    /// The tile size for `levels` run as one convolution: what
+    /// [`Self::tile`] picks for one image of their total 4×4 tile count.
+    pub(super) fn tile_levels(&self, co: usize, levels: &[Level]) -> Tile {
+        let tiles: usize = levels
+            .iter()
+            .map(|l| l.h.div_ceil(4) * l.w.div_ceil(4))
+            .sum();
+        if self.f4 && co >= F4_MIN_CO && tiles >= F4_MIN_TILES {
             Tile::F4
         } else {
             Tile::F2
@@ -238,6 +254,17 @@ fn weights<T: Transform<M, A>, const M: usize, const A: usize>(
     u
 }
 
+/// One image of a set that runs as one Winograd convolution (a pyramid
+/// level of the head): its input `[Ci, h, w]` starts at element `x` of the
+/// input, its output `[Co, h, w]` at element `out` of the output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) struct Level {
+    pub(super) x: usize,
+    pub(super) out: usize,
+    pub(super) h: usize,
+    pub(super) w: usize,
+}
+
 /// `out[Co × H·W] = epi(conv3x3(x))` (stride 1, padding 1) for one image
 /// `x` of `[Ci, H, W]` and the OIHW weights `oihw()`, on the tile size
 /// [`Transformed::tile`] picks (its weights transformed on first use).
@@ -250,54 +277,113 @@ pub(super) unsafe fn conv_image(
     tr: &Transformed,
     oihw: impl FnOnce() -> Vec<f32>,
     x: &[f32],
-    shape: (usize, usize, usize),
-    co: usize,
-    out: *mut f32,
-    epi: &Epilogue,
-) {
-    let tile = tr.tile(co, shape.1, shape.2);
-    let u = tr.u(tile, oihw, co, shape.0);
-    // SAFETY: the caller's promise.
-    unsafe {
-        match tile {
-            Tile::F2 => conv::<F2, 2, 4>(u, x, shape, co, out, epi),
-            Tile::F4 => conv::<F4, 4, 6>(u, x, shape, co, out, epi),
-        }
-    }
-}
-
-/// [`conv_image`] for one F(M, 3), `A = M + 2`.
-///
-/// # Safety
-/// As [`conv_image`].
-unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
-    u: &[f32],
-    x: &[f32],
     (ci, h, w): (usize, usize, usize),
     co: usize,
     out: *mut f32,
     epi: &Epilogue,
 ) {
+    let level = [Level { x: 0, out: 0, h, w }];
+    // SAFETY: the caller's promise.
+    unsafe { conv_levels(tr, oihw, x, ci, &level, co, out, epi) }
+}
+
+/// [`conv_image`] for several images of different sizes at once: their
+/// tiles are the columns of one set of GEMMs, so the small ones (the head's
+/// P5-P7) cost their share of the multiply-adds instead of a pass over the
+/// weights each. The tile size is [`Transformed::tile_levels`]'s. `epi`
+/// may have a residual only for a single level.
+///
+/// # Safety
+/// Every level's input must lie within `x`, and its output within `out`
+/// (written whole, possibly uninitialised before); the outputs must not
+/// overlap each other, `x` or the residual.
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn conv_levels(
+    tr: &Transformed,
+    oihw: impl FnOnce() -> Vec<f32>,
+    x: &[f32],
+    ci: usize,
+    levels: &[Level],
+    co: usize,
+    out: *mut f32,
+    epi: &Epilogue,
+) {
+    debug_assert!(levels.len() == 1 || epi.residual.is_none());
+    debug_assert!(levels.iter().all(|l| l.x + ci * l.h * l.w <= x.len()));
+    let tile = tr.tile_levels(co, levels);
+    let u = tr.u(tile, oihw, co, ci);
+    // SAFETY: the caller's promise.
+    unsafe {
+        match tile {
+            Tile::F2 => conv::<F2, 2, 4>(u, x, ci, levels, co, out, epi),
+            Tile::F4 => conv::<F4, 4, 6>(u, x, ci, levels, co, out, epi),
+        }
+    }
+}
+
+/// A level's place among the GEMMs' columns.
+struct Placed {
+    level: Level,
+    g: Grid,
+    /// Tiles per row.
+    tw: usize,
+    /// Its first column of V and M.
+    col: usize,
+}
+
+/// [`conv_levels`] for one F(M, 3), `A = M + 2`.
+///
+/// # Safety
+/// As [`conv_levels`].
+unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
+    u: &[f32],
+    x: &[f32],
+    ci: usize,
+    levels: &[Level],
+    co: usize,
+    out: *mut f32,
+    epi: &Epilogue,
+) {
     let p = A * A;
-    let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
-    // Rows of at least one vector are padded to whole vectors; shorter
-    // ones (pyramid levels of 4x5 and 8x10) ran faster unpadded.
-    let tv = if tw >= LANES {
-        tw.next_multiple_of(LANES)
-    } else {
-        tw
-    };
-    let g = Grid { h, w, th, tv };
-    let t = th * tw;
+    // Each level's tiles follow the previous level's. A level's transforms
+    // run `tv` tiles per row: its last row writes up to `tv − tw` columns
+    // past its tiles, over the next level's first ones (written after it,
+    // by the same task) or into the padding.
+    let (mut t, mut written) = (0, 0);
+    let placed: Vec<Placed> = levels
+        .iter()
+        .map(|&level| {
+            let (th, tw) = (level.h.div_ceil(M), level.w.div_ceil(M));
+            // Rows of at least one vector are padded to whole vectors; shorter
+            // ones (pyramid levels of 4x5 and 8x10) ran faster unpadded.
+            let tv = if tw >= LANES {
+                tw.next_multiple_of(LANES)
+            } else {
+                tw
+            };
+            let (h, w) = (level.h, level.w);
+            let pl = Placed {
+                level,
+                g: Grid { h, w, th, tv },
+                tw,
+                col: t,
+            };
+            if th > 0 {
+                written = written.max(t + th * tw + tv - tw);
+            }
+            t += th * tw;
+            pl
+        })
+        .collect();
     if t == 0 || co == 0 {
         return;
     }
     // The GEMMs run on `tn` columns: `t` rounded up to the `gemm` kernel's
     // 16 rows (it computes the transposed product) where that costs little,
     // so its narrow edge kernel does not run. Rows of V and M hold those and
-    // enough padding for the last tile row's vector blocks.
+    // the last tile rows' vector blocks.
     let tn = if t >= 64 { t.next_multiple_of(16) } else { t };
-    let ts = (t + tv - tw).max(tn);
+    let ts = written.max(tn);
     let avx2 = super::has_avx2();
     #[cfg(not(target_arch = "x86_64"))]
     let _ = avx2;
@@ -305,25 +391,29 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
         let vp = SendPtr(v.as_mut_ptr());
         // Input transform, one channel per task: V[ξ][c][tile].
         (0..ci).into_par_iter().for_each(|c| {
-            let plane = &x[c * h * w..(c + 1) * h * w];
-            // SAFETY: rows (ξ, c) of V from tile row `ty`, `tv` tiles: within
-            // the row and its padding; the tasks own their channel, and
-            // `input_plane` uses one such slice at a time.
-            let vrow = |xi: usize, ty: usize| unsafe {
-                std::slice::from_raw_parts_mut(vp.get().add((xi * ci + c) * ts + ty * tw), tv)
-            };
-            let transform = || {
+            for pl in &placed {
+                let (h, w) = (pl.g.h, pl.g.w);
+                let plane = &x[pl.level.x + c * h * w..][..h * w];
+                // SAFETY: rows (ξ, c) of V from the level's tile row `ty`,
+                // `tv` tiles: within the row and its padding; the tasks own
+                // their channel, and `input_plane` uses one such slice at a
+                // time.
+                let vrow = |xi: usize, ty: usize| unsafe {
+                    std::slice::from_raw_parts_mut(
+                        vp.get().add((xi * ci + c) * ts + pl.col + ty * pl.tw),
+                        pl.g.tv,
+                    )
+                };
                 #[cfg(target_arch = "x86_64")]
                 if avx2 {
                     // SAFETY: the CPU has AVX2.
-                    return unsafe { input_plane_avx2::<T, M, A>(plane, &g, vrow) };
+                    unsafe { input_plane_avx2::<T, M, A>(plane, &pl.g, vrow) };
+                    continue;
                 }
-                input_plane::<T, M, A>(plane, &g, vrow)
-            };
-            transform();
+                input_plane::<T, M, A>(plane, &pl.g, vrow)
+            }
             // Columns the GEMMs read past the last tile row's blocks: zeros
             // (their products land in columns of M nobody reads).
-            let written = t + tv - tw;
             if tn > written {
                 for xi in 0..p {
                     // SAFETY: columns written..tn of row (ξ, c) of V, owned by
@@ -368,21 +458,31 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
             // Output transform and epilogue, one channel per task.
             let dst = SendPtr(out);
             (0..co).into_par_iter().for_each(|o| {
-                let n = h * w;
-                // SAFETY: this task writes channel `o` of the output only.
-                let y = unsafe { std::slice::from_raw_parts_mut(dst.get().add(o * n), n) };
-                // SAFETY: rows (ξ, o) of M from tile row `ty`, `tv` tiles:
-                // within the row and its padding (initialised memory, of no
-                // use past `tw`); complete (the GEMMs are done).
-                let mrow = |xi: usize, ty: usize| unsafe {
-                    std::slice::from_raw_parts(mp.get().add((xi * co + o) * ts + ty * tw), tv)
-                };
-                #[cfg(target_arch = "x86_64")]
-                if avx2 {
-                    // SAFETY: the CPU has AVX2.
-                    return unsafe { output_plane_avx2::<T, M, A>(mrow, &g, o, epi, y) };
+                for pl in &placed {
+                    let n = pl.g.h * pl.g.w;
+                    // SAFETY: this task writes channel `o` of the level's
+                    // output only.
+                    let y = unsafe {
+                        std::slice::from_raw_parts_mut(dst.get().add(pl.level.out + o * n), n)
+                    };
+                    // SAFETY: rows (ξ, o) of M from the level's tile row
+                    // `ty`, `tv` tiles: within the row and its padding
+                    // (initialised memory, of no use past `tw`); complete
+                    // (the GEMMs are done).
+                    let mrow = |xi: usize, ty: usize| unsafe {
+                        std::slice::from_raw_parts(
+                            mp.get().add((xi * co + o) * ts + pl.col + ty * pl.tw),
+                            pl.g.tv,
+                        )
+                    };
+                    #[cfg(target_arch = "x86_64")]
+                    if avx2 {
+                        // SAFETY: the CPU has AVX2.
+                        unsafe { output_plane_avx2::<T, M, A>(mrow, &pl.g, o, epi, y) };
+                        continue;
+                    }
+                    output_plane::<T, M, A>(mrow, &pl.g, o, epi, y)
                 }
-                output_plane::<T, M, A>(mrow, &g, o, epi, y)
             });
         });
     });
@@ -622,45 +722,79 @@ mod tests {
         // Small integers: every intermediate is exact in f32 for F(2, 3);
         // F(4, 3)'s ⅓ and 1⁄15 are not, so it is compared within rounding.
         // 7x11 has rows of fewer tiles than a vector; 5x37 has longer,
-        // padded rows with a partial last vector.
+        // padded rows with a partial last vector, whose padding runs into
+        // the next level's columns when they run as levels of one call.
         let (ci, co) = (9, 10);
-        for (h, w) in [(7, 11), (5, 37)] {
-            let x: Vec<f32> = (0..ci * h * w)
-                .map(|i| ((i * 7 % 11) as f32) - 5.0)
-                .collect();
-            let g: Vec<f32> = (0..co * ci * 9)
-                .map(|i| ((i * 5 % 7) as f32) - 3.0)
-                .collect();
-            let epi = Epilogue {
-                bias: None,
-                residual: None,
-                relu: false,
-                n: h * w,
-            };
-            for tile in [Tile::F2, Tile::F4] {
-                let u = transform_weights(tile, &g, co, ci);
-                let mut out = vec![f32::NAN; co * h * w];
-                let shape = (ci, h, w);
-                // SAFETY: `out` holds co·h·w elements.
+        let sizes = [(7, 11), (5, 37), (1, 1), (3, 40)];
+        let g: Vec<f32> = (0..co * ci * 9)
+            .map(|i| ((i * 5 % 7) as f32) - 3.0)
+            .collect();
+        let inputs: Vec<Vec<f32>> = (sizes.iter().enumerate())
+            .map(|(l, &(h, w))| {
+                (0..ci * h * w)
+                    .map(|i| (((i + l) * 7 % 11) as f32) - 5.0)
+                    .collect()
+            })
+            .collect();
+        // Each size alone, then all as the levels of one call.
+        let mut runs: Vec<Vec<usize>> = (0..sizes.len()).map(|l| vec![l]).collect();
+        runs.push((0..sizes.len()).collect());
+        for tile in [Tile::F2, Tile::F4] {
+            let u = transform_weights(tile, &g, co, ci);
+            for run in &runs {
+                let (mut x, mut levels, mut n_out) = (Vec::new(), Vec::new(), 0);
+                for &l in run {
+                    let (h, w) = sizes[l];
+                    levels.push(Level {
+                        x: x.len(),
+                        out: n_out,
+                        h,
+                        w,
+                    });
+                    x.extend_from_slice(&inputs[l]);
+                    n_out += co * h * w;
+                }
+                let epi = Epilogue {
+                    bias: None,
+                    residual: None,
+                    relu: false,
+                    n: 0,
+                };
+                let mut out = vec![f32::NAN; n_out];
+                // SAFETY: `out` holds every level's co·h·w elements.
                 unsafe {
                     match tile {
-                        Tile::F2 => conv::<F2, 2, 4>(&u, &x, shape, co, out.as_mut_ptr(), &epi),
-                        Tile::F4 => conv::<F4, 4, 6>(&u, &x, shape, co, out.as_mut_ptr(), &epi),
+                        Tile::F2 => {
+                            conv::<F2, 2, 4>(&u, &x, ci, &levels, co, out.as_mut_ptr(), &epi)
+                        }
+                        Tile::F4 => {
+                            conv::<F4, 4, 6>(&u, &x, ci, &levels, co, out.as_mut_ptr(), &epi)
+                        }
                     }
                 };
-                for o in 0..co {
-                    for y in 0..h {
-                        for xx in 0..w {
-                            let want: f64 = (0..ci)
-                                .map(|c| {
-                                    direct(&x[c * h * w..], h, w, &g[(o * ci + c) * 9..], y, xx)
-                                })
-                                .sum();
-                            let got = out[(o * h + y) * w + xx] as f64;
-                            assert!(
-                                (got - want).abs() <= 1e-3,
-                                "{tile:?} {h}x{w} {o} {y} {xx}: {got} {want}"
-                            );
+                for (lv, &l) in levels.iter().zip(run) {
+                    let (h, w, xl) = (lv.h, lv.w, &inputs[l]);
+                    for o in 0..co {
+                        for y in 0..h {
+                            for xx in 0..w {
+                                let want: f64 = (0..ci)
+                                    .map(|c| {
+                                        direct(
+                                            &xl[c * h * w..],
+                                            h,
+                                            w,
+                                            &g[(o * ci + c) * 9..],
+                                            y,
+                                            xx,
+                                        )
+                                    })
+                                    .sum();
+                                let got = out[lv.out + (o * h + y) * w + xx] as f64;
+                                assert!(
+                                    (got - want).abs() <= 1e-3,
+                                    "{tile:?} {run:?} {h}x{w} {o} {y} {xx}: {got} {want}"
+                                );
+                            }
                         }
                     }
                 }

@@ -5,6 +5,12 @@
 //! `atss_reg` (scaled per level, then ReLU) and `atss_centerness`, which in
 //! RADet predicts the IoU logit despite its name.
 //!
+//! The towers' weights are shared by all levels, so where the fast path
+//! runs them as Winograd (CPUs without AVX-512), [`RadetHead::forward`] runs
+//! each tower layer, and `atss_cls`, on all levels at once
+//! ([`RadetHead::towers_levels`]): one set of GEMMs over every level's
+//! tiles instead of five, of which the small levels' were mostly overhead.
+//!
 //! `atss_reg` and `atss_centerness` read the same tower output, and the fast
 //! convolution's cost at 4 and 1 output channels is mostly packing that
 //! input, so the forward pass runs them as one 5-channel convolution
@@ -46,6 +52,15 @@ impl ConvGnRelu {
     }
     pub fn gn(&self) -> &GroupNorm {
         &self.gn
+    }
+}
+
+impl ConvGnRelu {
+    /// [`Module::forward`] of several levels stored one after another (see
+    /// `PackedConv::forward_levels`): `x` is `[B, Σ Ci·h·w]`.
+    fn forward_levels(&self, x: &Tensor, levels: &[(usize, usize)]) -> Result<Tensor> {
+        let y = self.conv.packed().forward_levels(x, levels, false)?;
+        self.fused.forward_levels(&y, levels, true)
     }
 }
 
@@ -202,6 +217,67 @@ impl RadetHead {
         Ok((c?, r?))
     }
 
+    /// Whether [`Self::forward`] runs each tower layer on all levels at
+    /// once ([`Self::towers_levels`]): where the fast path runs the towers'
+    /// convs as Winograd (CPUs without AVX-512), unless
+    /// [`crate::kernels::set_levels`] turned it off.
+    pub fn runs_levels(&self) -> bool {
+        crate::kernels::levels_on()
+            && !self.cls_convs.is_empty()
+            && self
+                .cls_convs
+                .iter()
+                .chain(&self.reg_convs)
+                .all(|m| m.conv.packed().runs_levels())
+    }
+
+    /// The two towers' outputs `(cls, reg)` for every level of `feats`
+    /// (`[N, C, H_l, W_l]` each), each tower layer run on all levels at once:
+    /// one set of Winograd GEMMs whose columns are every level's tiles, so
+    /// P5-P7 cost their share of the multiply-adds instead of a pass over
+    /// the weights each. The same values as [`Self::towers`] per level, up
+    /// to rounding (the tile size is chosen for all levels together).
+    pub fn towers_levels(&self, feats: &[Tensor]) -> Result<(Vec<Tensor>, Vec<Tensor>)> {
+        let s = self.towers_stacked(feats)?;
+        let f = s.cls.dim(1)? / s.levels.iter().map(|&(h, w)| h * w).sum::<usize>().max(1);
+        Ok((
+            split_levels(&s.cls, f, &s.levels)?,
+            split_levels(&s.reg, f, &s.levels)?,
+        ))
+    }
+
+    /// [`Self::towers_levels`] before the split.
+    fn towers_stacked(&self, feats: &[Tensor]) -> Result<Stacked> {
+        let Some(first) = feats.first() else {
+            candle_core::bail!("head: no levels");
+        };
+        let (b, ci) = (first.dim(0)?, first.dim(1)?);
+        let mut levels = Vec::with_capacity(feats.len());
+        let mut flat = Vec::with_capacity(feats.len());
+        for f in feats {
+            let (fb, c, h, w) = f.dims4()?;
+            if (fb, c) != (b, ci) {
+                candle_core::bail!("head: levels of {fb} images x {c} channels and {b} x {ci}");
+            }
+            levels.push((h, w));
+            flat.push(f.reshape((b, c * h * w))?);
+        }
+        let x = Tensor::cat(&flat, 1)?;
+        let tower = |convs: &[ConvGnRelu]| -> Result<Tensor> {
+            let mut y = x.clone();
+            for m in convs {
+                y = m.forward_levels(&y, &levels)?;
+            }
+            Ok(y)
+        };
+        let (cls, reg) = rayon::join(|| tower(&self.cls_convs), || tower(&self.reg_convs));
+        Ok(Stacked {
+            cls: cls?,
+            reg: reg?,
+            levels,
+        })
+    }
+
     /// Per-level scale of the regression output.
     pub fn scales(&self) -> &[f32] {
         &self.scales
@@ -214,26 +290,91 @@ impl RadetHead {
             .get(level)
             .ok_or_else(|| candle_core::Error::Msg(format!("head: no scale for level {level}")))?;
         let (c, r) = self.towers(x)?;
-        let (cls, rest) = rayon::join(|| self.atss_cls.forward(&c), || self.reg_iou(&r, scale));
+        self.predict(&c, &r, scale)
+    }
+
+    /// (cls, reg, iou) from one level's tower outputs.
+    fn predict(&self, c: &Tensor, r: &Tensor, scale: f32) -> Result<(Tensor, Tensor, Tensor)> {
+        let (cls, rest) = rayon::join(|| self.atss_cls.forward(c), || self.reg_iou(r, scale));
         let (cls, (reg, iou)) = (cls?, rest?);
         Ok((cls, reg, iou))
     }
 
-    /// All levels (P3..P7).
+    /// All levels (P3..P7): [`Self::forward_level`] on each, with the
+    /// towers run on all levels at once where [`Self::runs_levels`].
     pub fn forward(&self, feats: &[Tensor]) -> Result<HeadOutputs> {
         let mut out = HeadOutputs {
             cls: Vec::with_capacity(feats.len()),
             reg: Vec::with_capacity(feats.len()),
             iou: Vec::with_capacity(feats.len()),
         };
-        for (l, x) in feats.iter().enumerate() {
-            let (c, r, i) = self.forward_level(x, l)?;
+        if feats.len() > self.scales.len() {
+            candle_core::bail!(
+                "head: {} levels, scales for {}",
+                feats.len(),
+                self.scales.len()
+            );
+        }
+        let mut push = |(c, r, i)| {
             out.cls.push(c);
             out.reg.push(r);
             out.iou.push(i);
+        };
+        if feats.len() > 1 && self.runs_levels() {
+            // `atss_cls` on all levels at once too; the 5-channel reg + IoU
+            // conv is not Winograd, so it runs per level.
+            let Stacked {
+                cls: c,
+                reg: r,
+                levels,
+            } = self.towers_stacked(feats)?;
+            let hw: usize = levels.iter().map(|&(h, w)| h * w).sum();
+            let (cls, rest) = rayon::join(
+                || {
+                    let cl = &self.atss_cls;
+                    let y = cl.packed().forward_levels(&c, &levels, cl.relu())?;
+                    split_levels(&y, cl.channels().0, &levels)
+                },
+                || -> Result<Vec<(Tensor, Tensor)>> {
+                    let rs = split_levels(&r, r.dim(1)? / hw.max(1), &levels)?;
+                    (rs.iter().zip(&self.scales))
+                        .map(|(r, &s)| self.reg_iou(r, s))
+                        .collect()
+                },
+            );
+            for (c, (r, i)) in cls?.into_iter().zip(rest?) {
+                push((c, r, i));
+            }
+        } else {
+            for (l, x) in feats.iter().enumerate() {
+                push(self.forward_level(x, l)?);
+            }
         }
         Ok(out)
     }
+}
+
+/// Both towers' outputs on all levels, `[N, Σ F·H_l·W_l]` each (level
+/// after level), and the levels' sizes `(H_l, W_l)`.
+struct Stacked {
+    cls: Tensor,
+    reg: Tensor,
+    levels: Vec<(usize, usize)>,
+}
+
+/// One `[N, C, H, W]` per level of `y` (`[N, Σ C·H_l·W_l]`, level after
+/// level); views of `y` for one image.
+fn split_levels(y: &Tensor, c: usize, levels: &[(usize, usize)]) -> Result<Vec<Tensor>> {
+    let b = y.dim(0)?;
+    let mut off = 0;
+    levels
+        .iter()
+        .map(|&(h, w)| {
+            let l = y.narrow(1, off, c * h * w)?.reshape((b, c, h, w));
+            off += c * h * w;
+            l
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -334,6 +475,44 @@ mod tests {
         assert!(head
             .forward_level(&Tensor::zeros((1, 19, 3, 3), DType::F32, &dev)?, 2)
             .is_err());
+        Ok(())
+    }
+
+    /// All levels at once (the towers and `atss_cls` as one convolution per
+    /// layer) against each level alone.
+    #[test]
+    fn levels_at_once_match_each_level_alone() -> Result<()> {
+        let dev = Device::Cpu;
+        let (head, _) = random_head(&dev)?;
+        for b in [1, 2] {
+            let feats = [
+                Tensor::randn(0f32, 1.0, (b, 19, 13, 17), &dev)?,
+                Tensor::randn(0f32, 1.0, (b, 19, 1, 9), &dev)?,
+            ];
+            let got = head.forward(&feats)?;
+            let want = crate::kernels::with_levels(false, || head.forward(&feats))?;
+            let (tc, tr) = head.towers_levels(&feats)?;
+            for (l, x) in feats.iter().enumerate() {
+                let (c, r) = head.towers(x)?;
+                for (what, g, w) in [
+                    ("cls tower", &tc[l], &c),
+                    ("reg tower", &tr[l], &r),
+                    ("cls", &got.cls[l], &want.cls[l]),
+                    ("reg", &got.reg[l], &want.reg[l]),
+                    ("iou", &got.iou[l], &want.iou[l]),
+                ] {
+                    assert_eq!(g.dims(), w.dims(), "{what} {l}");
+                    let d = max_abs(&(g - w)?);
+                    let m = max_abs(w).max(1.0);
+                    assert!(d <= 1e-5 * m, "b{b} level {l} {what}: diff {d}, max {m}");
+                }
+            }
+        }
+        let mixed = [
+            Tensor::zeros((1, 19, 4, 4), DType::F32, &dev)?,
+            Tensor::zeros((2, 19, 2, 2), DType::F32, &dev)?,
+        ];
+        assert!(head.towers_levels(&mixed).is_err());
         Ok(())
     }
 
