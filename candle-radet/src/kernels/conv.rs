@@ -418,15 +418,8 @@ impl PackedConv {
         levels: &[(usize, usize)],
         relu: bool,
     ) -> Result<Tensor> {
-        let (b, len) = x.dims2()?;
-        let per: usize = levels.iter().map(|&(h, w)| self.c_in * h * w).sum();
-        if len != per {
-            bail!(
-                "PackedConv: levels input has {len} values per image, {levels:?} with {} channels need {per}",
-                self.c_in
-            );
-        }
         if self.runs_levels() && cpu_f32(x) {
+            super::check_levels(x, self.c_in, levels, "PackedConv")?;
             let op = LevelsOp {
                 conv: self,
                 levels,
@@ -434,18 +427,9 @@ impl PackedConv {
             };
             return x.contiguous()?.apply_op1_no_bwd(&op);
         }
-        let mut outs = Vec::with_capacity(levels.len());
-        let mut off = 0;
-        for &(h, w) in levels {
-            let xl = x
-                .narrow(1, off, self.c_in * h * w)?
-                .reshape((b, self.c_in, h, w))?;
-            off += self.c_in * h * w;
-            let y = self.forward(&xl, relu, None)?;
-            let (_, co, ho, wo) = y.dims4()?;
-            outs.push(y.reshape((b, co * ho * wo))?);
-        }
-        Tensor::cat(&outs, 1)
+        super::map_levels(x, self.c_in, levels, "PackedConv", |xl| {
+            self.forward(xl, relu, None)
+        })
     }
 
     /// Whether [`Self::run_image`] can accumulate with packing `p`: the

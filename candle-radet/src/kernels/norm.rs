@@ -99,15 +99,8 @@ impl FusedGroupNorm {
         levels: &[(usize, usize)],
         relu: bool,
     ) -> Result<Tensor> {
-        let (b, len) = x.dims2()?;
-        let per: usize = levels.iter().map(|&(h, w)| self.channels * h * w).sum();
-        if len != per {
-            bail!(
-                "FusedGroupNorm: levels input has {len} values per image, {levels:?} with {} channels need {per}",
-                self.channels
-            );
-        }
         if self.affine.is_some() && super::fast_path() && super::cpu_f32(x) {
+            super::check_levels(x, self.channels, levels, "FusedGroupNorm")?;
             let hws = levels.iter().map(|&(h, w)| h * w).collect();
             let op = GnOp {
                 gn: self,
@@ -116,15 +109,9 @@ impl FusedGroupNorm {
             };
             return x.contiguous()?.apply_op1_no_bwd(&op);
         }
-        let mut outs = Vec::with_capacity(levels.len());
-        let mut off = 0;
-        for &(h, w) in levels {
-            let n = self.channels * h * w;
-            let xl = x.narrow(1, off, n)?.reshape((b, self.channels, h, w))?;
-            off += n;
-            outs.push(self.forward_candle(&xl, relu)?.reshape((b, n))?);
-        }
-        Tensor::cat(&outs, 1)
+        super::map_levels(x, self.channels, levels, "FusedGroupNorm", |xl| {
+            self.forward_candle(xl, relu)
+        })
     }
 
     /// candle-nn's GroupNorm (+ ReLU): the reference and the other-device path.

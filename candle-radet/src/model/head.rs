@@ -21,7 +21,7 @@ use candle_nn::{GroupNorm, VarBuilder};
 
 use super::conv::ConvLayer;
 use crate::config::HeadConfig;
-use crate::kernels::FusedGroupNorm;
+use crate::kernels::{split_levels, FusedGroupNorm};
 
 /// GroupNorm epsilon (mmcv default).
 pub const GN_EPS: f64 = 1e-5;
@@ -360,21 +360,6 @@ struct Stacked {
     cls: Tensor,
     reg: Tensor,
     levels: Vec<(usize, usize)>,
-}
-
-/// One `[N, C, H, W]` per level of `y` (`[N, Σ C·H_l·W_l]`, level after
-/// level); views of `y` for one image.
-fn split_levels(y: &Tensor, c: usize, levels: &[(usize, usize)]) -> Result<Vec<Tensor>> {
-    let b = y.dim(0)?;
-    let mut off = 0;
-    levels
-        .iter()
-        .map(|&(h, w)| {
-            let l = y.narrow(1, off, c * h * w)?.reshape((b, c, h, w));
-            off += c * h * w;
-            l
-        })
-        .collect()
 }
 
 #[cfg(test)]
