@@ -419,7 +419,7 @@ impl PackedConv {
         relu: bool,
     ) -> Result<Tensor> {
         if self.runs_levels() && cpu_f32(x) {
-            super::check_levels(x, self.c_in, levels, "PackedConv")?;
+            // (The op checks the shape against the levels.)
             let op = LevelsOp {
                 conv: self,
                 levels,

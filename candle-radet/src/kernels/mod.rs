@@ -159,8 +159,6 @@ fn cpu_f32(t: &Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == DType::F32
 }
 
-/// The f32 elements of a custom op's contiguous CPU input; `what` names it
-/// in the error ("max_pool2d: input").
 /// One `[B, C, h, w]` per level of `x` (`[B, Σ C·h·w]`, level after
 /// level, as [`PackedConv::forward_levels`] reads and writes them): views of
 /// `x` for one image.
@@ -204,6 +202,8 @@ fn check_levels(x: &Tensor, c: usize, levels: &[(usize, usize)], what: &str) -> 
     Ok(())
 }
 
+/// The f32 elements of a custom op's contiguous CPU input; `what` names it
+/// in the error ("max_pool2d: input").
 fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let data = match s {
         CpuStorage::F32(v) => v.as_slice(),

@@ -100,6 +100,7 @@ impl FusedGroupNorm {
         relu: bool,
     ) -> Result<Tensor> {
         if self.affine.is_some() && super::fast_path() && super::cpu_f32(x) {
+            // (The op checks only the total length, not the rank.)
             super::check_levels(x, self.channels, levels, "FusedGroupNorm")?;
             let hws = levels.iter().map(|&(h, w)| h * w).collect();
             let op = GnOp {

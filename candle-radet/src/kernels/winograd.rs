@@ -323,7 +323,9 @@ pub(super) unsafe fn conv_levels(
 
 /// A level's place among the GEMMs' columns.
 struct Placed {
-    level: Level,
+    /// Where its input and output start ([`Level::x`], [`Level::out`]).
+    x: usize,
+    out: usize,
     g: Grid,
     /// Tiles per row.
     tw: usize,
@@ -363,7 +365,8 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
             };
             let (h, w) = (level.h, level.w);
             let pl = Placed {
-                level,
+                x: level.x,
+                out: level.out,
                 g: Grid { h, w, th, tv },
                 tw,
                 col: t,
@@ -393,7 +396,7 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
         (0..ci).into_par_iter().for_each(|c| {
             for pl in &placed {
                 let (h, w) = (pl.g.h, pl.g.w);
-                let plane = &x[pl.level.x + c * h * w..][..h * w];
+                let plane = &x[pl.x + c * h * w..][..h * w];
                 // SAFETY: rows (ξ, c) of V from the level's tile row `ty`,
                 // `tv` tiles: within the row and its padding; the tasks own
                 // their channel, and `input_plane` uses one such slice at a
@@ -462,9 +465,8 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
                     let n = pl.g.h * pl.g.w;
                     // SAFETY: this task writes channel `o` of the level's
                     // output only.
-                    let y = unsafe {
-                        std::slice::from_raw_parts_mut(dst.get().add(pl.level.out + o * n), n)
-                    };
+                    let y =
+                        unsafe { std::slice::from_raw_parts_mut(dst.get().add(pl.out + o * n), n) };
                     // SAFETY: rows (ξ, o) of M from the level's tile row
                     // `ty`, `tv` tiles: within the row and its padding
                     // (initialised memory, of no use past `tw`); complete

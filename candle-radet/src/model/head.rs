@@ -53,9 +53,7 @@ impl ConvGnRelu {
     pub fn gn(&self) -> &GroupNorm {
         &self.gn
     }
-}
 
-impl ConvGnRelu {
     /// [`Module::forward`] of several levels stored one after another (see
     /// `PackedConv::forward_levels`): `x` is `[B, Σ Ci·h·w]`.
     fn forward_levels(&self, x: &Tensor, levels: &[(usize, usize)]) -> Result<Tensor> {
@@ -239,10 +237,9 @@ impl RadetHead {
     /// to rounding (the tile size is chosen for all levels together).
     pub fn towers_levels(&self, feats: &[Tensor]) -> Result<(Vec<Tensor>, Vec<Tensor>)> {
         let s = self.towers_stacked(feats)?;
-        let f = s.cls.dim(1)? / s.levels.iter().map(|&(h, w)| h * w).sum::<usize>().max(1);
         Ok((
-            split_levels(&s.cls, f, &s.levels)?,
-            split_levels(&s.reg, f, &s.levels)?,
+            split_levels(&s.cls, s.channels, &s.levels)?,
+            split_levels(&s.reg, s.channels, &s.levels)?,
         ))
     }
 
@@ -271,9 +268,11 @@ impl RadetHead {
             Ok(y)
         };
         let (cls, reg) = rayon::join(|| tower(&self.cls_convs), || tower(&self.reg_convs));
+        let channels = self.cls_convs.last().map_or(ci, |m| m.conv.channels().0);
         Ok(Stacked {
             cls: cls?,
             reg: reg?,
+            channels,
             levels,
         })
     }
@@ -290,12 +289,7 @@ impl RadetHead {
             .get(level)
             .ok_or_else(|| candle_core::Error::Msg(format!("head: no scale for level {level}")))?;
         let (c, r) = self.towers(x)?;
-        self.predict(&c, &r, scale)
-    }
-
-    /// (cls, reg, iou) from one level's tower outputs.
-    fn predict(&self, c: &Tensor, r: &Tensor, scale: f32) -> Result<(Tensor, Tensor, Tensor)> {
-        let (cls, rest) = rayon::join(|| self.atss_cls.forward(c), || self.reg_iou(r, scale));
+        let (cls, rest) = rayon::join(|| self.atss_cls.forward(&c), || self.reg_iou(&r, scale));
         let (cls, (reg, iou)) = (cls?, rest?);
         Ok((cls, reg, iou))
     }
@@ -326,9 +320,9 @@ impl RadetHead {
             let Stacked {
                 cls: c,
                 reg: r,
+                channels,
                 levels,
             } = self.towers_stacked(feats)?;
-            let hw: usize = levels.iter().map(|&(h, w)| h * w).sum();
             let (cls, rest) = rayon::join(
                 || {
                     let cl = &self.atss_cls;
@@ -336,7 +330,7 @@ impl RadetHead {
                     split_levels(&y, cl.channels().0, &levels)
                 },
                 || -> Result<Vec<(Tensor, Tensor)>> {
-                    let rs = split_levels(&r, r.dim(1)? / hw.max(1), &levels)?;
+                    let rs = split_levels(&r, channels, &levels)?;
                     (rs.iter().zip(&self.scales))
                         .map(|(r, &s)| self.reg_iou(r, s))
                         .collect()
@@ -355,10 +349,11 @@ impl RadetHead {
 }
 
 /// Both towers' outputs on all levels, `[N, Σ F·H_l·W_l]` each (level
-/// after level), and the levels' sizes `(H_l, W_l)`.
+/// after level), their channels `F` and the levels' sizes `(H_l, W_l)`.
 struct Stacked {
     cls: Tensor,
     reg: Tensor,
+    channels: usize,
     levels: Vec<(usize, usize)>,
 }
 
