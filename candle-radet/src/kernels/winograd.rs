@@ -15,6 +15,11 @@
 //! so P5-P7 (80, 20 and 6 tiles at 640x480) are no longer GEMMs too narrow
 //! to pay for a pass over the weights each.
 //!
+//! The transforms are portable code over 8-lane blocks, compiled for AVX2
+//! where the CPU has it; F(4×4)'s, on rows of 8+ tiles, are written with
+//! AVX intrinsics instead ([`f4_avx2`]: the same values, bit for bit, in
+//! about half the time in an isolated benchmark).
+//!
 //! F(2, 3)'s matrices hold only 0, ±1 and ±½, so its result differs from
 //! the direct convolution by a few ulps of the sums. F(4, 3) (points 0, ±1,
 //! ½, −2) scales by up to 8 on the way back, so it rounds more (about
@@ -25,6 +30,9 @@ use std::sync::OnceLock;
 use rayon::prelude::*;
 
 use super::conv::{sgemm, with_scratch, Epilogue, SendPtr};
+
+#[cfg(target_arch = "x86_64")]
+mod f4_avx2;
 
 /// The output tile size.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -52,6 +60,8 @@ impl Tile {
 /// One F(m, 3) in one dimension: the three transforms of vectors of
 /// `a = m + 2` (or `m`) elements.
 trait Transform<const M: usize, const A: usize> {
+    /// Which F(m, 3) this is.
+    const TILE: Tile;
     /// `G g` for one 3-tap kernel (in f64: the weights are transformed once).
     fn g(g: [f64; 3]) -> [f64; A];
     /// `Bᵀ d`.
@@ -100,6 +110,8 @@ struct F2;
 struct F4;
 
 impl Transform<2, 4> for F2 {
+    const TILE: Tile = Tile::F2;
+
     /// `G = [[1, 0, 0], [½, ½, ½], [½, −½, ½], [0, 0, 1]]`.
     fn g(g: [f64; 3]) -> [f64; 4] {
         [
@@ -124,6 +136,8 @@ impl Transform<2, 4> for F2 {
 }
 
 impl Transform<4, 6> for F4 {
+    const TILE: Tile = Tile::F4;
+
     /// `G = [[1, 0, 0], [⅓, ⅓, ⅓], [−⅓, ⅓, −⅓], [−16⁄15, −8⁄15, −4⁄15],
     /// [1⁄15, −2⁄15, 4⁄15], [0, 0, 1]]`.
     fn g(g: [f64; 3]) -> [f64; 6] {
@@ -171,11 +185,12 @@ impl Transform<4, 6> for F4 {
 /// [`F4_MIN_CO`] output channels; smaller ones run F(2×2, 3×3). Below that,
 /// F(4×4)'s GEMMs are too narrow and its transforms cost more than it saves
 /// (measured with `conv_bench --f2` on the R50 shapes: F(4×4) took 0.79–0.86x
-/// F(2×2)'s time at 30x40 and larger, 1.2–2.2x at 15x20 and smaller, and
-/// 1.06–1.3x with 21 output channels).
+/// F(2×2)'s time at 30x40 and larger, 1.2–2.2x at 15x20 and smaller). With
+/// 21 output channels (`atss_cls`) it took 1.06–1.3x until its transforms
+/// were written with intrinsics ([`f4_avx2`]), 0.69x at 60x80 since.
 const F4_MIN_TILES: usize = 64;
 /// See [`F4_MIN_TILES`].
-const F4_MIN_CO: usize = 32;
+const F4_MIN_CO: usize = 16;
 
 /// One conv's transformed weights, made on first use for each tile size (the
 /// head's convs run on five pyramid levels, large and small).
@@ -351,14 +366,16 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     // run `tv` tiles per row: its last row writes up to `tv − tw` columns
     // past its tiles, over the next level's first ones (written after it,
     // by the same task) or into the padding.
+    let avx2 = super::has_avx2();
     let (mut t, mut written) = (0, 0);
     let placed: Vec<Placed> = levels
         .iter()
         .map(|&level| {
             let (th, tw) = (level.h.div_ceil(M), level.w.div_ceil(M));
             // Rows of at least one vector are padded to whole vectors; shorter
-            // ones (pyramid levels of 4x5 and 8x10) ran faster unpadded.
-            let tv = if tw >= LANES {
+            // ones (pyramid levels of 4x5 and 8x10) ran faster unpadded in the
+            // portable transforms, and padded in F(4×4)'s AVX ones.
+            let tv = if tw >= LANES || (T::TILE == Tile::F4 && avx2) {
                 tw.next_multiple_of(LANES)
             } else {
                 tw
@@ -387,9 +404,6 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     // the last tile rows' vector blocks.
     let tn = if t >= 64 { t.next_multiple_of(16) } else { t };
     let ts = written.max(tn);
-    let avx2 = super::has_avx2();
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = avx2;
     with_scratch(0, p * ci * ts, |v| {
         let vp = SendPtr(v.as_mut_ptr());
         // Input transform, one channel per task: V[ξ][c][tile].
@@ -503,7 +517,8 @@ struct Grid {
     tv: usize,
 }
 
-/// [`input_plane`] compiled for AVX2.
+/// [`input_plane`] compiled for AVX2; for F(4×4) on rows of whole vectors,
+/// [`f4_avx2::input_plane`] (the same values).
 ///
 /// # Safety
 /// The CPU must have AVX2.
@@ -514,10 +529,14 @@ unsafe fn input_plane_avx2<'a, T: Transform<M, A>, const M: usize, const A: usiz
     g: &Grid,
     vrow: impl FnMut(usize, usize) -> &'a mut [f32],
 ) {
+    if T::TILE == Tile::F4 && g.tv.is_multiple_of(LANES) {
+        return f4_avx2::input_plane(plane, g, vrow);
+    }
     input_plane::<T, M, A>(plane, g, vrow)
 }
 
-/// [`output_plane`] compiled for AVX2.
+/// [`output_plane`] compiled for AVX2; for F(4×4) on rows of whole vectors,
+/// [`f4_avx2::output_plane`] (the same values).
 ///
 /// # Safety
 /// The CPU must have AVX2.
@@ -530,6 +549,9 @@ unsafe fn output_plane_avx2<'a, T: Transform<M, A>, const M: usize, const A: usi
     epi: &Epilogue,
     y: &mut [f32],
 ) {
+    if T::TILE == Tile::F4 && g.tv.is_multiple_of(LANES) {
+        return f4_avx2::output_plane(mrow, g, o, epi, y);
+    }
     output_plane::<T, M, A>(mrow, g, o, epi, y)
 }
 
@@ -540,7 +562,11 @@ unsafe fn output_plane_avx2<'a, T: Transform<M, A>, const M: usize, const A: usi
 /// (contiguous, over the whole row), then split into their M column phases:
 /// element `j < M` of tile `k` is phase `j` at `k`, and element `M + j` is
 /// phase `j` at `k + 1` (tiles overlap by two columns). The horizontal
-/// transform then reads the phases as `tw`-long runs.
+/// transform then reads the phases as `tw`-long runs. It runs once all tile
+/// rows have their phases, one row `i` of the transform at a time, so its
+/// stores (positions `ξ = i·A + j`) are A sequential streams through the
+/// plane's rows of V, not A² short runs per tile row (the head 1-3% faster
+/// than with those runs and a prefetch of the next tile row's).
 #[inline(always)]
 fn input_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
     plane: &[f32],
@@ -555,14 +581,9 @@ fn input_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
     let wp = (M * n).next_multiple_of(LANES);
     let mut rows = vec![0f32; A * wp];
     let mut vert = vec![0f32; A * wp];
-    let mut ph = vec![0f32; M * n];
-    for ty in 0..g.th {
-        // As in `output_plane`: the next tile row's short runs of V.
-        if ty + 1 < g.th {
-            for xi in 0..A * A {
-                prefetch(vrow(xi, ty + 1));
-            }
-        }
+    // The phases of every tile row: `[ty][i][M × n]`.
+    let mut phs = vec![0f32; g.th * A * M * n];
+    for (ty, ph_row) in phs.chunks_exact_mut(A * M * n).enumerate() {
         for (i, r) in rows.chunks_exact_mut(wp).enumerate() {
             let y = (M * ty + i) as isize - 1;
             r.fill(0.0);
@@ -580,54 +601,36 @@ fn input_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
                 T::bt,
             );
         }
-        for (i, vi) in vert.chunks_exact(wp).enumerate() {
-            {
-                let mut phases = ph.chunks_exact_mut(n);
-                let phases: [&mut [f32]; M] = std::array::from_fn(|_| phases.next().unwrap());
-                // Eight tiles at a time as a fixed-size transpose (shuffles).
-                const L: usize = LANES;
-                let mut blocks = vi[..M * n].chunks_exact(M * L);
-                let mut k = 0;
-                for e in &mut blocks {
-                    let t: [[f32; L]; M] =
-                        std::array::from_fn(|j| std::array::from_fn(|l| e[l * M + j]));
-                    for j in 0..M {
-                        phases[j][k..k + L].copy_from_slice(&t[j]);
-                    }
-                    k += L;
+        for (vi, ph) in vert.chunks_exact(wp).zip(ph_row.chunks_exact_mut(M * n)) {
+            let mut phases = ph.chunks_exact_mut(n);
+            let phases: [&mut [f32]; M] = std::array::from_fn(|_| phases.next().unwrap());
+            // Eight tiles at a time as a fixed-size transpose (shuffles).
+            const L: usize = LANES;
+            let mut blocks = vi[..M * n].chunks_exact(M * L);
+            let mut k = 0;
+            for e in &mut blocks {
+                let t: [[f32; L]; M] =
+                    std::array::from_fn(|j| std::array::from_fn(|l| e[l * M + j]));
+                for j in 0..M {
+                    phases[j][k..k + L].copy_from_slice(&t[j]);
                 }
-                for (k, e) in (k..).zip(blocks.remainder().chunks_exact(M)) {
-                    for j in 0..M {
-                        phases[j][k] = e[j];
-                    }
+                k += L;
+            }
+            for (k, e) in (k..).zip(blocks.remainder().chunks_exact(M)) {
+                for j in 0..M {
+                    phases[j][k] = e[j];
                 }
             }
+        }
+    }
+    for i in 0..A {
+        for (ty, ph_row) in phs.chunks_exact(A * M * n).enumerate() {
+            let ph = &ph_row[i * M * n..][..M * n];
             let src: [&[f32]; A] = std::array::from_fn(|j| {
                 let (phase, k0) = if j < M { (j, 0) } else { (j - M, 1) };
                 &ph[phase * n + k0..][..tv]
             });
             lanes(src, std::array::from_fn(|j| vrow(i * A + j, ty)), tv, T::bt);
-        }
-    }
-}
-
-/// Asks for the cache lines of `s` (a hint; no-op off x86-64).
-#[inline(always)]
-fn prefetch(s: &[f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        let (p, bytes) = (s.as_ptr() as *const i8, std::mem::size_of_val(s));
-        // Every line from the first byte to the last.
-        let mut o = 0;
-        while o < bytes {
-            // SAFETY: a prefetch does not fault.
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(o)) };
-            o += 64;
-        }
-        if bytes > 0 {
-            // SAFETY: as above.
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(bytes - 1)) };
         }
     }
 }
@@ -644,20 +647,13 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
     y: &mut [f32],
 ) {
     let (h, w, tv) = (g.h, g.w, g.tv);
-    let mut vert = vec![0f32; M * A * tv];
-    let mut yv = vec![0f32; M * M * tv];
-    let mut row = vec![0f32; w];
-    for ty in 0..g.th {
-        // The A² rows of products are short runs (`tv` values) of A² streams,
-        // too short for the hardware prefetcher: fetch the next tile row's
-        // while this one is transformed.
-        if ty + 1 < g.th {
-            for xi in 0..A * A {
-                prefetch(mrow(xi, ty + 1));
-            }
-        }
-        // vert = Aᵀ m: M × A, per column j (rows r·A + j).
-        for j in 0..A {
+    // vert = Aᵀ m for every tile row (`[ty][M × A × tv]`, rows r·A + j),
+    // column j at a time over all tile rows: the loads are A sequential
+    // streams through the plane's rows of M (positions `i·A + j`), not A²
+    // short runs per tile row.
+    let mut verts = vec![0f32; g.th * M * A * tv];
+    for j in 0..A {
+        for (ty, vert) in verts.chunks_exact_mut(M * A * tv).enumerate() {
             let mut dst = vert.chunks_exact_mut(tv).skip(j).step_by(A);
             lanes(
                 std::array::from_fn(|i| mrow(i * A + j, ty)),
@@ -666,6 +662,10 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
                 T::at,
             );
         }
+    }
+    let mut yv = vec![0f32; M * M * tv];
+    let mut row = vec![0f32; w];
+    for (ty, vert) in verts.chunks_exact(M * A * tv).enumerate() {
         for r in 0..M {
             let yy = M * ty + r;
             if yy >= h {
@@ -800,6 +800,85 @@ mod tests {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    /// The AVX transforms of F(4×4) give the portable ones' values bit for
+    /// bit (same operations in the same order), on grids of one and several
+    /// vectors per tile row, with a ragged last tile row and column, and
+    /// through a bias + residual + ReLU epilogue.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn f4_avx2_transforms_match_the_portable_ones_exactly() {
+        if !super::super::has_avx2() {
+            return;
+        }
+        for (h, w) in [
+            (60usize, 80usize),
+            (30, 40),
+            (7, 33),
+            (13, 29),
+            (4, 64),
+            (1, 32),
+        ] {
+            let (th, tw) = (h.div_ceil(4), w.div_ceil(4));
+            let tv = tw.next_multiple_of(LANES);
+            let g = Grid { h, w, th, tv };
+            let plane: Vec<f32> = (0..h * w)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.013)
+                .collect();
+            let ts = th * tw + tv;
+            let run_in = |fast: bool| {
+                let mut v = vec![0f32; 36 * ts];
+                let vp = SendPtr(v.as_mut_ptr());
+                // SAFETY: row ξ's tile row `ty`: `tv` floats within `v`.
+                let vrow = |xi: usize, ty: usize| unsafe {
+                    std::slice::from_raw_parts_mut(vp.get().add(xi * ts + ty * tw), tv)
+                };
+                if fast {
+                    // SAFETY: the CPU has AVX2 (checked above).
+                    unsafe { f4_avx2::input_plane(&plane, &g, vrow) }
+                } else {
+                    input_plane::<F4, 4, 6>(&plane, &g, vrow)
+                }
+                v
+            };
+            let (want, got) = (run_in(false), run_in(true));
+            for xi in 0..36 {
+                let (a, b) = (&want[xi * ts..][..th * tw], &got[xi * ts..][..th * tw]);
+                assert!(
+                    a.iter().zip(b).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "input {h}x{w} ξ {xi}"
+                );
+            }
+            // The output transform of those values (as if products), through
+            // each kind of epilogue: none; bias + ReLU; bias + residual +
+            // ReLU (channel 1's).
+            let bias = [0.25f32, -0.5];
+            let residual: Vec<f32> = (0..2 * h * w).map(|i| (i % 7) as f32 * 0.1 - 0.3).collect();
+            let m = &want;
+            let mrow = |xi: usize, ty: usize| &m[xi * ts + ty * tw..][..tv];
+            for (b, r, relu) in [
+                (None, None, false),
+                (Some(&bias[..]), None, true),
+                (Some(&bias[..]), Some(&residual[..]), true),
+            ] {
+                let epi = Epilogue {
+                    bias: b,
+                    residual: r,
+                    relu,
+                    n: h * w,
+                };
+                let mut a = vec![f32::NAN; h * w];
+                let mut b = vec![f32::NAN; h * w];
+                output_plane::<F4, 4, 6>(mrow, &g, 1, &epi, &mut a);
+                // SAFETY: the CPU has AVX2.
+                unsafe { f4_avx2::output_plane(mrow, &g, 1, &epi, &mut b) };
+                assert!(
+                    a.iter().zip(&b).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "output {h}x{w} relu {relu}"
+                );
             }
         }
     }
