@@ -163,7 +163,8 @@ pub(super) fn input_plane<'a>(
 ) {
     const L: usize = LANES;
     let (h, w, tv) = (g.h, g.w, g.tv);
-    debug_assert!(tv.is_multiple_of(L));
+    // (The unchecked stores below rely on it.)
+    assert!(tv.is_multiple_of(L));
     // Phases hold tiles 0..=tv (the last tile reads the next one's first two
     // columns), in whole blocks of eight. A vertically transformed row holds
     // column x of the image at x + 1, and zeros left and right, to the
@@ -267,7 +268,8 @@ pub(super) fn output_plane<'a>(
 ) {
     const L: usize = LANES;
     let (h, w, tv) = (g.h, g.w, g.tv);
-    debug_assert!(tv.is_multiple_of(L));
+    // (The unchecked stores below rely on it.)
+    assert!(tv.is_multiple_of(L));
     // vert = Aᵀ m for every tile row (`[ty][4 × 6 × tv]`, rows r·6 + j),
     // column j at a time over all tile rows.
     let mut verts = vec![0f32; g.th * 24 * tv];
