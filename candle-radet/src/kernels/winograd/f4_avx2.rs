@@ -3,7 +3,7 @@
 //!
 //! The portable transforms ([`super::input_plane`], [`super::output_plane`])
 //! leave the column phase split and interleave, and the array plumbing
-//! around them, to the compiler, which made them about 70 ns per tile and
+//! around them, to the compiler, which made them 50-70 ns per tile and
 //! channel whether or not V was in cache, several times what their
 //! arithmetic needs. Here the phases are 4x4 transposes of 128-bit lanes
 //! and the arithmetic is the same sequence of multiplies and adds as
