@@ -327,11 +327,12 @@ pub(super) unsafe fn conv_levels(
     debug_assert!(levels.iter().all(|l| l.x + ci * l.h * l.w <= x.len()));
     let tile = tr.tile_levels(co, levels);
     let u = tr.u(tile, oihw, co, ci);
-    // SAFETY: the caller's promise.
+    let avx2 = super::has_avx2();
+    // SAFETY: the caller's promise; `avx2` only where the CPU has it.
     unsafe {
         match tile {
-            Tile::F2 => conv::<F2, 2, 4>(u, x, ci, levels, co, out, epi),
-            Tile::F4 => conv::<F4, 4, 6>(u, x, ci, levels, co, out, epi),
+            Tile::F2 => conv::<F2, 2, 4>(avx2, u, x, ci, levels, co, out, epi),
+            Tile::F4 => conv::<F4, 4, 6>(avx2, u, x, ci, levels, co, out, epi),
         }
     }
 }
@@ -348,11 +349,15 @@ struct Placed {
     col: usize,
 }
 
-/// [`conv_levels`] for one F(M, 3), `A = M + 2`.
+/// [`conv_levels`] for one F(M, 3), `A = M + 2`; `avx2`: whether the
+/// transforms use AVX2 (false runs the portable code, as on CPUs without
+/// it).
 ///
 /// # Safety
-/// As [`conv_levels`].
+/// As [`conv_levels`]; with `avx2`, the CPU must have AVX2.
+#[allow(clippy::too_many_arguments)]
 unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
+    avx2: bool,
     u: &[f32],
     x: &[f32],
     ci: usize,
@@ -366,7 +371,6 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     // run `tv` tiles per row: its last row writes up to `tv − tw` columns
     // past its tiles, over the next level's first ones (written after it,
     // by the same task) or into the padding.
-    let avx2 = super::has_avx2();
     let (mut t, mut written) = (0, 0);
     let placed: Vec<Placed> = levels
         .iter()
@@ -723,9 +727,10 @@ mod tests {
     fn both_tiles_compute_the_convolution() {
         // Small integers: every intermediate is exact in f32 for F(2, 3);
         // F(4, 3)'s ⅓ and 1⁄15 are not, so it is compared within rounding.
-        // 7x11 has rows of fewer tiles than a vector; 5x37 has longer,
-        // padded rows with a partial last vector, whose padding runs into
-        // the next level's columns when they run as levels of one call.
+        // 7x11 has rows of fewer tiles than a vector (padded to one by
+        // F(4×4)'s AVX transforms only); 5x37 has longer, padded rows with a
+        // partial last vector. The padding runs into the next level's
+        // columns when they run as levels of one call.
         let (ci, co) = (9, 10);
         let sizes = [(7, 11), (5, 37), (1, 1), (3, 40)];
         let g: Vec<f32> = (0..co * ci * 9)
@@ -741,7 +746,16 @@ mod tests {
         // Each size alone, then all as the levels of one call.
         let mut runs: Vec<Vec<usize>> = (0..sizes.len()).map(|l| vec![l]).collect();
         runs.push((0..sizes.len()).collect());
-        for tile in [Tile::F2, Tile::F4] {
+        // The AVX transforms where the CPU has them, and the portable ones.
+        let isas = if super::super::has_avx2() {
+            vec![true, false]
+        } else {
+            vec![false]
+        };
+        for (tile, &avx2) in [Tile::F2, Tile::F4]
+            .into_iter()
+            .flat_map(|t| isas.iter().map(move |a| (t, a)))
+        {
             let u = transform_weights(tile, &g, co, ci);
             for run in &runs {
                 let (mut x, mut levels, mut n_out) = (Vec::new(), Vec::new(), 0);
@@ -767,10 +781,10 @@ mod tests {
                 unsafe {
                     match tile {
                         Tile::F2 => {
-                            conv::<F2, 2, 4>(&u, &x, ci, &levels, co, out.as_mut_ptr(), &epi)
+                            conv::<F2, 2, 4>(avx2, &u, &x, ci, &levels, co, out.as_mut_ptr(), &epi)
                         }
                         Tile::F4 => {
-                            conv::<F4, 4, 6>(&u, &x, ci, &levels, co, out.as_mut_ptr(), &epi)
+                            conv::<F4, 4, 6>(avx2, &u, &x, ci, &levels, co, out.as_mut_ptr(), &epi)
                         }
                     }
                 };
@@ -794,7 +808,7 @@ mod tests {
                                 let got = out[lv.out + (o * h + y) * w + xx] as f64;
                                 assert!(
                                     (got - want).abs() <= 1e-3,
-                                    "{tile:?} {run:?} {h}x{w} {o} {y} {xx}: {got} {want}"
+                                    "{tile:?} avx2 {avx2} {run:?} {h}x{w} {o} {y} {xx}: {got} {want}"
                                 );
                             }
                         }
