@@ -29,7 +29,7 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
-use super::conv::{sgemm, with_scratch, Epilogue, SendPtr};
+use super::conv::{sgemm, with_scratch, Epilogue, Scratch, SendPtr, SMALL};
 
 #[cfg(target_arch = "x86_64")]
 mod f4_avx2;
@@ -583,10 +583,13 @@ fn input_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
     // whole vectors.
     let n = tv + 1;
     let wp = (M * n).next_multiple_of(LANES);
-    let mut rows = vec![0f32; A * wp];
-    let mut vert = vec![0f32; A * wp];
-    // The phases of every tile row: `[ty][i][M × n]`.
-    let mut phs = vec![0f32; g.th * A * M * n];
+    // The padded rows, their vertical transform and the phases of every
+    // tile row (`[ty][i][M × n]`), in a reused buffer per thread: each is
+    // written whole before it is read.
+    let nphs = g.th * A * M * n;
+    let mut buf = Scratch::take(SMALL, 2 * A * wp + nphs);
+    let (rows, rest) = buf.split_at_mut(A * wp);
+    let (vert, phs) = rest.split_at_mut(A * wp);
     for (ty, ph_row) in phs.chunks_exact_mut(A * M * n).enumerate() {
         for (i, r) in rows.chunks_exact_mut(wp).enumerate() {
             let y = (M * ty + i) as isize - 1;
@@ -655,7 +658,12 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
     // column j at a time over all tile rows: the loads are A sequential
     // streams through the plane's rows of M (positions `i·A + j`), not A²
     // short runs per tile row.
-    let mut verts = vec![0f32; g.th * M * A * tv];
+    // `verts`, `yv` and `row` (below), in a reused buffer per thread: each
+    // is written whole before it is read.
+    let (nverts, nyv) = (g.th * M * A * tv, M * M * tv);
+    let mut buf = Scratch::take(SMALL, nverts + nyv + w);
+    let (verts, rest) = buf.split_at_mut(nverts);
+    let (yv, row) = rest.split_at_mut(nyv);
     for j in 0..A {
         for (ty, vert) in verts.chunks_exact_mut(M * A * tv).enumerate() {
             let mut dst = vert.chunks_exact_mut(tv).skip(j).step_by(A);
@@ -667,8 +675,6 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
             );
         }
     }
-    let mut yv = vec![0f32; M * M * tv];
-    let mut row = vec![0f32; w];
     for (ty, vert) in verts.chunks_exact(M * A * tv).enumerate() {
         for r in 0..M {
             let yy = M * ty + r;
@@ -700,7 +706,7 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
                     *e = yv[c * tv + k];
                 }
             }
-            epi.segment(o, yy * w, Some(&row), &mut y[yy * w..(yy + 1) * w]);
+            epi.segment(o, yy * w, Some(row), &mut y[yy * w..(yy + 1) * w]);
         }
     }
 }

@@ -12,7 +12,7 @@
 
 use std::arch::x86_64::*;
 
-use super::super::conv::Epilogue;
+use super::super::conv::{Epilogue, Scratch, SMALL};
 use super::{Grid, LANES};
 
 /// The 8-float vector at `s[i..i + 8]`. Unchecked: the bounds checks cost
@@ -172,11 +172,18 @@ pub(super) fn input_plane<'a>(
     let nb = (tv + 1).next_multiple_of(L);
     let wp = 4 * nb;
     assert!(w + L <= wp && tv < nb);
-    // Only columns 1..=w + 8 are ever written (a transform of zeros past w):
-    // the padding stays zero.
-    let mut vert = vec![0f32; 6 * wp];
-    let zeros = vec![0f32; w];
-    let mut phs = vec![0f32; g.th * 6 * 4 * nb];
+    // The phases, the vertical rows and a row of zeros, in a reused buffer
+    // per thread rather than fresh zeroed ones per plane. The phases are
+    // written before they are read (stale contents do); only columns
+    // 1..=w + 8 of `vert` are ever written (a transform of zeros past w), so
+    // its padding stays zero once zeroed here.
+    let nphs = g.th * 6 * 4 * nb;
+    let mut buf = Scratch::take(SMALL, nphs + 6 * wp + w);
+    let (phs, rest) = buf.split_at_mut(nphs);
+    let (vert, zeros) = rest.split_at_mut(6 * wp);
+    vert.fill(0.0);
+    zeros.fill(0.0);
+    let zeros = &*zeros;
     for (ty, ph_row) in phs.chunks_exact_mut(6 * 4 * nb).enumerate() {
         // The tile row's six input rows; zeros above and below the image.
         let rows: [&[f32]; 6] = std::array::from_fn(|i| {
@@ -184,7 +191,7 @@ pub(super) fn input_plane<'a>(
             if y >= 0 && (y as usize) < h {
                 &plane[y as usize * w..][..w]
             } else {
-                &zeros[..]
+                zeros
             }
         });
         let mut x = 0;
@@ -193,7 +200,7 @@ pub(super) fn input_plane<'a>(
             unsafe {
                 let d = loads_rows(&rows, x);
                 for (i, v) in bt(d).into_iter().enumerate() {
-                    store(&mut vert, i * wp + x + 1, v);
+                    store(vert, i * wp + x + 1, v);
                 }
             }
             x += L;
@@ -208,7 +215,7 @@ pub(super) fn input_plane<'a>(
             unsafe {
                 let d = loads_rows(&tail.each_ref().map(|t| &t[..]), 0);
                 for (i, v) in bt(d).into_iter().enumerate() {
-                    store(&mut vert, i * wp + x + 1, v);
+                    store(vert, i * wp + x + 1, v);
                 }
             }
         }
@@ -231,7 +238,17 @@ pub(super) fn input_plane<'a>(
     for i in 0..6 {
         for (ty, ph_row) in phs.chunks_exact(6 * 4 * nb).enumerate() {
             let ph = &ph_row[i * 4 * nb..][..4 * nb];
-            let mut out: [&mut [f32]; 6] = std::array::from_fn(|j| vrow(i * 6 + j, ty));
+            // (Written out: `from_fn`'s closure was not inlined, 2-4% of a
+            // head conv in calls.)
+            let xi = 6 * i;
+            let mut out: [&mut [f32]; 6] = [
+                vrow(xi, ty),
+                vrow(xi + 1, ty),
+                vrow(xi + 2, ty),
+                vrow(xi + 3, ty),
+                vrow(xi + 4, ty),
+                vrow(xi + 5, ty),
+            ];
             assert!(out.iter().all(|o| o.len() >= tv));
             for k in (0..tv).step_by(L) {
                 // Element j < 4 of tile k is phase j at k; elements 4 and 5
@@ -272,10 +289,22 @@ pub(super) fn output_plane<'a>(
     assert!(tv.is_multiple_of(L));
     // vert = Aᵀ m for every tile row (`[ty][4 × 6 × tv]`, rows r·6 + j),
     // column j at a time over all tile rows.
-    let mut verts = vec![0f32; g.th * 24 * tv];
+    // Both buffers are written before they are read: a reused one per
+    // thread, stale (as in [`input_plane`]).
+    let nverts = g.th * 24 * tv;
+    let mut buf = Scratch::take(SMALL, nverts + 4 * tv);
+    let (verts, row) = buf.split_at_mut(nverts);
     for j in 0..6 {
         for (ty, vert) in verts.chunks_exact_mut(24 * tv).enumerate() {
-            let rows: [&[f32]; 6] = std::array::from_fn(|i| mrow(i * 6 + j, ty));
+            // (Written out, as in `input_plane`.)
+            let rows: [&[f32]; 6] = [
+                mrow(j, ty),
+                mrow(6 + j, ty),
+                mrow(12 + j, ty),
+                mrow(18 + j, ty),
+                mrow(24 + j, ty),
+                mrow(30 + j, ty),
+            ];
             assert!(rows.iter().all(|r| r.len() >= tv));
             for k in (0..tv).step_by(L) {
                 // SAFETY: `k + 8 <= tv`: within the rows (checked above) and
@@ -295,7 +324,6 @@ pub(super) fn output_plane<'a>(
     let bias = _mm256_set1_ps(epi.bias.map_or(0.0, |b| b[o]));
     let zero = _mm256_setzero_ps();
     let whole = w / L * L;
-    let mut row = vec![0f32; 4 * tv];
     for (ty, vert) in verts.chunks_exact(24 * tv).enumerate() {
         for r in 0..4 {
             let yy = 4 * ty + r;
@@ -326,7 +354,7 @@ pub(super) fn output_plane<'a>(
                         unsafe { store(yrow, x, c) };
                     } else {
                         // SAFETY: `x + 8 <= 4·(tv − 8) + 32 = row.len()`.
-                        unsafe { store(&mut row, x, c) };
+                        unsafe { store(row, x, c) };
                     }
                 }
             }
