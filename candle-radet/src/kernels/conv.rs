@@ -1122,9 +1122,10 @@ pub(super) fn with_scratch<R>(slot: usize, len: usize, f: impl FnOnce(&mut [f32]
 /// head's two towers run side by side) takes the next buffer instead of a
 /// `RefCell` panic, and finds it there again next time: a fresh 10 MB buffer
 /// per nested call cost its zeroing and page faults (~3 ms each). Unlike
-/// [`with_scratch`], it needs no closure, so code holding it inside a
-/// `#[target_feature]` function is compiled with that function's features
-/// (closures are not).
+/// [`with_scratch`], it needs no closure: a closure written in an
+/// `#[inline(always)]` function that gets AVX2 only by being inlined into a
+/// `#[target_feature]` one (the portable Winograd transforms) is compiled
+/// without it.
 pub(super) struct Scratch {
     slot: usize,
     len: usize,

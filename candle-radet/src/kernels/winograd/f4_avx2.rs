@@ -238,8 +238,9 @@ pub(super) fn input_plane<'a>(
     for i in 0..6 {
         for (ty, ph_row) in phs.chunks_exact(6 * 4 * nb).enumerate() {
             let ph = &ph_row[i * 4 * nb..][..4 * nb];
-            // (Written out: `from_fn`'s closure was not inlined, 2-4% of a
-            // head conv in calls.)
+            // (Written out: a closure written here is compiled with AVX2,
+            // so `from_fn`, compiled without, called it out of line: 7% of
+            // a head conv's samples.)
             let xi = 6 * i;
             let mut out: [&mut [f32]; 6] = [
                 vrow(xi, ty),
