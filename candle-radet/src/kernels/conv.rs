@@ -1133,6 +1133,8 @@ pub(super) struct Scratch {
 }
 
 impl Scratch {
+    /// The next buffer of `slot`'s stack (a new one if it is empty), grown
+    /// to at least `len` elements.
     pub(super) fn take(slot: usize, len: usize) -> Self {
         let mut buf = SCRATCH
             .with(|s| s[slot].borrow_mut().pop())

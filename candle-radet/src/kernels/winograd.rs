@@ -654,16 +654,16 @@ fn output_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
     y: &mut [f32],
 ) {
     let (h, w, tv) = (g.h, g.w, g.tv);
-    // vert = Aᵀ m for every tile row (`[ty][M × A × tv]`, rows r·A + j),
-    // column j at a time over all tile rows: the loads are A sequential
-    // streams through the plane's rows of M (positions `i·A + j`), not A²
-    // short runs per tile row.
     // `verts`, `yv` and `row` (below), in a reused buffer per thread: each
     // is written whole before it is read.
     let (nverts, nyv) = (g.th * M * A * tv, M * M * tv);
     let mut buf = Scratch::take(SMALL, nverts + nyv + w);
     let (verts, rest) = buf.split_at_mut(nverts);
     let (yv, row) = rest.split_at_mut(nyv);
+    // vert = Aᵀ m for every tile row (`[ty][M × A × tv]`, rows r·A + j),
+    // column j at a time over all tile rows: the loads are A sequential
+    // streams through the plane's rows of M (positions `i·A + j`), not A²
+    // short runs per tile row.
     for j in 0..A {
         for (ty, vert) in verts.chunks_exact_mut(M * A * tv).enumerate() {
             let mut dst = vert.chunks_exact_mut(tv).skip(j).step_by(A);

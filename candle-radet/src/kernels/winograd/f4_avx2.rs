@@ -57,6 +57,16 @@ unsafe fn loads<const N: usize>(s: &[f32], i: usize, stride: usize) -> [__m256; 
     v
 }
 
+/// `[f(0), …, f(5)]`, for arrays of six built in the transforms. Not
+/// `std::array::from_fn`: a closure written in a `#[target_feature]`
+/// function is compiled with its features and `from_fn` is not, so
+/// `from_fn` called it out of line (7% of a head conv's samples, for six
+/// pointers per call). Forced inline, this runs in the caller's context.
+#[inline(always)]
+fn six<T>(mut f: impl FnMut(usize) -> T) -> [T; 6] {
+    [f(0), f(1), f(2), f(3), f(4), f(5)]
+}
+
 /// The vector at `i` of each of `rows`.
 ///
 /// # Safety
@@ -186,7 +196,7 @@ pub(super) fn input_plane<'a>(
     let zeros = &*zeros;
     for (ty, ph_row) in phs.chunks_exact_mut(6 * 4 * nb).enumerate() {
         // The tile row's six input rows; zeros above and below the image.
-        let rows: [&[f32]; 6] = std::array::from_fn(|i| {
+        let rows: [&[f32]; 6] = six(|i| {
             let y = (4 * ty + i) as isize - 1;
             if y >= 0 && (y as usize) < h {
                 &plane[y as usize * w..][..w]
@@ -238,18 +248,7 @@ pub(super) fn input_plane<'a>(
     for i in 0..6 {
         for (ty, ph_row) in phs.chunks_exact(6 * 4 * nb).enumerate() {
             let ph = &ph_row[i * 4 * nb..][..4 * nb];
-            // (Written out: a closure written here is compiled with AVX2,
-            // so `from_fn`, compiled without, called it out of line: 7% of
-            // a head conv's samples.)
-            let xi = 6 * i;
-            let mut out: [&mut [f32]; 6] = [
-                vrow(xi, ty),
-                vrow(xi + 1, ty),
-                vrow(xi + 2, ty),
-                vrow(xi + 3, ty),
-                vrow(xi + 4, ty),
-                vrow(xi + 5, ty),
-            ];
+            let mut out: [&mut [f32]; 6] = six(|j| vrow(i * 6 + j, ty));
             assert!(out.iter().all(|o| o.len() >= tv));
             for k in (0..tv).step_by(L) {
                 // Element j < 4 of tile k is phase j at k; elements 4 and 5
@@ -297,15 +296,7 @@ pub(super) fn output_plane<'a>(
     let (verts, row) = buf.split_at_mut(nverts);
     for j in 0..6 {
         for (ty, vert) in verts.chunks_exact_mut(24 * tv).enumerate() {
-            // (Written out, as in `input_plane`.)
-            let rows: [&[f32]; 6] = [
-                mrow(j, ty),
-                mrow(6 + j, ty),
-                mrow(12 + j, ty),
-                mrow(18 + j, ty),
-                mrow(24 + j, ty),
-                mrow(30 + j, ty),
-            ];
+            let rows: [&[f32]; 6] = six(|i| mrow(i * 6 + j, ty));
             assert!(rows.iter().all(|r| r.len() >= tv));
             for k in (0..tv).step_by(L) {
                 // SAFETY: `k + 8 <= tv`: within the rows (checked above) and
