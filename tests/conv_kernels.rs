@@ -497,3 +497,52 @@ fn summed_convs_reject_mismatches() {
     assert!(sum.forward(&x(5, 5, 5), &x(6, 10, 10), false).is_err());
     assert!(sum.forward(&x(4, 5, 5), &x(4, 10, 10), false).is_err());
 }
+
+/// An image gives the same bits on two threads (cut into bands of rows, or
+/// split by output channel) as on one (the batch path runs one image per
+/// core, unbanded): on the `gemm` lowering, for shapes whose bands would
+/// otherwise be narrow enough (≤ 64 pixels, ≤ 64 channels, K > 512) for
+/// the `gemm` crate's small-product path, which blocks K differently.
+#[test]
+fn banded_and_unbanded_runs_give_the_same_bits() {
+    let dev = Device::Cpu;
+    let pool = |n| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .unwrap()
+    };
+    let (one, two) = (pool(1), pool(2));
+    // (ci, co, h, w, k, stride, pad)
+    let shapes = [
+        (64, 64, 56, 80, 3, 2, 1),    // strided 3x3, K = 576, ragged bands
+        (256, 32, 40, 32, 3, 2, 1),   // K = 2304: bands of ~32 pixels wanted
+        (600, 32, 70, 40, 1, 1, 0),   // 1x1, K = 600
+        (1500, 40, 100, 21, 1, 2, 0), // strided 1x1, K = 1500, 11-pixel rows
+        (3, 16, 131, 97, 7, 2, 3),    // a stem
+        (256, 128, 16, 16, 3, 2, 1),  // 64 pixels split by channel: 2x 64
+    ];
+    for (ci, co, h, w, k, s, pad) in shapes {
+        let x = Tensor::randn(0f32, 1.0, (1, ci, h, w), &dev).unwrap();
+        let wt = Tensor::randn(0f32, 0.1, (co, ci, k, k), &dev).unwrap();
+        let bias = Tensor::randn(0f32, 1.0, co, &dev).unwrap();
+        // The gemm lowering (the default without AVX-512).
+        let conv = candle_radet::kernels::with_microkernel(false, || {
+            PackedConv::new(&wt, Some(&bias), s, pad)
+        })
+        .unwrap();
+        let run = |p: &rayon::ThreadPool| -> Vec<u32> {
+            let y = p.install(|| conv.forward(&x, true, None)).unwrap();
+            let v: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
+            v.iter().map(|v| v.to_bits()).collect()
+        };
+        let (a, b) = (run(&one), run(&two));
+        let differ = a.iter().zip(&b).filter(|(a, b)| a != b).count();
+        assert_eq!(
+            differ,
+            0,
+            "{ci}->{co} {h}x{w} k{k} s{s}: {differ} of {} differ",
+            a.len()
+        );
+    }
+}

@@ -20,15 +20,18 @@
 //! - kxk, stride s: im2col into a reused buffer, then one GEMM.
 //!
 //! Both cores work without a layout round trip: large outputs are cut into
-//! bands of output rows (~1k pixels) that the threads take in turn, each band
-//! one single-threaded GEMM (or one per tap) whose operand panel and output
-//! stay in L2; small outputs are split by output channel instead. Bias, the
-//! residual add and ReLU are applied to each band while it is still in
-//! cache. Scratch buffers live in thread-locals and are reused across calls,
-//! and outputs are not zeroed before the GEMM writes them: fresh pages cost
-//! the kernel a zeroing pass (~21% of the network time otherwise). For the
-//! same reason a residual block's last conv can accumulate onto a buffer
-//! the model owns instead of allocating (`PackedConv::forward_add`).
+//! bands of output rows (~1k pixels, fewer where the im2col panel is tall)
+//! that the threads take in turn, each band one single-threaded GEMM (or
+//! one per tap) whose operand panel stays in L2; small outputs are split by
+//! output channel instead. Bias, the residual add and ReLU are applied to
+//! each band while it is still in cache. Scratch buffers live in
+//! thread-locals and are reused across calls, and outputs are not zeroed
+//! before the GEMM writes them: fresh pages cost the kernel a zeroing pass
+//! (~21% of the network time otherwise). For the same reason a residual
+//! block's last conv can accumulate onto a buffer the model owns instead
+//! of allocating (`PackedConv::forward_add`), and the next block's first
+//! 1x1 conv can run on each band of that sum as soon as it is formed
+//! (`PackedConv::forward_add_then`), before the band leaves the cache.
 
 use std::cell::RefCell;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -344,6 +347,62 @@ impl PackedConv {
         Ok(acc)
     }
 
+    /// [`Self::forward_add`], then the 1x1 conv `next` on its result:
+    /// `(t, relu?(next(t) + bias'))` with `t` written over `acc`.
+    ///
+    /// Where both are stride-1 1x1 convs on the `gemm` lowering and the
+    /// image is cut into bands, each band goes through both GEMMs on one
+    /// core while its part of `t` is still in cache. A ResNet block's last
+    /// conv and the next block's first one then read and write the 10-20 MB
+    /// maps of layers 1-2 once instead of twice. Elsewhere the two run one
+    /// after the other; the results are the same either way, bit for bit.
+    ///
+    /// As with [`Self::forward_add`], nobody else may hold `acc`'s storage.
+    pub(crate) fn forward_add_then(
+        &self,
+        x: &Tensor,
+        acc: Tensor,
+        relu: bool,
+        next: &PackedConv,
+        next_relu: bool,
+    ) -> Result<(Tensor, Tensor)> {
+        let fused = self.banded_pointwise()
+            && next.banded_pointwise()
+            && next.c_in == self.c_out
+            && super::fast_path()
+            && cpu_f32(x)
+            && cpu_f32(&acc)
+            && acc.is_contiguous();
+        if !fused {
+            let t = self.forward_add(x, acc, relu)?;
+            let y = next.forward(&t, next_relu, None)?;
+            return Ok((t, y));
+        }
+        let op = AddThenOp {
+            first: self,
+            relu,
+            next,
+            next_relu,
+            out: std::cell::RefCell::new(None),
+        };
+        acc.inplace_op2(&x.contiguous()?, &op)?;
+        let (y, shape) = op.out.into_inner().expect("the op stores its output");
+        Ok((acc, Tensor::from_vec(y, shape, &candle_core::Device::Cpu)?))
+    }
+
+    /// Whether this conv runs as [`Self::pointwise`] bands: 1x1, stride 1,
+    /// no padding, on the `gemm` lowering.
+    fn banded_pointwise(&self) -> bool {
+        let Some(p) = &self.packed else {
+            return false;
+        };
+        #[cfg(target_arch = "x86_64")]
+        if p.micro.is_some() {
+            return false;
+        }
+        p.algo == Algo::Pointwise && self.stride == 1
+    }
+
     /// The output size for input shape `x`, after checking `x`'s channels
     /// and that `residual` (or the accumulator) has the output's shape.
     fn check_shapes(&self, x: &Shape, residual: Option<&Shape>) -> Result<(usize, usize)> {
@@ -513,15 +572,14 @@ impl PackedConv {
             return;
         }
         let threads = rayon::current_num_threads().max(1);
-        let band_rows = band_rows(ho, wo, threads);
+        let bands = band_count(ho, wo, threads, self.band_pixels(p));
         let img = Image { x, h, w, ho, wo };
         let dst = out;
-        let run = |xp: Option<&[f32]>| match band_rows {
+        let run = |xp: Option<&[f32]>| match bands {
             None => self.run_band(p, &img, xp, dst, (0, ho), &epi, true, accumulate),
-            Some(rows) => {
-                let bands = ho.div_ceil(rows);
+            Some(bands) => {
                 (0..bands).into_par_iter().for_each(|b| {
-                    let (y0, y1) = (b * rows, ((b + 1) * rows).min(ho));
+                    let (y0, y1) = band(b, bands, ho);
                     self.run_band(p, &img, xp, dst, (y0, y1), &epi, false, accumulate)
                 });
             }
@@ -563,9 +621,12 @@ impl PackedConv {
         let (col0, nb) = (y0 * wo, (y1 - y0) * wo);
         let taps = self.kh * self.kw;
         // Output-channel slices: one per thread when the layer is worth
-        // splitting (a fork-join costs ~10-50 µs), multiples of 16 channels.
+        // splitting (a fork-join costs ~10-50 µs), multiples of 16 channels;
+        // not into products the `gemm` crate blocks differently from the
+        // whole (see [`band_count`]: at most 64×64 with K > 512).
         let fmas = co * ci * taps * nb;
-        let slices = if parallel && fmas >= 8 << 20 {
+        let narrow = nb < MIN_BAND_PIXELS && ci * taps > 512;
+        let slices = if parallel && fmas >= 8 << 20 && !narrow {
             rayon::current_num_threads().min(co.div_ceil(16)).max(1)
         } else {
             1
@@ -588,24 +649,9 @@ impl PackedConv {
         let out = |c0: usize| unsafe { dst.get().add(c0 * n + col0) };
         match p.algo {
             Algo::Pointwise if self.stride == 1 => {
-                let xb = SendPtr(img.x[col0..].as_ptr() as *mut f32);
-                for_slices(&|c0, c1| {
-                    unsafe {
-                        sgemm(
-                            c1 - c0,
-                            nb,
-                            ci,
-                            out(c0),
-                            n,
-                            accumulate,
-                            p.w.as_ptr().add(c0 * ci),
-                            ci,
-                            1,
-                            xb.get(),
-                            n,
-                        )
-                    };
-                    epi.apply(dst, col0, nb, c0..c1);
+                let xb = SendPtr(img.x.as_ptr() as *mut f32);
+                for_slices(&|c0, c1| unsafe {
+                    self.pointwise(p, xb, (col0, nb), c0..c1, dst, epi, accumulate)
                 });
             }
             Algo::Pointwise | Algo::Im2col => {
@@ -680,6 +726,64 @@ impl PackedConv {
                 });
             }
         }
+    }
+
+    /// Output pixels per band ([`band_count`]): [`set_band_pixels`]'s 1024,
+    /// fewer for lowerings through an operand panel of `K = Ci·kh·kw` rows
+    /// where that panel would be large, so it stays in L2: `65536 / K`
+    /// pixels (a 256 KB panel), but at least `Co`, so that each band's GEMM
+    /// is no narrower than the weights it passes over are tall. In R50 the
+    /// strided 3x3 convs of layers 2-3 (K = 1152 and 2304) get bands of
+    /// 128 and 256 pixels instead of 4.7 and 11 MB panels (`conv_bench
+    /// --band`: 5-9% faster alone), the stem 445 and layer2's strided 1x1
+    /// 512; in the network the backbone took 0.981x the time.
+    fn band_pixels(&self, p: &Packed) -> usize {
+        let max = BAND_PIXELS.load(Ordering::Relaxed);
+        let panel =
+            matches!(p.algo, Algo::Im2col) || (p.algo == Algo::Pointwise && self.stride != 1);
+        if !panel {
+            return max;
+        }
+        let k = (self.c_in * self.kh * self.kw).max(1);
+        max.min(self.c_out.max(PANEL_FLOATS / k))
+    }
+
+    /// Output channels `chans` of columns `col0..col0 + nb` of a stride-1
+    /// 1x1 conv, on the calling thread: `dst[c][j] (+)= Σₖ w[c][k]·x[k][j]`,
+    /// then the epilogue. `x` is `[Ci × n]`, `dst` `[Co × n]` (`n = epi.n`).
+    ///
+    /// # Safety
+    /// `x` and `dst` must hold those matrices; the caller owns these rows
+    /// and columns of `dst`, and nobody writes the columns of `x` meanwhile.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn pointwise(
+        &self,
+        p: &Packed,
+        x: SendPtr,
+        (col0, nb): (usize, usize),
+        chans: std::ops::Range<usize>,
+        dst: SendPtr,
+        epi: &Epilogue,
+        accumulate: bool,
+    ) {
+        let (ci, n, c0) = (self.c_in, epi.n, chans.start);
+        // SAFETY: the caller's promise.
+        unsafe {
+            sgemm(
+                chans.len(),
+                nb,
+                ci,
+                dst.get().add(c0 * n + col0),
+                n,
+                accumulate,
+                p.w.as_ptr().add(c0 * ci),
+                ci,
+                1,
+                x.get().add(col0),
+                n,
+            )
+        };
+        epi.apply(dst, col0, nb, chans);
     }
 
     /// The operand panel of output rows `y0..y1`: `panel[(c·kh + ky)·kw + kx][j]`
@@ -840,35 +944,53 @@ pub(crate) fn levels_on() -> bool {
     LEVELS.get()
 }
 
+/// The operand panel of a band that stays in L2 ([`PackedConv::band_pixels`]): 256 KB.
+const PANEL_FLOATS: usize = 65536;
+
 /// Target output pixels per band (0: never band); see [`set_band_pixels`].
 static BAND_PIXELS: AtomicUsize = AtomicUsize::new(1024);
 
 /// Tuning knob for benchmarks: the target number of output pixels per band
-/// of rows (default 1024; 0 runs every image as one GEMM split by the `gemm`
-/// crate). Affects speed only, never results.
+/// of rows (default 1024, fewer for convs with a large operand panel, see
+/// `PackedConv::band_pixels`; 0 runs every image as one GEMM split by
+/// output channel). Affects speed only, never results.
 #[doc(hidden)]
 pub fn set_band_pixels(pixels: usize) {
     BAND_PIXELS.store(pixels, Ordering::Relaxed);
 }
 
-/// Output rows per band, or `None` to run the image as one parallel GEMM.
+/// How many bands of about `target` output pixels to cut an image into, or
+/// `None` to run it as one GEMM split by output channel (`target` 0, or
+/// fewer than two bands' worth of pixels: too narrow to split). Band `i`
+/// is [`band`]`(i, bands, ho)`.
 ///
-/// Bands of ~1k output pixels keep a band's panel and output in L2 and give
-/// every core the same number of bands; below that the GEMM is too narrow to
-/// split.
-fn band_rows(ho: usize, wo: usize, threads: usize) -> Option<usize> {
-    let target = BAND_PIXELS.load(Ordering::Relaxed);
+/// No band has fewer than [`MIN_BAND_PIXELS`] pixels: the `gemm` crate
+/// runs products of at most 64×64 with K blocks of 512, others with K
+/// split evenly, so a narrow band would round differently from the same
+/// columns in a wide product, and an image would not give the same bits
+/// alone as in a batch (one image per core, unbanded).
+fn band_count(ho: usize, wo: usize, threads: usize, target: usize) -> Option<usize> {
     let n = ho * wo;
     if target == 0 || n < 2 * target || threads < 2 {
         return None;
     }
+    let most = ho / MIN_BAND_PIXELS.div_ceil(wo.max(1));
     let bands = n
         .div_ceil(target)
         .max(2 * threads)
-        .next_multiple_of(threads);
-    let rows = ho.div_ceil(bands).max(1);
-    Some(rows)
+        .next_multiple_of(threads)
+        .min(most);
+    (bands >= 2).then_some(bands)
 }
+
+/// Output rows `y0..y1` of band `i` of `bands` over `ho` rows (their sizes
+/// differ by at most one row).
+fn band(i: usize, bands: usize, ho: usize) -> (usize, usize) {
+    (i * ho / bands, (i + 1) * ho / bands)
+}
+
+/// The fewest output pixels of a band ([`band_count`]).
+const MIN_BAND_PIXELS: usize = 65;
 
 /// Outputs `o < n_out` whose input `o·s + k − pad` lies in `[0, n_in)`.
 pub(super) fn valid_range(
@@ -1327,6 +1449,102 @@ impl InplaceOp2 for AccOp<'_> {
     }
 }
 
+/// The in-place op of [`PackedConv::forward_add_then`]: the accumulator is
+/// the destination, the input the source; `next`'s output is stored in
+/// `out` (with its shape).
+struct AddThenOp<'a> {
+    first: &'a PackedConv,
+    relu: bool,
+    next: &'a PackedConv,
+    next_relu: bool,
+    out: std::cell::RefCell<Option<(Vec<f32>, Shape)>>,
+}
+
+impl<'a> InplaceOp2 for AddThenOp<'a> {
+    fn name(&self) -> &'static str {
+        "radet-conv2d-accumulate-then-1x1"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        let (c1, c2) = (self.first, self.next);
+        let (Some(p1), Some(p2)) = (&c1.packed, &c2.packed) else {
+            bail!("PackedConv: weights were not packed for the CPU");
+        };
+        let x = contiguous_f32(s2, l2, "PackedConv: input")?;
+        let (b, _, h, w) = l2.shape().dims4()?;
+        c1.check_shapes(l2.shape(), Some(l1.shape()))?;
+        let CpuStorage::F32(acc) = s1 else {
+            bail!("PackedConv: the accumulator is not f32");
+        };
+        let Some((start, end)) = l1.contiguous_offsets() else {
+            bail!("PackedConv: the accumulator is not contiguous");
+        };
+        let n = h * w;
+        let (in_img, mid_img, out_img) = (c1.c_in * n, c1.c_out * n, c2.c_out * n);
+        let acc = &mut acc[start..end];
+        #[cfg(target_arch = "x86_64")]
+        let t = super::igemm::profiling().then(std::time::Instant::now);
+        let threads = rayon::current_num_threads().max(1);
+        let epi = |bias: Option<&'a [f32]>, relu| Epilogue {
+            bias,
+            residual: None,
+            relu,
+            n,
+        };
+        let e1 = epi(p1.bias.as_deref(), self.relu);
+        let e2 = epi(p2.bias.as_deref(), self.next_relu);
+        let fill = |i: usize, dst: SendPtr| {
+            let xi = &x[i * in_img..(i + 1) * in_img];
+            let a = &mut acc[i * mid_img..(i + 1) * mid_img];
+            match band_count(h, w, threads, c1.band_pixels(p1)) {
+                Some(bands) => {
+                    let (xp, ap) = (SendPtr(xi.as_ptr() as *mut f32), SendPtr(a.as_mut_ptr()));
+                    (0..bands).into_par_iter().for_each(|i| {
+                        let (y0, y1) = band(i, bands, h);
+                        let cols = (y0 * w, (y1 - y0) * w);
+                        // SAFETY: this band owns columns `cols` of `a` and
+                        // of `dst` (all channels); the second GEMM reads
+                        // the first one's columns, on this thread.
+                        unsafe {
+                            c1.pointwise(p1, xp, cols, 0..c1.c_out, ap, &e1, true);
+                            c2.pointwise(p2, ap, cols, 0..c2.c_out, dst, &e2, false);
+                        }
+                    });
+                }
+                None => {
+                    c1.run_image(
+                        p1,
+                        xi,
+                        (h, w),
+                        SendPtr(a.as_mut_ptr()),
+                        (h, w),
+                        None,
+                        self.relu,
+                        true,
+                    );
+                    c2.run_image(p2, a, (h, w), dst, (h, w), None, self.next_relu, false);
+                }
+            }
+        };
+        // SAFETY: `fill` writes each image's `out_img` outputs: the bands
+        // cover all columns and channels, as does `run_image`.
+        let out = unsafe { per_image_output(b, out_img, fill) };
+        #[cfg(target_arch = "x86_64")]
+        if let Some(t) = t {
+            let g = [c1.geom((h, w), (h, w)), c2.geom((h, w), (h, w))];
+            super::igemm::record_layer(&g, "pointwise+accumulate, then pointwise", t);
+        }
+        *self.out.borrow_mut() = Some((out, Shape::from((b, c2.c_out, h, w))));
+        Ok(())
+    }
+}
+
 /// The op of [`PackedConv::forward_levels`] on the Winograd lowering.
 struct LevelsOp<'a> {
     conv: &'a PackedConv,
@@ -1549,6 +1767,26 @@ impl PackedConvSum {
         let r = self.second.forward(x2, false, None)?;
         self.first.forward_add(x1, r, relu)
     }
+
+    /// [`Self::forward`], then the 1x1 conv `next` on its result, as
+    /// [`PackedConv::forward_add_then`] (band by band where it can).
+    pub(crate) fn forward_then(
+        &self,
+        x1: &Tensor,
+        x2: &Tensor,
+        relu: bool,
+        next: &PackedConv,
+        next_relu: bool,
+    ) -> Result<(Tensor, Tensor)> {
+        #[cfg(target_arch = "x86_64")]
+        if self.fused.is_some() && super::fast_path() && cpu_f32(x1) && cpu_f32(x2) {
+            let t = self.forward(x1, x2, relu)?;
+            let y = next.forward(&t, next_relu, None)?;
+            return Ok((t, y));
+        }
+        let r = self.second.forward(x2, false, None)?;
+        self.first.forward_add_then(x1, r, relu, next, next_relu)
+    }
 }
 
 /// The custom op of [`PackedConvSum`]: both inputs.
@@ -1662,6 +1900,68 @@ mod tests {
                 );
                 let after: Vec<f32> = witness.flatten_all()?.to_vec1()?;
                 assert_eq!(after != before, in_place, "{label}: in place");
+            }
+        }
+        Ok(())
+    }
+
+    /// `forward_add_then` gives what `forward_add` and then `next.forward`
+    /// give, bit for bit, and writes over `acc`: band by band on images cut
+    /// into bands (ragged last band, batch 2, with and without ReLUs), as
+    /// two passes on small ones, and falling back where `next` is not a
+    /// stride-1 1x1 conv. Also within rounding of candle's ops.
+    #[test]
+    fn forward_add_then_matches_the_two_convs() -> Result<()> {
+        let dev = Device::Cpu;
+        // (batch, ci, mid, co, h, w, next's kernel, stride, padding)
+        let cases = [
+            (2, 24, 40, 20, 61, 70, 1, 1, 0), // banded: 4270 pixels
+            (1, 16, 48, 8, 75, 41, 1, 1, 0),  // banded, ragged last band
+            (1, 12, 20, 28, 9, 13, 1, 1, 0),  // one band, split by channel
+            (1, 8, 16, 12, 50, 50, 3, 1, 1),  // next: Winograd
+            (2, 8, 16, 12, 45, 50, 1, 2, 0),  // next: strided 1x1
+        ];
+        for (b, ci, mid, co, h, w, k, s, pad) in cases {
+            let label = format!("b{b} {ci}->{mid}->{co} {h}x{w} next k{k} s{s}");
+            let x = Tensor::randn(0f32, 1.0, (b, ci, h, w), &dev)?;
+            let w1 = Tensor::randn(0f32, 0.2, (mid, ci, 1, 1), &dev)?;
+            let b1 = Tensor::randn(0f32, 1.0, mid, &dev)?;
+            let w2 = Tensor::randn(0f32, 0.2, (co, mid, k, k), &dev)?;
+            let b2 = Tensor::randn(0f32, 1.0, co, &dev)?;
+            let pack = || {
+                Ok::<_, candle_core::Error>((
+                    PackedConv::new(&w1, Some(&b1), 1, 0)?,
+                    PackedConv::new(&w2, Some(&b2), s, pad)?,
+                ))
+            };
+            #[cfg(target_arch = "x86_64")]
+            let (first, next) = super::super::igemm::with_microkernel(false, pack)?;
+            #[cfg(not(target_arch = "x86_64"))]
+            let (first, next) = pack()?;
+            for (relu, next_relu) in [(true, true), (false, false), (true, false)] {
+                let acc = Tensor::randn(0f32, 1.0, (b, mid, h, w), &dev)?;
+                let acc0 = acc.copy()?;
+                let t_want = first.forward_add(&x, acc.copy()?, relu)?;
+                let y_want = next.forward(&t_want, next_relu, None)?;
+                let witness = acc.clone();
+                let (t, y) = first.forward_add_then(&x, acc, relu, &next, next_relu)?;
+                let bits = |t: &Tensor| -> Result<Vec<u32>> {
+                    let v = t.flatten_all()?.to_vec1::<f32>()?;
+                    Ok(v.iter().map(|v| v.to_bits()).collect())
+                };
+                assert_eq!(bits(&t)?, bits(&t_want)?, "{label}: sum");
+                assert_eq!(bits(&witness)?, bits(&t_want)?, "{label}: over acc");
+                assert_eq!(bits(&y)?, bits(&y_want)?, "{label}: next");
+                // candle's ops: conv, bias, + acc, ReLU, then the next conv.
+                let act = |t: Tensor, on: bool| if on { t.relu() } else { Ok(t) };
+                let bias = |t: Tensor, b: &Tensor| t.broadcast_add(&b.reshape((1, (), 1, 1))?);
+                let tc = act((bias(x.conv2d(&w1, 0, 1, 1, 1)?, &b1)? + &acc0)?, relu)?;
+                let yc = act(bias(tc.conv2d(&w2, pad, s, 1, 1)?, &b2)?, next_relu)?;
+                for (got, want, what) in [(&t, &tc, "sum"), (&y, &yc, "next")] {
+                    let scale = want.abs()?.max_all()?.to_scalar::<f32>()?;
+                    let diff = (got - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                    assert!(diff <= 1e-5 * scale, "{label} {what}: {diff:e} of {scale}");
+                }
             }
         }
         Ok(())

@@ -152,6 +152,25 @@ impl ConvLayer {
         self.packed.forward_add(x, acc, self.relu)
     }
 
+    /// [`Self::forward_add`], then `next` (if any) on its result, band by
+    /// band where the fast path can ([`PackedConv::forward_add_then`]).
+    pub(crate) fn forward_add_then(
+        &self,
+        x: &Tensor,
+        acc: Tensor,
+        next: Option<&ConvLayer>,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        match next {
+            Some(n) => {
+                let (t, y) = self
+                    .packed
+                    .forward_add_then(x, acc, self.relu, &n.packed, n.relu)?;
+                Ok((t, Some(y)))
+            }
+            None => Ok((self.forward_add(x, acc)?, None)),
+        }
+    }
+
     fn forward_impl(&self, x: &Tensor, residual: Option<&Tensor>) -> Result<Tensor> {
         self.packed.forward(x, self.relu, residual)
     }

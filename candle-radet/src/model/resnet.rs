@@ -51,7 +51,15 @@ impl BasicBlock {
             return t.forward(&self.conv1.forward(x)?, x, true);
         }
         let y = self.conv1.forward(x)?;
-        last_conv(&self.conv2, &y, x, self.downsample.as_ref(), x_is_scratch)
+        let (out, _) = last_conv(
+            &self.conv2,
+            &y,
+            x,
+            self.downsample.as_ref(),
+            x_is_scratch,
+            None,
+        )?;
+        Ok(out)
     }
 }
 
@@ -109,19 +117,41 @@ impl Bottleneck {
         })
     }
 
-    /// The block; `x_is_scratch`: see [`Block::run`].
-    fn run(&self, x: &Tensor, x_is_scratch: bool) -> Result<Tensor> {
-        let y = self.conv2.forward(&self.conv1.forward(x)?)?;
-        if let Some(t) = &self.tail {
-            return t.forward(&y, x, true);
+    /// The block; `x_is_scratch`, `y1` and `next`: see [`Block::run_then`].
+    fn run_then(
+        &self,
+        x: &Tensor,
+        x_is_scratch: bool,
+        y1: Option<Tensor>,
+        next: Option<&ConvLayer>,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let y1 = match y1 {
+            Some(y1) => y1,
+            None => self.conv1.forward(x)?,
+        };
+        let y = self.conv2.forward(&y1)?;
+        drop(y1);
+        match (&self.tail, next) {
+            (Some(t), Some(n)) => {
+                let (out, y1) = t.forward_then(&y, x, true, n.packed(), n.relu())?;
+                Ok((out, Some(y1)))
+            }
+            (Some(t), None) => Ok((t.forward(&y, x, true)?, None)),
+            (None, _) => last_conv(
+                &self.conv3,
+                &y,
+                x,
+                self.downsample.as_ref(),
+                x_is_scratch,
+                next,
+            ),
         }
-        last_conv(&self.conv3, &y, x, self.downsample.as_ref(), x_is_scratch)
     }
 }
 
 impl Module for Bottleneck {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.run(x, false)
+        Ok(self.run_then(x, false, None, None)?.0)
     }
 }
 
@@ -129,18 +159,24 @@ impl Module for Bottleneck {
 /// sum is written over the shortcut's output (ours) or, if `x_is_scratch`,
 /// over `x` itself, where the conv's lowering can accumulate
 /// ([`ConvLayer::forward_add`]): no fresh output, whose page faults cost
-/// more than the GEMM in ResNet's layer1.
+/// more than the GEMM in ResNet's layer1. With `next`, also `next` of the
+/// sum, band by band where it can ([`ConvLayer::forward_add_then`]).
 fn last_conv(
     last: &ConvLayer,
     y: &Tensor,
     x: &Tensor,
     shortcut: Option<&ConvLayer>,
     x_is_scratch: bool,
-) -> Result<Tensor> {
+    next: Option<&ConvLayer>,
+) -> Result<(Tensor, Option<Tensor>)> {
     match shortcut {
-        Some(d) => last.forward_add(y, d.forward(x)?),
-        None if x_is_scratch => last.forward_add(y, x.clone()),
-        None => last.forward_with_residual(y, x),
+        Some(d) => last.forward_add_then(y, d.forward(x)?, next),
+        None if x_is_scratch => last.forward_add_then(y, x.clone(), next),
+        None => {
+            let out = last.forward_with_residual(y, x)?;
+            let y1 = next.map(|n| n.forward(&out)).transpose()?;
+            Ok((out, y1))
+        }
     }
 }
 
@@ -183,19 +219,43 @@ pub enum Block {
 }
 
 impl Block {
-    /// The block. `x_is_scratch`: the caller will drop `x` unread and holds
-    /// no other handle to its storage, so the result may be written over it.
-    fn run(&self, x: &Tensor, x_is_scratch: bool) -> Result<Tensor> {
+    /// The block, and `next` of its output if given (see below).
+    ///
+    /// `x_is_scratch`: the caller will drop `x` unread and holds no other
+    /// handle to its storage, so the result may be written over it. `y1`:
+    /// this block's first conv of `x`, if the previous block computed it
+    /// (as its `next`). `next`: the following block's first conv
+    /// ([`Self::first_conv`]), run on the output together with this block's
+    /// last conv, band by band, while the output is in cache.
+    fn run_then(
+        &self,
+        x: &Tensor,
+        x_is_scratch: bool,
+        y1: Option<Tensor>,
+        next: Option<&ConvLayer>,
+    ) -> Result<(Tensor, Option<Tensor>)> {
         match self {
-            Block::Basic(b) => b.run(x, x_is_scratch),
-            Block::Bottleneck(b) => b.run(x, x_is_scratch),
+            Block::Basic(b) => {
+                debug_assert!(y1.is_none() && next.is_none(), "basic blocks do not chain");
+                Ok((b.run(x, x_is_scratch)?, None))
+            }
+            Block::Bottleneck(b) => b.run_then(x, x_is_scratch, y1, next),
+        }
+    }
+
+    /// The 1x1 conv that starts a bottleneck (what [`Self::run_then`] can
+    /// take as `y1`); basic blocks start with a 3x3 conv and do not chain.
+    fn first_conv(&self) -> Option<&ConvLayer> {
+        match self {
+            Block::Basic(_) => None,
+            Block::Bottleneck(b) => Some(&b.conv1),
         }
     }
 }
 
 impl Module for Block {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.run(x, false)
+        Ok(self.run_then(x, false, None, None)?.0)
     }
 }
 
@@ -251,12 +311,18 @@ impl ResNet {
     pub fn forward(&self, x: &Tensor) -> Result<Vec<Tensor>> {
         let mut x = self.stem(x)?;
         let mut outs = Vec::with_capacity(4);
-        for stage in &self.layers {
+        // The current block's first conv, run by the block before it.
+        let mut y1 = None;
+        for (s, stage) in self.layers.iter().enumerate() {
             for (i, block) in stage.iter().enumerate() {
+                let next = match stage.get(i + 1) {
+                    Some(b) => Some(b),
+                    None => self.layers.get(s + 1).and_then(|st| st.first()),
+                };
                 // Past a stage's first block, `x` is the previous block's
                 // output, held by nobody else (the stage outputs are cloned
                 // below, after the last block).
-                x = block.run(&x, i > 0)?;
+                (x, y1) = block.run_then(&x, i > 0, y1.take(), next.and_then(Block::first_conv))?;
             }
             outs.push(x.clone());
         }
