@@ -1945,13 +1945,19 @@ mod tests {
                 let y_want = next.forward(&t_want, next_relu, None)?;
                 let witness = acc.clone();
                 let (t, y) = first.forward_add_then(&x, acc, relu, &next, next_relu)?;
-                let bits = |t: &Tensor| -> Result<Vec<u32>> {
-                    let v = t.flatten_all()?.to_vec1::<f32>()?;
-                    Ok(v.iter().map(|v| v.to_bits()).collect())
+                // How many elements of `a` and `b` differ in any bit.
+                let differ = |a: &Tensor, b: &Tensor| -> Result<usize> {
+                    let (a, b) = (a.flatten_all()?.to_vec1::<f32>()?, b.flatten_all()?);
+                    let b = b.to_vec1::<f32>()?;
+                    Ok(a.iter()
+                        .zip(&b)
+                        .filter(|(a, b)| a.to_bits() != b.to_bits())
+                        .count())
                 };
-                assert_eq!(bits(&t)?, bits(&t_want)?, "{label}: sum");
-                assert_eq!(bits(&witness)?, bits(&t_want)?, "{label}: over acc");
-                assert_eq!(bits(&y)?, bits(&y_want)?, "{label}: next");
+                assert_eq!(differ(&t, &t_want)?, 0, "{label}: sum");
+                assert_eq!(differ(&witness, &t_want)?, 0, "{label}: over acc");
+                assert_eq!(y.dims(), y_want.dims(), "{label}");
+                assert_eq!(differ(&y, &y_want)?, 0, "{label}: next");
                 // candle's ops: conv, bias, + acc, ReLU, then the next conv.
                 let act = |t: Tensor, on: bool| if on { t.relu() } else { Ok(t) };
                 let bias = |t: Tensor, b: &Tensor| t.broadcast_add(&b.reshape((1, (), 1, 1))?);
