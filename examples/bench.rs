@@ -3,6 +3,7 @@
 //! ```text
 //! cargo run --release --example bench -- (--weights W | --random-weights R50 --classes 21) \
 //!     [--image I | --size WxH] [--iters N] [--warmup N] [--batch N] [--json OUT.json]
+//!     [--ab chain|panel|levels]
 //! ```
 //!
 //! Stages: preprocess (resize, normalise, pad; plus image decoding, reported
@@ -85,6 +86,52 @@ struct Args {
     /// Tuning: the most output pixels per work item.
     #[arg(long, hide = true)]
     band_max: Option<usize>,
+    /// A/B in one process: every other timed run with this knob off
+    /// (`chain`: block-to-block band chaining in the backbone; `panel`:
+    /// im2col bands sized to their panel; `levels`: the head on all levels
+    /// at once), reporting both medians and the median of the paired
+    /// off/on ratios. Runs next to each other see the same machine phase,
+    /// so this resolves smaller differences than separate processes.
+    #[arg(long, value_parser = ["chain", "panel", "levels"])]
+    ab: Option<String>,
+}
+
+/// Sets the `--ab` knob.
+fn set_knob(name: &str, on: bool) {
+    use candle_radet::kernels as k;
+    match name {
+        "chain" => k::set_chain(on),
+        "panel" => k::set_panel_bands(on),
+        "levels" => k::set_levels(on),
+        _ => unreachable!("checked by clap"),
+    }
+}
+
+/// `--ab`: medians of the runs with the knob on (even) and off (odd), and
+/// of the off/on ratios of each pair of neighbouring runs, for the total
+/// and the backbone, FPN and head.
+fn ab_report(name: &str, times: &[[f64; 6]], totals: &[f64]) {
+    let pairs = totals.len() / 2;
+    let col = |i: usize| -> Vec<f64> {
+        match i {
+            6 => totals.to_vec(),
+            _ => times.iter().map(|t| t[i]).collect(),
+        }
+    };
+    println!("A/B `{name}`, {pairs} pairs of neighbouring runs (on, off):");
+    println!("{:<10} {:>9} {:>9} {:>10}", "", "on ms", "off ms", "off/on");
+    for (label, i) in [("total", 6), ("backbone", 2), ("fpn", 3), ("head", 4)] {
+        let v = col(i);
+        let on: Vec<f64> = v.iter().step_by(2).copied().collect();
+        let off: Vec<f64> = v.iter().skip(1).step_by(2).copied().collect();
+        let ratios: Vec<f64> = on.iter().zip(&off).map(|(a, b)| b / a).collect();
+        println!(
+            "{label:<10} {:>9.1} {:>9.1} {:>10.3}",
+            median(&on),
+            median(&off),
+            median(&ratios)
+        );
+    }
 }
 
 fn parse_size(s: &str) -> Result<(u32, u32)> {
@@ -223,6 +270,11 @@ fn main() -> Result<()> {
     // On a pool thread, as `detect` runs (see `kernels::on_worker`).
     candle_radet::kernels::on_worker(|| -> Result<()> {
         for it in 0..args.warmup + args.iters.max(1) {
+            // With `--ab`, timed runs alternate on, off, on, ...
+            let knob_off = args.ab.is_some() && it >= args.warmup && (it - args.warmup) % 2 == 1;
+            if let Some(name) = &args.ab {
+                set_knob(name, !knob_off);
+            }
             let mut t = [0f64; 6];
             let start = Instant::now();
             let mut lap = Instant::now();
@@ -286,6 +338,13 @@ fn main() -> Result<()> {
             println!("{i:<4} {d:<44} {m:>9.2}");
         }
         println!("sum of conv medians {sum:.1} ms");
+    }
+    if let Some(name) = &args.ab {
+        set_knob(name, true);
+        ab_report(name, &times, &totals);
+        // The figures below (and the JSON): the runs with the knob on.
+        times = times.into_iter().step_by(2).collect();
+        totals = totals.into_iter().step_by(2).collect();
     }
     let stage_med: Vec<f64> = (0..6)
         .map(|i| median(&times.iter().map(|t| t[i]).collect::<Vec<_>>()))

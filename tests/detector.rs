@@ -471,3 +471,53 @@ fn features_leave_the_input_alone_and_repeat_exactly() {
     assert_eq!(f1, flat(&c2));
     assert_eq!(q1, flat(&p2));
 }
+
+/// The backbone's speed knobs change no bit of its features: chaining a
+/// block's last conv with the next block's first conv band by band
+/// (`set_chain`), and im2col bands sized to their panel (`set_panel_bands`),
+/// against running each conv alone with bands of the default size. The
+/// input is large enough for layers 1-2 to be cut into bands (which is
+/// where both apply), and the features are compared with those of one
+/// thread too, where nothing is banded (the batch path runs so).
+#[test]
+fn backbone_knobs_and_threads_give_the_same_bits() {
+    use candle_core::Tensor;
+    use candle_radet::kernels::{with_chain, with_panel_bands};
+    let cfg = candle_radet::Config::with_widths(50, 16, 64, vec!["a".into(); 3]);
+    let det = Detector::random(cfg, 4, &Device::Cpu).unwrap();
+    let x = Tensor::randn(0f32, 1.0, (1, 3, 256, 352), &Device::Cpu).unwrap();
+    let run = || -> Vec<Vec<u32>> {
+        let c = det.model().backbone.forward(&x).unwrap();
+        c.iter()
+            .map(|t| {
+                let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+                v.iter().map(|v| v.to_bits()).collect()
+            })
+            .collect()
+    };
+    let want = run();
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    for (label, got) in [
+        ("chain off", with_chain(false, run)),
+        ("panel bands off", with_panel_bands(false, run)),
+        (
+            "both off",
+            with_chain(false, || with_panel_bands(false, run)),
+        ),
+        ("one thread", one.install(run)),
+    ] {
+        for (l, (g, w)) in got.iter().zip(&want).enumerate() {
+            let differ = g.iter().zip(w).filter(|(a, b)| a != b).count();
+            assert_eq!(
+                differ,
+                0,
+                "{label}: C{} differs in {differ} of {}",
+                l + 2,
+                w.len()
+            );
+        }
+    }
+}

@@ -741,7 +741,7 @@ impl PackedConv {
         let max = BAND_PIXELS.load(Ordering::Relaxed);
         let panel =
             matches!(p.algo, Algo::Im2col) || (p.algo == Algo::Pointwise && self.stride != 1);
-        if !panel {
+        if !panel || !PANEL_BANDS.get() {
             return max;
         }
         let k = (self.c_in * self.kh * self.kw).max(1);
@@ -942,6 +942,33 @@ switch! {
 /// Whether [`set_levels`] is on (for this thread).
 pub(crate) fn levels_on() -> bool {
     LEVELS.get()
+}
+
+switch! {
+    static CHAIN = true;
+    /// Benchmarking knob: while off, the ResNet backbone runs a block's
+    /// last conv and the next block's first one separately instead of band
+    /// by band (`PackedConv::forward_add_then`). Read when the backbone
+    /// runs; results are the same bit for bit.
+    pub fn set_chain;
+    /// [`set_chain`] for backbone passes started on this thread only.
+    pub fn with_chain;
+}
+
+/// Whether [`set_chain`] is on (for this thread).
+pub(crate) fn chain_on() -> bool {
+    CHAIN.get()
+}
+
+switch! {
+    static PANEL_BANDS = true;
+    /// Benchmarking knob: while off, convs through an im2col panel are cut
+    /// into bands of [`set_band_pixels`]'s size, like the others, instead
+    /// of bands sized to their panel (`PackedConv::band_pixels`). Read when
+    /// a conv runs; results are the same bit for bit.
+    pub fn set_panel_bands;
+    /// [`set_panel_bands`] for convs run on this thread only.
+    pub fn with_panel_bands;
 }
 
 /// The operand panel of a band that stays in L2 ([`PackedConv::band_pixels`]): 256 KB.
@@ -1418,14 +1445,8 @@ impl InplaceOp2 for AccOp<'_> {
         let x = contiguous_f32(s2, l2, "PackedConv: input")?;
         let (b, ci, h, w) = l2.shape().dims4()?;
         let (ho, wo) = c.check_shapes(l2.shape(), Some(l1.shape()))?;
-        let CpuStorage::F32(acc) = s1 else {
-            bail!("PackedConv: the accumulator is not f32");
-        };
-        let Some((start, end)) = l1.contiguous_offsets() else {
-            bail!("PackedConv: the accumulator is not contiguous");
-        };
+        let acc = accumulator(s1, l1)?;
         let (in_img, out_img) = (ci * h * w, c.c_out * ho * wo);
-        let acc = &mut acc[start..end];
         #[cfg(target_arch = "x86_64")]
         let t = super::igemm::profiling().then(std::time::Instant::now);
         for i in 0..b {
@@ -1447,6 +1468,18 @@ impl InplaceOp2 for AccOp<'_> {
         }
         Ok(())
     }
+}
+
+/// The elements of an in-place op's accumulator (its destination), which
+/// must be contiguous f32.
+fn accumulator<'s>(s: &'s mut CpuStorage, l: &Layout) -> Result<&'s mut [f32]> {
+    let CpuStorage::F32(acc) = s else {
+        bail!("PackedConv: the accumulator is not f32");
+    };
+    let Some((start, end)) = l.contiguous_offsets() else {
+        bail!("PackedConv: the accumulator is not contiguous");
+    };
+    Ok(&mut acc[start..end])
 }
 
 /// The in-place op of [`PackedConv::forward_add_then`]: the accumulator is
@@ -1479,15 +1512,9 @@ impl<'a> InplaceOp2 for AddThenOp<'a> {
         let x = contiguous_f32(s2, l2, "PackedConv: input")?;
         let (b, _, h, w) = l2.shape().dims4()?;
         c1.check_shapes(l2.shape(), Some(l1.shape()))?;
-        let CpuStorage::F32(acc) = s1 else {
-            bail!("PackedConv: the accumulator is not f32");
-        };
-        let Some((start, end)) = l1.contiguous_offsets() else {
-            bail!("PackedConv: the accumulator is not contiguous");
-        };
+        let acc = accumulator(s1, l1)?;
         let n = h * w;
         let (in_img, mid_img, out_img) = (c1.c_in * n, c1.c_out * n, c2.c_out * n);
-        let acc = &mut acc[start..end];
         #[cfg(target_arch = "x86_64")]
         let t = super::igemm::profiling().then(std::time::Instant::now);
         let threads = rayon::current_num_threads().max(1);

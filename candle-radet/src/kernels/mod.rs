@@ -218,11 +218,11 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
 pub use amx::{amx_supported, set_amx, set_amx_kc, set_amx_rows, with_amx};
-pub(crate) use conv::levels_on;
+pub(crate) use conv::{chain_on, levels_on};
 #[doc(hidden)]
 pub use conv::{
-    set_band_pixels, set_levels, set_winograd, set_winograd_f4, with_levels, with_winograd,
-    with_winograd_f4,
+    set_band_pixels, set_chain, set_levels, set_panel_bands, set_winograd, set_winograd_f4,
+    with_chain, with_levels, with_panel_bands, with_winograd, with_winograd_f4,
 };
 pub use conv::{PackedConv, PackedConvSum};
 #[cfg(target_arch = "x86_64")]

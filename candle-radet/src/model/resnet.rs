@@ -45,7 +45,7 @@ impl BasicBlock {
         })
     }
 
-    /// The block; `x_is_scratch`: see [`Block::run`].
+    /// The block; `x_is_scratch`: see [`Block::run_then`].
     fn run(&self, x: &Tensor, x_is_scratch: bool) -> Result<Tensor> {
         if let Some(t) = &self.tail {
             return t.forward(&self.conv1.forward(x)?, x, true);
@@ -322,6 +322,7 @@ impl ResNet {
                 // Past a stage's first block, `x` is the previous block's
                 // output, held by nobody else (the stage outputs are cloned
                 // below, after the last block).
+                let next = next.filter(|_| crate::kernels::chain_on());
                 (x, y1) = block.run_then(&x, i > 0, y1.take(), next.and_then(Block::first_conv))?;
             }
             outs.push(x.clone());
