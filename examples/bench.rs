@@ -271,9 +271,8 @@ fn main() -> Result<()> {
     candle_radet::kernels::on_worker(|| -> Result<()> {
         for it in 0..args.warmup + args.iters.max(1) {
             // With `--ab`, timed runs alternate on, off, on, ...
-            let knob_off = args.ab.is_some() && it >= args.warmup && (it - args.warmup) % 2 == 1;
             if let Some(name) = &args.ab {
-                set_knob(name, !knob_off);
+                set_knob(name, it < args.warmup || (it - args.warmup) % 2 == 0);
             }
             let mut t = [0f64; 6];
             let start = Instant::now();

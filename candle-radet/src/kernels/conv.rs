@@ -383,7 +383,7 @@ impl PackedConv {
             relu,
             next,
             next_relu,
-            out: std::cell::RefCell::new(None),
+            out: RefCell::new(None),
         };
         acc.inplace_op2(&x.contiguous()?, &op)?;
         let (y, shape) = op.out.into_inner().expect("the op stores its output");
@@ -1490,7 +1490,7 @@ struct AddThenOp<'a> {
     relu: bool,
     next: &'a PackedConv,
     next_relu: bool,
-    out: std::cell::RefCell<Option<(Vec<f32>, Shape)>>,
+    out: RefCell<Option<(Vec<f32>, Shape)>>,
 }
 
 impl<'a> InplaceOp2 for AddThenOp<'a> {
@@ -1763,11 +1763,18 @@ impl PackedConvSum {
         false
     }
 
+    /// Whether the fast path runs both convs as the one fused conv (on the
+    /// microkernel, for CPU f32 inputs).
+    #[cfg(target_arch = "x86_64")]
+    fn runs_fused(&self, x1: &Tensor, x2: &Tensor) -> bool {
+        self.fused.is_some() && super::fast_path() && cpu_f32(x1) && cpu_f32(x2)
+    }
+
     /// `relu?(conv₁(x1) + conv₂(x2) + biases)`; the two outputs must have
     /// the same shape.
     pub fn forward(&self, x1: &Tensor, x2: &Tensor, relu: bool) -> Result<Tensor> {
         #[cfg(target_arch = "x86_64")]
-        if self.fused.is_some() && super::fast_path() && cpu_f32(x1) && cpu_f32(x2) {
+        if self.runs_fused(x1, x2) {
             let (b1, c1, h1, w1) = x1.dims4()?;
             let (b2, c2, h2, w2) = x2.dims4()?;
             if c1 != self.first.c_in || c2 != self.second.c_in {
@@ -1806,7 +1813,7 @@ impl PackedConvSum {
         next_relu: bool,
     ) -> Result<(Tensor, Tensor)> {
         #[cfg(target_arch = "x86_64")]
-        if self.fused.is_some() && super::fast_path() && cpu_f32(x1) && cpu_f32(x2) {
+        if self.runs_fused(x1, x2) {
             let t = self.forward(x1, x2, relu)?;
             let y = next.forward(&t, next_relu, None)?;
             return Ok((t, y));

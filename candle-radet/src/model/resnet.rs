@@ -313,17 +313,19 @@ impl ResNet {
         let mut outs = Vec::with_capacity(4);
         // The current block's first conv, run by the block before it.
         let mut y1 = None;
+        let chain = crate::kernels::chain_on();
         for (s, stage) in self.layers.iter().enumerate() {
             for (i, block) in stage.iter().enumerate() {
+                // The next block's first conv, in this stage or the next.
                 let next = match stage.get(i + 1) {
                     Some(b) => Some(b),
                     None => self.layers.get(s + 1).and_then(|st| st.first()),
                 };
+                let next = next.filter(|_| chain).and_then(Block::first_conv);
                 // Past a stage's first block, `x` is the previous block's
                 // output, held by nobody else (the stage outputs are cloned
                 // below, after the last block).
-                let next = next.filter(|_| crate::kernels::chain_on());
-                (x, y1) = block.run_then(&x, i > 0, y1.take(), next.and_then(Block::first_conv))?;
+                (x, y1) = block.run_then(&x, i > 0, y1.take(), next)?;
             }
             outs.push(x.clone());
         }
