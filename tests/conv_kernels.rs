@@ -500,9 +500,10 @@ fn summed_convs_reject_mismatches() {
 
 /// An image gives the same bits on two threads (cut into bands of rows, or
 /// split by output channel) as on one (the batch path runs one image per
-/// core, unbanded): on the `gemm` lowering, for shapes whose bands would
-/// otherwise be narrow enough (≤ 64 pixels, ≤ 64 channels, K > 512) for
-/// the `gemm` crate's small-product path, which blocks K differently.
+/// core, unbanded): on the `gemm` lowering, for shapes with narrow bands or
+/// channel slices (≤ 64 pixels, ≤ 64 channels, K > 512: the `gemm` crate's
+/// small-product path, which blocks K differently unless `sgemm` cuts K
+/// first) or a one-channel slice.
 #[test]
 fn banded_and_unbanded_runs_give_the_same_bits() {
     let dev = Device::Cpu;
@@ -521,6 +522,8 @@ fn banded_and_unbanded_runs_give_the_same_bits() {
         (1500, 40, 100, 21, 1, 2, 0), // strided 1x1, K = 1500, 11-pixel rows
         (3, 16, 131, 97, 7, 2, 3),    // a stem
         (256, 128, 16, 16, 3, 2, 1),  // 64 pixels split by channel: 2x 64
+        (2048, 64, 8, 8, 1, 1, 0),    // 64 pixels, K = 2048, split 2x 32
+        (512, 17, 30, 40, 1, 1, 0),   // channel slices of 16 and 1
     ];
     for (ci, co, h, w, k, s, pad) in shapes {
         let x = Tensor::randn(0f32, 1.0, (1, ci, h, w), &dev).unwrap();

@@ -621,12 +621,9 @@ impl PackedConv {
         let (col0, nb) = (y0 * wo, (y1 - y0) * wo);
         let taps = self.kh * self.kw;
         // Output-channel slices: one per thread when the layer is worth
-        // splitting (a fork-join costs ~10-50 µs), multiples of 16 channels;
-        // not into products the `gemm` crate blocks differently from the
-        // whole (see [`band_count`]: at most 64×64 with K > 512).
+        // splitting (a fork-join costs ~10-50 µs), multiples of 16 channels.
         let fmas = co * ci * taps * nb;
-        let narrow = nb < MIN_BAND_PIXELS && ci * taps > 512;
-        let slices = if parallel && fmas >= 8 << 20 && !narrow {
+        let slices = if parallel && fmas >= 8 << 20 {
             rayon::current_num_threads().min(co.div_ceil(16)).max(1)
         } else {
             1
@@ -991,11 +988,11 @@ pub fn set_band_pixels(pixels: usize) {
 /// fewer than two bands' worth of pixels: too narrow to split). Band `i`
 /// is [`band`]`(i, bands, ho)`.
 ///
-/// No band has fewer than [`MIN_BAND_PIXELS`] pixels: the `gemm` crate
-/// runs products of at most 64×64 with K blocks of 512, others with K
-/// split evenly, so a narrow band would round differently from the same
-/// columns in a wide product, and an image would not give the same bits
-/// alone as in a batch (one image per core, unbanded).
+/// No band has fewer than [`MIN_BAND_PIXELS`] pixels. That bound was
+/// first the `gemm` crate's small-product path, which [`sgemm`] now makes
+/// round like the rest; it stays because such bands are mostly per-call
+/// overhead, and because a one-pixel band (of an `h × 1` image) would run
+/// the crate's matrix-vector product, which sums in another order.
 fn band_count(ho: usize, wo: usize, threads: usize, target: usize) -> Option<usize> {
     let n = ho * wo;
     if target == 0 || n < 2 * target || threads < 2 {
@@ -1190,6 +1187,18 @@ fn segment<const RELU: bool>(b: f32, src: Option<&[f32]>, r: Option<&[f32]>, dst
 /// (row stride `ldb`), `a` with strides `(a_rs, a_cs)`, on the calling
 /// thread (callers split the work).
 ///
+/// The sum over `k` runs in blocks of at most [`GEMM_KC`], each one call of
+/// the `gemm` crate, so the rounding does not depend on `m` and `n`: the
+/// crate runs products of at most 64×64 in K blocks of 512, and larger ones
+/// with K split evenly into blocks no longer than a size it derives from
+/// the L1 cache and never sets below 512, so a K of at most 512 is one block
+/// on either path. So a narrow band or channel slice
+/// of a conv gives the same bits as the same columns of the whole product,
+/// which is what one image gets on the batch path (one image per core,
+/// unbanded). The blocks are the crate's own even split where its block is
+/// 512 (a 32 KB, 8-way L1 data cache, as on Zen 3), so there a large
+/// product keeps the bits it had as one call.
+///
 /// # Safety
 /// The pointers must cover the described matrices.
 #[allow(clippy::too_many_arguments)]
@@ -1218,28 +1227,39 @@ pub(super) unsafe fn sgemm(
         }
         return;
     }
-    gemm::gemm(
-        m,
-        n,
-        k,
-        dst,
-        1,
-        ldd as isize,
-        accumulate,
-        a,
-        a_cs as isize,
-        a_rs as isize,
-        b,
-        1,
-        ldb as isize,
-        if accumulate { 1.0 } else { 0.0 },
-        1.0,
-        false,
-        false,
-        false,
-        gemm::Parallelism::None,
-    );
+    let kc = k.div_ceil(k.div_ceil(GEMM_KC));
+    let mut k0 = 0;
+    while k0 < k {
+        let kb = kc.min(k - k0);
+        // Blocks after the first add to the sum so far.
+        let acc = accumulate || k0 > 0;
+        gemm::gemm(
+            m,
+            n,
+            kb,
+            dst,
+            1,
+            ldd as isize,
+            acc,
+            a.add(k0 * a_cs),
+            a_cs as isize,
+            a_rs as isize,
+            b.add(k0 * ldb),
+            1,
+            ldb as isize,
+            if acc { 1.0 } else { 0.0 },
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+        k0 += kb;
+    }
 }
+
+/// The longest sum [`sgemm`] hands to the `gemm` crate in one call.
+const GEMM_KC: usize = 512;
 
 thread_local! {
     /// Per-thread scratch buffers, reused across calls (see the module docs):
