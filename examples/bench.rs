@@ -3,8 +3,11 @@
 //! ```text
 //! cargo run --release --example bench -- (--weights W | --random-weights R50 --classes 21) \
 //!     [--image I | --size WxH] [--iters N] [--warmup N] [--batch N] [--json OUT.json]
-//!     [--ab chain|panel|levels]
+//!     [--ab chain|panel|levels] [--candle]
 //! ```
+//!
+//! `--candle` runs candle's own ops everywhere (the fast kernels off): the
+//! baseline.
 //!
 //! Stages: preprocess (resize, normalise, pad; plus image decoding, reported
 //! separately as `decode_ms`, when `--image` is given), backbone, fpn, head,
@@ -94,6 +97,10 @@ struct Args {
     /// so this resolves smaller differences than separate processes.
     #[arg(long, value_parser = ["chain", "panel", "levels"])]
     ab: Option<String>,
+    /// Run candle's own ops everywhere (`kernels::set_fast_path(false)`):
+    /// the baseline the fast kernels are measured against.
+    #[arg(long)]
+    candle: bool,
 }
 
 /// Sets the `--ab` knob.
@@ -192,6 +199,7 @@ const STAGES: [&str; 6] = [
 fn main() -> Result<()> {
     let args = Args::parse();
     let dev = Device::Cpu;
+    candle_radet::kernels::set_fast_path(!args.candle);
     #[cfg(target_arch = "x86_64")]
     {
         use candle_radet::kernels as k;
