@@ -16,8 +16,11 @@ interval=${3:-120}
 iters=${4:-30}
 pause=${PAUSE:-/tmp/sample.pause}
 json=$(mktemp --suffix .json)
+trap 'rm -f "$json"' EXIT
+trap 'exit 143' TERM INT
+# Any benchmark counts, including the copies of old builds (`/tmp/bench_old`).
 heavy() {
-    ps -eo comm= | grep -cE '^(rustc|cargo|cc1|ld|python3|conv_bench|bench|detect|bop|rustdoc|clippy-driver)$'
+    ps -eo comm= | grep -cE '^(rustc|cargo|cc1|ld|python3|.*bench.*|detect|bop|rustdoc|clippy-driver)$'
 }
 probe() { [ -n "$PROBE" ] && "$PROBE" || printf -- '-\t-'; }
 while true; do
