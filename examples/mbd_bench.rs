@@ -30,7 +30,7 @@ use clap::Parser;
 #[derive(Parser, Debug)]
 struct Args {
     /// Source photo for the crops.
-    #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/fixtures/ops/image.png"))]
+    #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/ops/image.png"))]
     image: String,
     /// Timed repetitions per size and round (single-threaded).
     #[arg(long, default_value_t = 20)]

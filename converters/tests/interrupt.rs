@@ -10,7 +10,7 @@ fn fixtures() -> PathBuf {
     }
     PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../shared/fixtures"
+        "/../tests/fixtures"
     ))
 }
 

@@ -3,13 +3,13 @@
 
 use std::path::PathBuf;
 
-/// `../shared/fixtures` next to the workspace (CI has it too); override
-/// with `RADET_FIXTURES`.
+/// The official code's outputs kept in the repository (`tests/fixtures`, see
+/// its README); override with `RADET_FIXTURES`.
 pub fn fixtures() -> PathBuf {
     if let Ok(p) = std::env::var("RADET_FIXTURES") {
         return PathBuf::from(p);
     }
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
 }
 
 /// A fresh temporary directory for one test.
