@@ -44,6 +44,8 @@ pub mod detector;
 pub mod assign;
 pub mod visibility;
 
+pub mod train;
+
 pub mod bop;
 pub mod draw;
 pub mod eval;
