@@ -78,6 +78,17 @@ pub enum Error {
         reason: String,
     },
 
+    /// An image file whose header declares more pixels than the loader
+    /// allows (a decompression bomb, or a limit set too low).
+    #[error("{path}: image is {width}x{height} = {pixels} pixels, over the limit of {limit} pixels (raise it with LoadOptions::max_pixels / --max-pixels)")]
+    ImageTooLarge {
+        path: PathBuf,
+        width: u32,
+        height: u32,
+        pixels: u64,
+        limit: u64,
+    },
+
     /// A batch with no images.
     #[error("empty batch: preprocess_batch needs at least one image")]
     EmptyBatch,
@@ -149,6 +160,15 @@ pub enum Error {
     /// A BOP dataset that does not follow the standard layout.
     #[error("BOP dataset {path}: {msg}")]
     Bop { path: PathBuf, msg: String },
+
+    /// A `--shard I/N` specification that is not `I/N` with `1 <= I <= N`.
+    #[error("shard `{spec}`: {reason}")]
+    ShardSpec { spec: String, reason: String },
+
+    /// Shard results that cannot be merged: missing, overlapping or from
+    /// different runs (names the file).
+    #[error("BOP shard {path}: {msg}")]
+    Shard { path: PathBuf, msg: String },
 }
 
 /// `Result` with [`Error`].

@@ -1,7 +1,9 @@
 //! Image → normalised, padded network input, exactly as the official test
 //! pipeline (SPEC §3 steps 1-4): 8-bit RGB, keep-ratio OpenCV bilinear
 //! resize into (640, 480), `(x − mean)·(1/std)`, zero padding to a multiple
-//! of 32.
+//! of 32. [`load_image`] reads the size from the file's header first and
+//! refuses images over [`DEFAULT_MAX_PIXELS`] (settable with
+//! [`load_image_with`] and [`LoadOptions`]) before decoding anything.
 //!
 //! ```no_run
 //! use candle_radet::{preprocess::{load_image, preprocess}, TestConfig};
@@ -41,13 +43,98 @@ pub struct Preprocessed {
     pub meta: ImageMeta,
 }
 
+/// Default [`LoadOptions::max_pixels`]: 2^26 = 67,108,864 pixels (8192 x 8192).
+///
+/// Pillow's `MAX_IMAGE_PIXELS` (89,478,485) is a quarter gigabyte of 8-bit
+/// RGB; ours is a little lower because the detector looks at 640x480 at most
+/// and a service should not hold half a gigabyte per request: 2^26 pixels
+/// still takes the largest common sensors (48 MP phones, 61 MP full frame,
+/// 8K video frames), and costs at most 192 MiB as 8-bit RGB, 512 MiB as
+/// 16-bit RGBA, before the resize. Raise it for 100 MP medium-format photos.
+pub const DEFAULT_MAX_PIXELS: u64 = 1 << 26;
+
+/// How [`load_image_with`] reads a file.
+///
+/// ```
+/// use candle_radet::preprocess::{LoadOptions, DEFAULT_MAX_PIXELS};
+/// assert_eq!(LoadOptions::default().max_pixels, Some(DEFAULT_MAX_PIXELS));
+/// let opts = LoadOptions::with_max_pixels(12_000_000); // a 12 MP camera at most
+/// assert_eq!(LoadOptions::unlimited().max_pixels, None);
+/// # let _ = opts;
+/// ```
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LoadOptions {
+    /// Largest `width x height` accepted. Checked on the header, before any
+    /// pixel is decoded or allocated, so a small file that inflates to
+    /// gigabytes (a decompression bomb) is refused at once with
+    /// [`Error::ImageTooLarge`]. `None`: no limit.
+    pub max_pixels: Option<u64>,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        Self {
+            max_pixels: Some(DEFAULT_MAX_PIXELS),
+        }
+    }
+}
+
+impl LoadOptions {
+    /// At most `max_pixels` pixels.
+    pub fn with_max_pixels(max_pixels: u64) -> Self {
+        Self {
+            max_pixels: Some(max_pixels),
+        }
+    }
+
+    /// No pixel limit (trusted input only).
+    pub fn unlimited() -> Self {
+        Self { max_pixels: None }
+    }
+
+    /// The `image` crate's decoder limits: its default 512 MiB allocation
+    /// cap, raised to what a `max_pixels` image can need (16 bytes a pixel
+    /// for 32-bit float RGBA), so the pixel limit is the one that decides.
+    fn decoder_limits(&self) -> image::Limits {
+        match self.max_pixels {
+            None => image::Limits::no_limits(),
+            Some(p) => {
+                let mut l = image::Limits::default();
+                let need = p.saturating_mul(16);
+                l.max_alloc = Some(l.max_alloc.unwrap_or(0).max(need));
+                l
+            }
+        }
+    }
+}
+
+/// [`load_image_with`] with the default [`LoadOptions`] (at most
+/// [`DEFAULT_MAX_PIXELS`] pixels).
+pub fn load_image(path: impl AsRef<Path>) -> Result<DynamicImage> {
+    load_image_with(path, &LoadOptions::default())
+}
+
 /// Reads an image file the way the official loader does: decoded by the
 /// `image` crate, EXIF orientation applied (`cv2.imread` applies it too).
-/// Errors name the file.
-pub fn load_image(path: impl AsRef<Path>) -> Result<DynamicImage> {
+/// The size is read from the header first and an image over
+/// [`LoadOptions::max_pixels`] is refused without decoding it. The pixels stay
+/// in the file's own layout (8-bit grey stays one byte a pixel): converting
+/// to RGB happens after the resize, in [`preprocess`]. Errors name the file.
+///
+/// ```no_run
+/// use candle_radet::preprocess::{load_image_with, LoadOptions};
+/// match load_image_with("upload.png", &LoadOptions::with_max_pixels(25_000_000)) {
+///     Ok(img) => println!("{}x{}", img.width(), img.height()),
+///     Err(candle_radet::Error::ImageTooLarge { pixels, limit, .. }) => {
+///         eprintln!("refused: {pixels} pixels > {limit}")
+///     }
+///     Err(e) => eprintln!("{e}"),
+/// }
+/// ```
+pub fn load_image_with(path: impl AsRef<Path>, opts: &LoadOptions) -> Result<DynamicImage> {
     let path = path.as_ref();
     let reader = image::ImageReader::open(path).map_err(|e| Error::io(path, e))?;
-    let reader = reader
+    let mut reader = reader
         .with_guessed_format()
         .map_err(|e| Error::io(path, e))?;
     if reader.format().is_none() {
@@ -56,11 +143,24 @@ pub fn load_image(path: impl AsRef<Path>) -> Result<DynamicImage> {
             reason: "not a recognised image format".into(),
         });
     }
+    reader.limits(opts.decoder_limits());
+    // Header only: no pixel is decoded before the size is checked.
     let mut decoder = reader.into_decoder().map_err(|e| Error::ImageDecode {
         path: path.into(),
         reason: e.to_string(),
     })?;
     use image::ImageDecoder;
+    let (width, height) = decoder.dimensions();
+    let pixels = u64::from(width) * u64::from(height);
+    if let Some(limit) = opts.max_pixels.filter(|&l| pixels > l) {
+        return Err(Error::ImageTooLarge {
+            path: path.into(),
+            width,
+            height,
+            pixels,
+            limit,
+        });
+    }
     let orientation = decoder.orientation().ok();
     let mut img = DynamicImage::from_decoder(decoder).map_err(|e| Error::ImageDecode {
         path: path.into(),
@@ -123,6 +223,41 @@ fn check_image(img: &DynamicImage) -> Result<()> {
     Ok(())
 }
 
+/// The keep-ratio resize of `img` to `nw x nh`, done on the decoded
+/// buffer's own layout where that gives the same bytes as resizing
+/// [`to_rgb8`]'s output (the resize treats channels independently): no
+/// full-size RGB copy of grey, grey+alpha or RGBA images, a one-byte plane
+/// of the high bytes for 16-bit grey. Returns the interleaved result, its
+/// channel count and which of its channels are R, G and B.
+fn resize_native(
+    img: &DynamicImage,
+    w: usize,
+    h: usize,
+    nw: usize,
+    nh: usize,
+) -> (Vec<u8>, usize, [usize; 3]) {
+    use DynamicImage as D;
+    let resize = |raw: &[u8], cn| imgops::resize_bilinear_u8(raw, w, h, cn, nw, nh);
+    const RGB: [usize; 3] = [0, 1, 2];
+    const GREY: [usize; 3] = [0, 0, 0];
+    let hi = |v: u16| (v >> 8) as u8;
+    match img {
+        D::ImageRgb8(i) => (resize(i.as_raw(), 3), 3, RGB),
+        D::ImageRgba8(i) => (resize(i.as_raw(), 4), 4, RGB),
+        D::ImageLuma8(i) => (resize(i.as_raw(), 1), 1, GREY),
+        D::ImageLumaA8(i) => (resize(i.as_raw(), 2), 2, GREY),
+        D::ImageLuma16(i) => {
+            let plane: Vec<u8> = i.as_raw().iter().map(|&v| hi(v)).collect();
+            (resize(&plane, 1), 1, GREY)
+        }
+        D::ImageLumaA16(i) => {
+            let plane: Vec<u8> = i.as_raw().iter().step_by(2).map(|&v| hi(v)).collect();
+            (resize(&plane, 1), 1, GREY)
+        }
+        other => (resize(to_rgb8(other).as_raw(), 3), 3, RGB),
+    }
+}
+
 /// Resize + normalise one image into a `3 x pad_h x pad_w` CHW buffer
 /// (padding 0), returning the buffer and the meta. Works on slices; the
 /// tensor is built by the caller.
@@ -149,14 +284,7 @@ pub fn prepare_chw(img: &DynamicImage, cfg: &TestConfig) -> Result<(Vec<f32>, Im
             cfg.input_size
         )));
     }
-    // No copy for the common 8-bit RGB case (huge images stay one buffer).
-    let resized = match img {
-        DynamicImage::ImageRgb8(rgb) => imgops::resize_bilinear_u8(rgb.as_raw(), w, h, 3, nw, nh),
-        other => {
-            let rgb = to_rgb8(other);
-            imgops::resize_bilinear_u8(rgb.as_raw(), w, h, 3, nw, nh)
-        }
-    };
+    let (resized, cn, pick) = resize_native(img, w, h, nw, nh);
     let (ph, pw) = (nh.div_ceil(div) * div, nw.div_ceil(div) * div);
     let mut chw = vec![0f32; 3 * ph * pw];
     for c in 0..3 {
@@ -166,10 +294,10 @@ pub fn prepare_chw(img: &DynamicImage, cfg: &TestConfig) -> Result<(Vec<f32>, Im
         let stdinv = (1.0 / cfg.std[c] as f64) as f32;
         let plane = &mut chw[c * ph * pw..(c + 1) * ph * pw];
         for y in 0..nh {
-            let src = &resized[y * nw * 3..(y + 1) * nw * 3];
+            let src = &resized[y * nw * cn + pick[c]..(y + 1) * nw * cn];
             let dst = &mut plane[y * pw..y * pw + nw];
-            for (x, d) in dst.iter_mut().enumerate() {
-                *d = (src[x * 3 + c] as f32 - mean) * stdinv;
+            for (d, &v) in dst.iter_mut().zip(src.iter().step_by(cn)) {
+                *d = (v as f32 - mean) * stdinv;
             }
         }
     }
