@@ -1,10 +1,19 @@
 //! Run RADet over a BOP test split and score it like pycocotools.
 //!
 //! ```text
-//! bop --weights W --dataset-dir D [--split test] [--targets FILE] --out results.json
-//!     [--fusion vote|global-vote|nms] [--eval] [--vis N]
+//! cargo run --release --example bop -- --weights W --dataset-dir D [--split test] [--targets FILE]
+//!     --out results.json [--fusion vote|global-vote|nms] [--eval] [--vis N] [--max-pixels N]
+//! bop ... --shard I/N --out results_I.json      # images of shard I of N (1 <= I <= N)
+//! bop --merge results_1.json ... results_N.json --out results.json [--eval --dataset-dir D | --eval --gt GT.json]
 //! bop --eval-only --gt GT.json --detections DETS.json [--json OUT.json]
 //! ```
+//!
+//! A shard takes the images whose `splitmix64(scene_id << 32 | im_id)` falls
+//! in its N-th of the hash range (see `candle_radet::bop::shard`): the same
+//! images on every rerun, whatever the other images are. It writes its
+//! results and `<out stem>_shard.json` (which shard, the run's image set and
+//! settings); `--merge` checks that all N shards of one run are there, once,
+//! and writes the results an unsharded run writes.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -12,12 +21,15 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use clap::Parser;
-use serde_json::json;
+use image::DynamicImage;
+use serde_json::{json, Value};
 
-use candle_radet::bop::{self, BopDataset, GtBox, GtOptions};
+use candle_radet::bop::shard::{self, Shard, ShardManifest};
+use candle_radet::bop::{self, BopDataset, BopResult, GtBox, GtOptions};
 use candle_radet::detector::{Detection, Detector};
 use candle_radet::draw;
 use candle_radet::eval::{self, CocoGt, EvalParams, Evaluation};
+use candle_radet::preprocess::{self, LoadOptions};
 
 #[derive(Parser, Debug)]
 #[command(about = "Detect a BOP split, write BOP results, evaluate COCO-style")]
@@ -28,8 +40,9 @@ struct Args {
     /// BOP dataset folder (holds `<split>/` and `test_targets_bop19.json`).
     #[arg(long)]
     dataset_dir: Option<PathBuf>,
-    #[arg(long, default_value = "test")]
-    split: String,
+    /// Split folder (default `test`; with `--merge`, the shards').
+    #[arg(long)]
+    split: Option<String>,
     /// Targets file (default `<dataset-dir>/test_targets_bop19.json`; without
     /// one, every annotated image of the split).
     #[arg(long)]
@@ -37,6 +50,19 @@ struct Args {
     /// BOP results file to write.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Detect only shard I of N (`3/8`; I from 1 to N) of the split's
+    /// images, chosen by a hash of (scene id, image id); also writes
+    /// `<out stem>_shard.json` for `--merge`.
+    #[arg(long, value_parser = parse_shard, value_name = "I/N")]
+    shard: Option<Shard>,
+    /// Join shard results (each with its `_shard.json`) into `--out`;
+    /// with `--eval`, evaluate against `--dataset-dir` or `--gt`.
+    #[arg(long, num_args = 1.., value_name = "SHARD.json")]
+    merge: Vec<PathBuf>,
+    /// Refuse images with more pixels than this, read from the file header
+    /// before decoding (decompression bombs); 0: no limit.
+    #[arg(long, default_value_t = preprocess::DEFAULT_MAX_PIXELS)]
+    max_pixels: u64,
     /// Fusion method (default: the checkpoint's).
     #[arg(long)]
     fusion: Option<candle_radet::Fusion>,
@@ -73,16 +99,23 @@ struct Args {
     /// Write the twelve numbers here (eval-only).
     #[arg(long)]
     json: Option<PathBuf>,
-    /// Eval-only: honour `ignore` flags of the ground truth (stock pycocotools
-    /// discards them); with `--min-visib`, also flag `visib_fract` below it.
+    /// Eval-only (and `--merge --gt`): honour `ignore` flags of the ground
+    /// truth (stock pycocotools discards them); with `--min-visib`, also flag
+    /// `visib_fract` below it.
     #[arg(long)]
     honor_ignore: bool,
+}
+
+fn parse_shard(s: &str) -> std::result::Result<Shard, String> {
+    s.parse().map_err(|e: candle_radet::Error| e.to_string())
 }
 
 fn main() -> Result<()> {
     let args = Args::parse();
     if args.eval_only {
         eval_only(&args)
+    } else if !args.merge.is_empty() {
+        merge_shards(&args)
     } else {
         detect_split(&args)
     }
@@ -115,19 +148,12 @@ fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
 }
 
-fn eval_only(args: &Args) -> Result<()> {
-    let gt_path = args.gt.as_ref().context("--eval-only needs --gt GT.json")?;
-    let det_path = args
-        .detections
-        .as_ref()
-        .context("--eval-only needs --detections DETS.json")?;
+/// A COCO ground-truth file, ready for BOP results (scene ids recovered,
+/// low visibility flagged with `--honor-ignore`).
+fn read_coco_gt(args: &Args, gt_path: &Path) -> Result<CocoGt> {
     let mut gt = CocoGt::from_file(gt_path)
         .with_context(|| format!("ground truth {}", gt_path.display()))?;
-    let mut dets = eval::read_detections(det_path)
-        .with_context(|| format!("detections {}", det_path.display()))?;
     bop::annotate_scene_ids(&mut gt);
-    gt.resolve_detections(&mut dets)
-        .with_context(|| format!("matching {} to {}", det_path.display(), gt_path.display()))?;
     if args.honor_ignore {
         let n = bop::mark_low_visibility(&mut gt, args.min_visib);
         if n > 0 {
@@ -137,6 +163,20 @@ fn eval_only(args: &Args) -> Result<()> {
             );
         }
     }
+    Ok(gt)
+}
+
+fn eval_only(args: &Args) -> Result<()> {
+    let gt_path = args.gt.as_ref().context("--eval-only needs --gt GT.json")?;
+    let det_path = args
+        .detections
+        .as_ref()
+        .context("--eval-only needs --detections DETS.json")?;
+    let gt = read_coco_gt(args, gt_path)?;
+    let mut dets = eval::read_detections(det_path)
+        .with_context(|| format!("detections {}", det_path.display()))?;
+    gt.resolve_detections(&mut dets)
+        .with_context(|| format!("matching {} to {}", det_path.display(), gt_path.display()))?;
     let params = EvalParams {
         honor_ignore: args.honor_ignore,
         ..Default::default()
@@ -200,13 +240,22 @@ impl Progress {
     }
 }
 
-fn open_split(args: &Args) -> Result<(BopDataset, Vec<(u32, u32)>)> {
+fn split(args: &Args) -> &str {
+    args.split.as_deref().unwrap_or("test")
+}
+
+fn open_dataset(args: &Args, split: &str) -> Result<BopDataset> {
     let dir = args
         .dataset_dir
         .as_ref()
         .context("--dataset-dir D is required (or use --eval-only)")?;
-    let ds = BopDataset::open(dir, &args.split)
-        .with_context(|| format!("opening BOP split {}/{}", dir.display(), args.split))?;
+    BopDataset::open(dir, split)
+        .with_context(|| format!("opening BOP split {}/{split}", dir.display()))
+}
+
+fn open_split(args: &Args) -> Result<(BopDataset, Vec<(u32, u32)>)> {
+    let ds = open_dataset(args, split(args))?;
+    let dir = ds.root().to_path_buf();
     let default_targets = dir.join("test_targets_bop19.json");
     let images = match &args.targets {
         Some(t) => bop::target_images(
@@ -224,7 +273,7 @@ fn open_split(args: &Args) -> Result<(BopDataset, Vec<(u32, u32)>)> {
         bail!(
             "target scene {s} is not in {}/{}",
             dir.display(),
-            args.split
+            split(args)
         );
     }
     if images.is_empty() {
@@ -242,6 +291,28 @@ fn sibling(out: &Path, suffix: &str) -> PathBuf {
     out.with_file_name(format!("{stem}{suffix}"))
 }
 
+fn load_options(args: &Args) -> LoadOptions {
+    match args.max_pixels {
+        0 => LoadOptions::unlimited(),
+        n => LoadOptions::with_max_pixels(n),
+    }
+}
+
+fn load_image(ds: &BopDataset, opts: &LoadOptions, scene: u32, im: u32) -> Result<DynamicImage> {
+    let path = ds.image_path(scene, im)?;
+    Ok(preprocess::load_image_with(&path, opts)?)
+}
+
+/// What every shard of a run must share: the weights (fingerprint), the test
+/// settings (thresholds, fusion) and the categories the ground truth uses.
+fn run_settings(weights: &Path, cfg: &candle_radet::Config, cat_ids: &[u32]) -> Result<Value> {
+    Ok(json!({
+        "weights": shard::file_digest(weights)?,
+        "test": serde_json::to_value(&cfg.test)?,
+        "categories": cat_ids.iter().zip(&cfg.classes).map(|(id, n)| json!([id, n])).collect::<Vec<_>>(),
+    }))
+}
+
 fn detect_split(args: &Args) -> Result<()> {
     let weights = args
         .weights
@@ -256,7 +327,11 @@ fn detect_split(args: &Args) -> Result<()> {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("creating the output folder {}", parent.display()))?;
     }
-    let (ds, images) = open_split(args)?;
+    let (ds, all_images) = open_split(args)?;
+    let images = match args.shard {
+        Some(s) => s.select(&all_images),
+        None => all_images.clone(),
+    };
     let device = Device::Cpu;
     let mut det = Detector::load(weights, &device)
         .with_context(|| format!("loading weights {}", weights.display()))?;
@@ -270,8 +345,21 @@ fn detect_split(args: &Args) -> Result<()> {
     if cfg.category_ids.is_none() && dataset.is_none() {
         eprintln!("note: the weights carry no BOP ids and no --dataset was given: category id = class index + 1");
     }
+    let manifest = match args.shard {
+        Some(s) => Some(ShardManifest::new(
+            s,
+            split(args),
+            &all_images,
+            run_settings(weights, &cfg, &cat_ids)?,
+        )),
+        None => None,
+    };
+    let shard_note = match args.shard {
+        Some(s) => format!(" (shard {s} of {} images)", all_images.len()),
+        None => String::new(),
+    };
     eprintln!(
-        "{} target images in {} scenes of {}, {} classes",
+        "{} target images in {} scenes of {}{shard_note}, {} classes",
         images.len(),
         images
             .iter()
@@ -282,12 +370,14 @@ fn detect_split(args: &Args) -> Result<()> {
         cfg.classes.len()
     );
 
+    let load_opts = load_options(args);
     let n_vis = args.vis.unwrap_or(0).min(images.len());
     let mut vis_dets: Vec<Vec<Detection>> = Vec::with_capacity(n_vis);
     let mut results = Vec::new();
     let mut progress = Progress::new(images.len());
     for (n, &(scene, im)) in images.iter().enumerate() {
-        let img = ds.load_image(scene, im)?;
+        let img = load_image(&ds, &load_opts, scene, im)
+            .with_context(|| format!("reading scene {scene} image {im}"))?;
         // BOP time: the wall time of detection on this image (decode excluded).
         let t0 = Instant::now();
         let dets = det
@@ -304,8 +394,23 @@ fn detect_split(args: &Args) -> Result<()> {
         }
         progress.update(n + 1);
     }
-    bop::write_results(out, &results).with_context(|| format!("writing {}", out.display()))?;
-    eprintln!("wrote {} detections to {}", results.len(), out.display());
+    match &manifest {
+        Some(m) => {
+            shard::write_shard(out, m, &results)
+                .with_context(|| format!("writing {}", out.display()))?;
+            eprintln!(
+                "wrote {} detections to {} and {}",
+                results.len(),
+                out.display(),
+                shard::manifest_path(out).display()
+            );
+        }
+        None => {
+            bop::write_results(out, &results)
+                .with_context(|| format!("writing {}", out.display()))?;
+            eprintln!("wrote {} detections to {}", results.len(), out.display());
+        }
+    }
 
     let gt_opts = GtOptions {
         gt_box: args.gt_box,
@@ -322,51 +427,134 @@ fn detect_split(args: &Args) -> Result<()> {
         for (k, dets) in vis_dets.iter().enumerate() {
             let (scene, im) = images[k];
             let path = dir.join(format!("{scene:06}_{im:06}.png"));
-            draw_vis(&ds, scene, im, dets, args.vis_max, &gt_opts, &cat_ids)?
-                .save(&path)
-                .with_context(|| format!("writing {}", path.display()))?;
+            draw_vis(
+                &ds,
+                &load_opts,
+                scene,
+                im,
+                dets,
+                args.vis_max,
+                &gt_opts,
+                &cat_ids,
+            )?
+            .save(&path)
+            .with_context(|| format!("writing {}", path.display()))?;
         }
         eprintln!("wrote {n_vis} pictures to {}", dir.display());
     }
     if args.eval {
+        if let Some(s) = args.shard {
+            eprintln!("note: evaluating shard {s} alone; merge the shards for the run's numbers");
+        }
         let gt = ds
             .coco_gt(&images, &gt_opts)
             .context("building the ground truth")?;
-        let mut dets = bop::to_coco_detections(&results);
-        gt.resolve_detections(&mut dets)?;
-        let params = EvalParams {
-            honor_ignore: true,
-            ..Default::default()
-        };
-        let e = eval::evaluate(&gt, &dets, &params).context("evaluation")?;
-        print_table(&e);
-        let mut j = stats_json(&e);
-        j.insert("per_class".into(), serde_json::to_value(&e.per_class)?);
-        j.insert("num_images".into(), json!(e.num_images));
-        j.insert(
-            "num_gt".into(),
-            json!(gt.annotations.iter().filter(|a| !a.ignore).count()),
-        );
-        j.insert("num_detections".into(), json!(results.len()));
-        j.insert(
-            "gt_box".into(),
-            json!(match args.gt_box {
-                GtBox::Amodal => "amodal",
-                GtBox::Visible => "visib",
-            }),
-        );
-        j.insert("min_visib_fract".into(), json!(args.min_visib));
-        let path = sibling(out, "_eval.json");
-        write_json(&path, &serde_json::Value::Object(j))?;
-        eprintln!("wrote {}", path.display());
+        evaluate_results(args, &gt, &results, true, out)?;
     }
     Ok(())
 }
 
+/// Scores `results` against `gt`, prints the table and writes
+/// `<out stem>_eval.json`.
+fn evaluate_results(
+    args: &Args,
+    gt: &CocoGt,
+    results: &[BopResult],
+    honor_ignore: bool,
+    out: &Path,
+) -> Result<()> {
+    let mut dets = bop::to_coco_detections(results);
+    gt.resolve_detections(&mut dets)?;
+    let params = EvalParams {
+        honor_ignore,
+        ..Default::default()
+    };
+    let e = eval::evaluate(gt, &dets, &params).context("evaluation")?;
+    print_table(&e);
+    let mut j = stats_json(&e);
+    j.insert("per_class".into(), serde_json::to_value(&e.per_class)?);
+    j.insert("num_images".into(), json!(e.num_images));
+    j.insert(
+        "num_gt".into(),
+        json!(gt.annotations.iter().filter(|a| !a.ignore).count()),
+    );
+    j.insert("num_detections".into(), json!(results.len()));
+    j.insert(
+        "gt_box".into(),
+        json!(match args.gt_box {
+            GtBox::Amodal => "amodal",
+            GtBox::Visible => "visib",
+        }),
+    );
+    j.insert("min_visib_fract".into(), json!(args.min_visib));
+    let path = sibling(out, "_eval.json");
+    write_json(&path, &Value::Object(j))?;
+    eprintln!("wrote {}", path.display());
+    Ok(())
+}
+
+/// `--merge`: shard results → one results file (and its evaluation).
+fn merge_shards(args: &Args) -> Result<()> {
+    let out = args
+        .out
+        .as_ref()
+        .context("--merge needs --out results.json")?;
+    let parts = args
+        .merge
+        .iter()
+        .map(|p| shard::read_shard(p).with_context(|| format!("reading shard {}", p.display())))
+        .collect::<Result<Vec<_>>>()?;
+    let merged = shard::merge(&parts).context("merging shards")?;
+    if let Some(s) = args.split.as_deref().filter(|&s| s != merged.split) {
+        bail!("--split {s} but the shards ran on split {}", merged.split);
+    }
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating the output folder {}", parent.display()))?;
+    }
+    bop::write_results(out, &merged.results)
+        .with_context(|| format!("writing {}", out.display()))?;
+    eprintln!(
+        "merged {} shards: {} detections on {} images to {}",
+        merged.num_shards,
+        merged.results.len(),
+        merged.images.len(),
+        out.display()
+    );
+    if !args.eval {
+        return Ok(());
+    }
+    if let Some(gt_path) = &args.gt {
+        let gt = read_coco_gt(args, gt_path)?;
+        return evaluate_results(args, &gt, &merged.results, args.honor_ignore, out);
+    }
+    let ds = open_dataset(args, &merged.split)
+        .context("--merge --eval needs --dataset-dir D (or --gt GT.json)")?;
+    let categories = merged.settings["categories"]
+        .as_array()
+        .and_then(|a| {
+            a.iter()
+                .map(|c| Some((c[0].as_u64()? as u32, c[1].as_str()?.to_string())))
+                .collect::<Option<Vec<_>>>()
+        })
+        .context("the shard manifests carry no categories")?;
+    let gt_opts = GtOptions {
+        gt_box: args.gt_box,
+        min_visib_fract: args.min_visib,
+        categories,
+    };
+    let gt = ds
+        .coco_gt(&merged.images, &gt_opts)
+        .context("building the ground truth")?;
+    evaluate_results(args, &gt, &merged.results, true, out)
+}
+
 /// The image with its ground truth (white; grey when ignored for low
 /// visibility) and the detections (one colour per class, labelled).
+#[allow(clippy::too_many_arguments)]
 fn draw_vis(
     ds: &BopDataset,
+    load_opts: &LoadOptions,
     scene: u32,
     im: u32,
     dets: &[Detection],
@@ -374,7 +562,7 @@ fn draw_vis(
     opts: &GtOptions,
     cat_ids: &[u32],
 ) -> Result<image::RgbImage> {
-    let mut img = ds.load_image(scene, im)?.to_rgb8();
+    let mut img = load_image(ds, load_opts, scene, im)?.to_rgb8();
     let gt = ds.coco_gt(&[(scene, im)], opts)?;
     for a in &gt.annotations {
         let [x, y, w, h] = a.bbox.map(|v| v as f32);

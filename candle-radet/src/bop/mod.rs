@@ -20,6 +20,7 @@
 
 mod results;
 mod scene;
+pub mod shard;
 
 pub use results::{
     category_ids, read_results, result_from_xyxy, to_coco_detections, write_results, BopResult,
