@@ -149,6 +149,25 @@ pub enum Error {
     /// A BOP dataset that does not follow the standard layout.
     #[error("BOP dataset {path}: {msg}")]
     Bop { path: PathBuf, msg: String },
+    // --- synthetic scenes -------------------------------------------------
+    /// An object template or background image that cannot be used.
+    #[error("{path}: {reason}")]
+    SynthImage { path: PathBuf, reason: String },
+
+    /// A folder or list (`objects.json`, `backgrounds.json`) that is wrong.
+    #[error("{path}: {reason}")]
+    SynthList { path: PathBuf, reason: String },
+
+    /// A generator option out of range.
+    #[error("synth option `{option}`: {reason}")]
+    SynthConfig {
+        option: &'static str,
+        reason: String,
+    },
+
+    /// The output dataset cannot be written as asked.
+    #[error("{path}: {reason}")]
+    SynthOutput { path: PathBuf, reason: String },
 }
 
 /// `Result` with [`Error`].

@@ -49,6 +49,7 @@ pub mod train;
 pub mod bop;
 pub mod draw;
 pub mod eval;
+pub mod synth;
 
 pub use candle_nn::VarBuilder;
 pub use config::{Config, Fusion, FusionConfig, TestConfig};
