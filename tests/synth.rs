@@ -24,7 +24,11 @@ fn photo_dir(root: &Path) -> PathBuf {
     std::fs::create_dir_all(&d).unwrap();
     for (i, (w, h)) in [(400u32, 300u32), (360, 260)].into_iter().enumerate() {
         let img = image::RgbImage::from_fn(w, h, |x, y| {
-            image::Rgb([(x * 255 / w) as u8, (y * 255 / h) as u8, (40 + 90 * i) as u8])
+            image::Rgb([
+                (x * 255 / w) as u8,
+                (y * 255 / h) as u8,
+                (40 + 90 * i) as u8,
+            ])
         });
         img.save(d.join(format!("bg{i}.png"))).unwrap();
     }
@@ -65,7 +69,9 @@ fn read_json(p: &Path) -> serde_json::Value {
 }
 
 fn mask(p: &Path) -> image::GrayImage {
-    image::open(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())).to_luma8()
+    image::open(p)
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+        .to_luma8()
 }
 
 /// `misc.calc_2d_bbox` of the set pixels: `[x, y, x_max − x, y_max − y]`.
@@ -81,7 +87,12 @@ fn bbox_of(m: &image::GrayImage) -> Option<[i64; 4]> {
 }
 
 fn arr4(v: &serde_json::Value) -> [i64; 4] {
-    let a: Vec<i64> = v.as_array().unwrap().iter().map(|x| x.as_i64().unwrap()).collect();
+    let a: Vec<i64> = v
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_i64().unwrap())
+        .collect();
     [a[0], a[1], a[2], a[3]]
 }
 
@@ -120,8 +131,14 @@ fn masks_boxes_and_counts_agree_and_the_bop_reader_reads_them() {
                 );
                 let n_mask = m.pixels().filter(|p| p[0] > 0).count() as u64;
                 let n_vis = mv.pixels().filter(|p| p[0] > 0).count() as u64;
-                assert_eq!(n_mask, valid, "scene {s} im {im} gt {k}: mask vs px_count_valid");
-                assert_eq!(n_vis, visib, "scene {s} im {im} gt {k}: mask_visib vs px_count_visib");
+                assert_eq!(
+                    n_mask, valid,
+                    "scene {s} im {im} gt {k}: mask vs px_count_valid"
+                );
+                assert_eq!(
+                    n_vis, visib,
+                    "scene {s} im {im} gt {k}: mask_visib vs px_count_visib"
+                );
                 assert!(all >= valid && valid >= visib && visib > 0);
                 let vf = inf["visib_fract"].as_f64().unwrap();
                 assert!((vf - visib as f64 / all as f64).abs() < 1e-12);
@@ -161,7 +178,10 @@ fn masks_boxes_and_counts_agree_and_the_bop_reader_reads_them() {
     assert_eq!(n_targets as usize, report.targets);
     assert!(out.join("train_targets_bop19.json").is_file());
     assert_eq!(
-        read_json(&out.join("objects.json")).as_array().unwrap().len(),
+        read_json(&out.join("objects.json"))
+            .as_array()
+            .unwrap()
+            .len(),
         3
     );
     let renders: Vec<_> = std::fs::read_dir(out.join("render")).unwrap().collect();
@@ -189,7 +209,11 @@ fn occlusion_is_what_was_asked() {
             dropped += scene.dropped;
             total += scene.instances.len() + scene.dropped;
             let top = &scene.instances[0];
-            assert!(top.covered() < cfg.occluded_range.0, "top: {}", top.covered());
+            assert!(
+                top.covered() < cfg.occluded_range.0,
+                "top: {}",
+                top.covered()
+            );
             for inst in &scene.instances[1..] {
                 below += 1;
                 let c = inst.covered();
@@ -220,7 +244,10 @@ fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
             if p.is_dir() {
                 stack.push(p);
             } else {
-                out.insert(p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+                out.insert(
+                    p.strip_prefix(root).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                );
             }
         }
     }
@@ -325,7 +352,9 @@ fn bad_inputs_are_refused_with_the_file_and_the_reason() {
     assert!(s.contains("zero.png"), "{s}");
     // A fully transparent one.
     let d = mk("clear");
-    image::RgbaImage::new(10, 10).save(d.join("clear.png")).unwrap();
+    image::RgbaImage::new(10, 10)
+        .save(d.join("clear.png"))
+        .unwrap();
     let (_, s) = err_text(ObjectSet::load(&d));
     assert!(s.contains("clear.png") && s.contains("transparent"), "{s}");
     // objects.json naming a missing file.
@@ -337,7 +366,10 @@ fn bad_inputs_are_refused_with_the_file_and_the_reason() {
     .unwrap();
     let (e, s) = err_text(ObjectSet::load(&d));
     assert!(matches!(e, Error::SynthList { .. }), "{e:?}");
-    assert!(s.contains("objects.json") && s.contains("nowhere.png"), "{s}");
+    assert!(
+        s.contains("objects.json") && s.contains("nowhere.png"),
+        "{s}"
+    );
     // An unreadable background.
     let d = mk("badbg");
     std::fs::write(d.join("noise.png"), b"not a png at all").unwrap();
@@ -355,13 +387,18 @@ fn bad_inputs_are_refused_with_the_file_and_the_reason() {
         ..Config::default()
     };
     let (e, s) = err_text(tiny.validate());
-    assert!(matches!(e, Error::SynthConfig { option: "size", .. }), "{s}");
+    assert!(
+        matches!(e, Error::SynthConfig { option: "size", .. }),
+        "{s}"
+    );
     assert!(s.contains("too small"), "{s}");
     let bad_range = Config {
         objects_per_image: (6, 2),
         ..Config::default()
     };
-    assert!(err_text(bad_range.validate()).1.contains("objects_per_image"));
+    assert!(err_text(bad_range.validate())
+        .1
+        .contains("objects_per_image"));
     let bad_occ = Config {
         occluded: 1.5,
         ..Config::default()
@@ -404,12 +441,21 @@ fn bad_inputs_are_refused_with_the_file_and_the_reason() {
     assert!(!out.join(".train.partial").exists());
     let before = files(&out.join("train"));
     let (e, s) = err_text(synth::write_split(&cfg, &objects, &none, &spec, &|_| {}));
-    assert!(matches!(e, Error::SynthOutput { .. }) && s.contains("exists"), "{s}");
+    assert!(
+        matches!(e, Error::SynthOutput { .. }) && s.contains("exists"),
+        "{s}"
+    );
     assert_eq!(files(&out.join("train")), before);
     spec.overwrite = true;
     spec.images = 1;
     synth::write_split(&cfg, &objects, &none, &spec, &|_| {}).unwrap();
-    assert_eq!(BopDataset::open(&out, "train").unwrap().all_images().unwrap(), vec![(0, 0)]);
+    assert_eq!(
+        BopDataset::open(&out, "train")
+            .unwrap()
+            .all_images()
+            .unwrap(),
+        vec![(0, 0)]
+    );
     assert!(!out.join("train/000000/rgb/000001.png").exists());
     // The command line says what is wrong.
     let o = common::run_example(

@@ -172,8 +172,8 @@ fn gaussian_blur(c: &mut Canvas, sigma: f64) {
             for (j, kv) in k.iter().enumerate() {
                 let xx = (x + j as i64 - r).clamp(0, w - 1);
                 let i = ((y * w + xx) * 3) as usize;
-                for ch in 0..3 {
-                    acc[ch] += kv * c.data[i + ch];
+                for (a, v) in acc.iter_mut().zip(&c.data[i..i + 3]) {
+                    *a += kv * v;
                 }
             }
             let o = ((y * w + x) * 3) as usize;
@@ -186,8 +186,8 @@ fn gaussian_blur(c: &mut Canvas, sigma: f64) {
             for (j, kv) in k.iter().enumerate() {
                 let yy = (y + j as i64 - r).clamp(0, h - 1);
                 let i = ((yy * w + x) * 3) as usize;
-                for ch in 0..3 {
-                    acc[ch] += kv * tmp[i + ch];
+                for (a, v) in acc.iter_mut().zip(&tmp[i..i + 3]) {
+                    *a += kv * v;
                 }
             }
             let o = ((y * w + x) * 3) as usize;

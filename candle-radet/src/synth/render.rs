@@ -24,7 +24,7 @@ pub fn render(scene: &Scene, objects: &ObjectSet) -> RgbImage {
     let mut out = RgbImage::from_pixel(2 * w, h, image::Rgb([32, 32, 32]));
     image::imageops::replace(&mut out, &scene.rgb, 0, 0);
     // Bottom-up so that the top instance's colour wins where silhouettes overlap.
-    for (i, inst) in scene.instances.iter().enumerate().rev() {
+    for i in (0..scene.instances.len()).rev() {
         let col = draw::palette(i);
         let dim = col.map(|c| (c as u32 * 2 / 7) as u8);
         for (x, y, p) in scene.masks[i].enumerate_pixels() {
@@ -35,7 +35,6 @@ pub fn render(scene: &Scene, objects: &ObjectSet) -> RgbImage {
                 }
             }
         }
-        let _ = inst;
     }
     for (i, inst) in scene.instances.iter().enumerate() {
         let col = draw::palette(i);

@@ -64,12 +64,13 @@ impl Homography {
                 return None;
             }
             a.swap(col, piv);
-            for r in 0..8 {
+            let pivot = a[col];
+            for (r, row) in a.iter_mut().enumerate() {
                 if r != col {
-                    let f = a[r][col] / a[col][col];
+                    let f = row[col] / pivot[col];
                     if f != 0.0 {
-                        for c in col..9 {
-                            a[r][c] -= f * a[col][c];
+                        for (v, p) in row[col..].iter_mut().zip(&pivot[col..]) {
+                            *v -= f * p;
                         }
                     }
                 }
