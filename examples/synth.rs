@@ -11,7 +11,9 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use candle_radet::synth::{self, BackgroundMode, BackgroundSet, Config, ObjectSet, SplitSpec};
+use candle_radet::synth::{
+    self, BackgroundMode, BackgroundSet, Config, ObjectSet, RgbFormat, SplitSpec,
+};
 
 /// Where backgrounds come from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -20,6 +22,15 @@ enum Backgrounds {
     Mixed,
     /// Procedural only: for held-out splits whose photos stay out of training.
     Procedural,
+}
+
+/// Encoding of the RGB images.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Rgb {
+    /// Exact, about 540 KB per 640x480 image.
+    Png,
+    /// JPEG at `--jpeg-quality`, about a tenth of the size.
+    Jpg,
 }
 
 #[derive(Parser, Debug)]
@@ -75,6 +86,11 @@ struct Args {
     /// Replace an existing split of the same name.
     #[arg(long)]
     overwrite: bool,
+    /// Encoding of `rgb/` (masks are always PNG).
+    #[arg(long, value_enum, default_value_t = Rgb::Png)]
+    rgb: Rgb,
+    #[arg(long, default_value_t = 95)]
+    jpeg_quality: u8,
 }
 
 fn parse_size(s: &str) -> Result<(u32, u32)> {
@@ -145,6 +161,10 @@ fn main() -> Result<()> {
         images: args.images,
         render: args.render,
         overwrite: args.overwrite,
+        rgb_format: match args.rgb {
+            Rgb::Png => RgbFormat::Png,
+            Rgb::Jpg => RgbFormat::Jpeg(args.jpeg_quality),
+        },
     };
     let mut pool = rayon::ThreadPoolBuilder::new();
     if let Some(t) = args.threads {

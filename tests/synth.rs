@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use candle_radet::bop::BopDataset;
 use candle_radet::eval::{self, CocoDetection, CocoGt, EvalParams};
 use candle_radet::synth::{
-    self, BackgroundMode, BackgroundSet, Config, ObjectSet, Rng, SplitReport, SplitSpec,
+    self, BackgroundMode, BackgroundSet, Config, ObjectSet, RgbFormat, Rng, SplitReport, SplitSpec,
 };
 use candle_radet::Error;
 
@@ -55,6 +55,7 @@ fn write(cfg: &Config, out: &Path, split: &str, images: usize, threads: usize) -
         images,
         render: 2,
         overwrite: false,
+        rgb_format: RgbFormat::Png,
     };
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -419,6 +420,7 @@ fn bad_inputs_are_refused_with_the_file_and_the_reason() {
         images: 0,
         render: 0,
         overwrite: false,
+        rgb_format: RgbFormat::Png,
     };
     let cfg = Config {
         background: BackgroundMode::ProceduralOnly,
@@ -478,4 +480,41 @@ fn bad_inputs_are_refused_with_the_file_and_the_reason() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("--objects-per-image"), "{err}");
+}
+
+#[test]
+fn jpeg_rgb_reads_back_and_is_deterministic() {
+    let root = common::tmpdir("synth-jpeg");
+    let objects = ObjectSet::load(objects_dir()).unwrap();
+    let cfg = Config {
+        background: BackgroundMode::ProceduralOnly,
+        ..small_config(9)
+    };
+    let run = |dir: &str, threads: usize| {
+        let spec = SplitSpec {
+            out: root.join(dir),
+            split: "val".into(),
+            images: 4,
+            render: 0,
+            overwrite: false,
+            rgb_format: RgbFormat::Jpeg(90),
+        };
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| {
+                synth::write_split(&cfg, &objects, &BackgroundSet::default(), &spec, &|_| {})
+            })
+            .unwrap();
+    };
+    run("a", 1);
+    run("b", 2);
+    assert_eq!(files(&root.join("a")), files(&root.join("b")));
+    let ds = BopDataset::open(root.join("a"), "val").unwrap();
+    let p = ds.image_path(0, 3).unwrap();
+    assert_eq!(p.extension().unwrap(), "jpg");
+    assert_eq!(ds.load_image(0, 3).unwrap().width(), 320);
+    let coco = read_json(&root.join("a/val_coco.json"));
+    assert_eq!(coco["images"][0]["file_name"], "val/000000/rgb/000000.jpg");
 }

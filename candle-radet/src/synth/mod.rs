@@ -48,7 +48,7 @@ pub use compose::{compose, Cover, Instance, Scene};
 pub use objects::{ObjectEntry, ObjectSet, Template};
 pub use rng::Rng;
 pub use warp::{ColorJitter, Homography, Patch};
-pub use writer::{write_split, SplitReport, SplitSpec};
+pub use writer::{write_split, RgbFormat, SplitReport, SplitSpec};
 
 use crate::{Error, Result};
 

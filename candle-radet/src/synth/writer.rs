@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! DATASET/objects.json                          the classes (kept across splits)
-//! DATASET/SPLIT/{scene:06}/rgb/{im:06}.png
+//! DATASET/SPLIT/{scene:06}/rgb/{im:06}.png       (or .jpg, see RgbFormat)
 //! DATASET/SPLIT/{scene:06}/mask/{im:06}_{gt:06}.png        in-image silhouette
 //! DATASET/SPLIT/{scene:06}/mask_visib/{im:06}_{gt:06}.png  its visible part
 //! DATASET/SPLIT/{scene:06}/scene_gt.json         obj_id, placeholder pose
@@ -57,6 +57,51 @@ pub struct SplitSpec {
     pub render: usize,
     /// Replace an existing split of the same name.
     pub overwrite: bool,
+    /// Encoding of `rgb/` (masks are always PNG).
+    pub rgb_format: RgbFormat,
+}
+
+/// How `rgb/` images are stored. PNG is exact but large (≈ 540 KB at
+/// 640x480 with the default noise); JPEG (as BOP's PBR training images)
+/// is about a tenth of that. Both encoders are deterministic.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum RgbFormat {
+    #[default]
+    Png,
+    /// JPEG at this quality (1..=100).
+    Jpeg(u8),
+}
+
+impl RgbFormat {
+    fn ext(self) -> &'static str {
+        match self {
+            RgbFormat::Png => "png",
+            RgbFormat::Jpeg(_) => "jpg",
+        }
+    }
+
+    fn encode(self, img: &image::RgbImage) -> Vec<u8> {
+        match self {
+            RgbFormat::Png => png_bytes(
+                img.as_raw(),
+                img.width(),
+                img.height(),
+                ExtendedColorType::Rgb8,
+            ),
+            RgbFormat::Jpeg(q) => {
+                let mut buf = Vec::new();
+                image::codecs::jpeg::JpegEncoder::new_with_quality(&mut buf, q.clamp(1, 100))
+                    .write_image(
+                        img.as_raw(),
+                        img.width(),
+                        img.height(),
+                        ExtendedColorType::Rgb8,
+                    )
+                    .expect("in-memory JPEG encoding of a well-formed buffer");
+                buf
+            }
+        }
+    }
 }
 
 /// What a run made.
@@ -361,8 +406,9 @@ fn generate(
             let scene = compose(&mut Rng::for_item(cfg.seed, g as u64), cfg, objects, bgs);
             let dir = tmp.join(format!("{scene_id:06}"));
             write_file(
-                &dir.join("rgb").join(format!("{im_id:06}.png")),
-                &png_bytes(scene.rgb.as_raw(), w, h, ExtendedColorType::Rgb8),
+                &dir.join("rgb")
+                    .join(format!("{im_id:06}.{}", spec.rgb_format.ext())),
+                &spec.rgb_format.encode(&scene.rgb),
             )?;
             let mut rle = Vec::with_capacity(scene.instances.len());
             for (k, (m, mv)) in scene.masks.iter().zip(&scene.masks_visib).enumerate() {
@@ -475,7 +521,7 @@ fn coco_json(
         let (s, im) = (g / ips, g % ips);
         images.push(json!({
             "id": g + 1,
-            "file_name": format!("{}/{s:06}/rgb/{im:06}.png", spec.split),
+            "file_name": format!("{}/{s:06}/rgb/{im:06}.{}", spec.split, spec.rgb_format.ext()),
             "width": cfg.width,
             "height": cfg.height,
             "scene_id": s,
