@@ -296,6 +296,35 @@ fn ground_truth_scores_ap_one_against_itself() {
     let e = eval::evaluate(&gt, &dets, &EvalParams::default()).unwrap();
     assert_eq!(e.stats.ap, 1.0, "{:?}", e.stats);
     assert_eq!(e.stats.ap50, 1.0);
+    // The COCO segmentation is the visible mask (column-major RLE).
+    let coco = read_json(&coco_path);
+    for a in coco["annotations"].as_array().unwrap().iter().take(12) {
+        let im = &coco["images"][a["image_id"].as_u64().unwrap() as usize - 1];
+        let (s, i) = (
+            im["scene_id"].as_u64().unwrap(),
+            im["im_id"].as_u64().unwrap(),
+        );
+        let k = coco["annotations"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|b| b["image_id"] == a["image_id"] && b["id"].as_u64() < a["id"].as_u64())
+            .count();
+        let mv = mask(&out.join(format!("test/{s:06}/mask_visib/{i:06}_{k:06}.png")));
+        let runs = rle_runs(a["segmentation"]["counts"].as_str().unwrap());
+        assert_eq!(runs.iter().sum::<i64>(), 320 * 240);
+        let mut flat = Vec::with_capacity(320 * 240);
+        for (j, r) in runs.iter().enumerate() {
+            flat.extend(std::iter::repeat_n(j % 2 == 1, *r as usize));
+        }
+        for (x, y, p) in mv.enumerate_pixels() {
+            assert_eq!(flat[(x * 240 + y) as usize], p[0] > 0, "RLE at ({x}, {y})");
+        }
+        assert_eq!(
+            a["area"].as_u64(),
+            Some(flat.iter().filter(|v| **v).count() as u64)
+        );
+    }
     // The same through the BOP reader's ground truth (targets file).
     let ds = BopDataset::open(&out, "test").unwrap();
     let images = candle_radet::bop::target_images(&ds.read_targets(None).unwrap());
@@ -322,6 +351,30 @@ fn ground_truth_scores_ap_one_against_itself() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let stats = read_json(&json_out);
     assert_eq!(stats["AP"].as_f64(), Some(1.0), "{stats}");
+}
+
+/// Decodes COCO's compressed RLE string into run lengths (pycocotools `rleFrString`).
+fn rle_runs(s: &str) -> Vec<i64> {
+    let b = s.as_bytes();
+    let (mut p, mut out) = (0, Vec::<i64>::new());
+    while p < b.len() {
+        let (mut x, mut k, mut more) = (0i64, 0, true);
+        while more {
+            let c = b[p] as i64 - 48;
+            x |= (c & 0x1f) << (5 * k);
+            more = c & 0x20 != 0;
+            p += 1;
+            k += 1;
+            if !more && c & 0x10 != 0 {
+                x |= -1i64 << (5 * k);
+            }
+        }
+        if out.len() > 2 {
+            x += out[out.len() - 2];
+        }
+        out.push(x);
+    }
+    out
 }
 
 fn err_text<T: std::fmt::Debug>(r: candle_radet::Result<T>) -> (Error, String) {

@@ -309,7 +309,7 @@ fn distractor_patch(
     } else {
         Vec::new()
     };
-    let (l0, ..) = tex_t.pyramid.level(0);
+    let (l0, lw, lh) = tex_t.pyramid.level(0);
     let mut rgba = vec![[0.0f32; 4]; n * n];
     let mut sil = vec![false; n * n];
     let mut count = 0;
@@ -343,9 +343,9 @@ fn distractor_patch(
                     [px[0] as f32, px[1] as f32, px[2] as f32]
                 }
                 _ => {
-                    let u = (wx + x as f64 / n as f64 * win) as usize;
-                    let v = (wy + y as f64 / n as f64 * win) as usize;
-                    let p = l0[v.min(th as usize - 1) * tw as usize + u.min(tw as usize - 1)];
+                    let u = wx + (x as f64 + 0.5) / n as f64 * win;
+                    let v = wy + (y as f64 + 0.5) / n as f64 * win;
+                    let p = super::warp::sample(l0, lw, lh, u, v);
                     if p[3] > 0.5 {
                         [p[0] / p[3], p[1] / p[3], p[2] / p[3]]
                     } else {

@@ -154,7 +154,7 @@ impl Patch {
 /// Bilinear sample of a premultiplied level at continuous coordinates
 /// (pixel centres at `i + 0.5`); zero outside.
 #[inline]
-fn sample(data: &[[f32; 4]], w: usize, h: usize, u: f64, v: f64) -> [f32; 4] {
+pub(crate) fn sample(data: &[[f32; 4]], w: usize, h: usize, u: f64, v: f64) -> [f32; 4] {
     let fx = u - 0.5;
     let fy = v - 0.5;
     let x0 = fx.floor();
