@@ -29,7 +29,7 @@ enum Backgrounds {
 enum Rgb {
     /// Exact, about 540 KB per 640x480 image.
     Png,
-    /// JPEG at `--jpeg-quality`, about a tenth of the size.
+    /// JPEG at `--jpeg-quality` (about a third of the size at 95).
     Jpg,
 }
 

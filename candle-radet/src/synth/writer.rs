@@ -63,7 +63,8 @@ pub struct SplitSpec {
 
 /// How `rgb/` images are stored. PNG is exact but large (≈ 540 KB at
 /// 640x480 with the default noise); JPEG (as BOP's PBR training images)
-/// is about a tenth of that. Both encoders are deterministic.
+/// at quality 95 is about a third of that (≈ 180 KB; image noise costs most
+/// of it). Both encoders are deterministic.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum RgbFormat {
     #[default]
