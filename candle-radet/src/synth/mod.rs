@@ -4,7 +4,7 @@
 //!
 //! Pure parts work on `image` buffers: [`objects`] (templates), [`background`]
 //! (photo crops, procedural), [`warp`] (homographies, template warps),
-//! [`compose`] (placement with occlusion control, compositing, annotation).
+//! [`compose`](mod@compose) (placement with occlusion control, compositing, annotation).
 //! [`writer`] writes a split; [`render`] draws a picture of one image.
 //!
 //! ```
