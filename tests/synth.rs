@@ -571,3 +571,25 @@ fn jpeg_rgb_reads_back_and_is_deterministic() {
     let coco = read_json(&root.join("a/val_coco.json"));
     assert_eq!(coco["images"][0]["file_name"], "val/000000/rgb/000000.jpg");
 }
+
+#[test]
+fn a_folder_of_pngs_without_a_list_gives_ids_in_file_name_order() {
+    let d = common::tmpdir("synth-pngs");
+    for (from, to) in [
+        ("obj_000006.png", "b_coin.png"),
+        ("obj_000001.png", "a_disc.png"),
+    ] {
+        std::fs::copy(objects_dir().join(from), d.join(to)).unwrap();
+    }
+    let set = ObjectSet::load(&d).unwrap();
+    let got: Vec<(u32, &str)> = set
+        .templates
+        .iter()
+        .map(|t| (t.obj_id, t.name.as_str()))
+        .collect();
+    assert_eq!(got, vec![(1, "a_disc"), (2, "b_coin")]);
+    let listed = ObjectSet::load(objects_dir()).unwrap();
+    let ids: Vec<u32> = listed.templates.iter().map(|t| t.obj_id).collect();
+    assert_eq!(ids, vec![1, 2, 6]);
+    assert_eq!(listed.templates[2].name, "gold_coin");
+}
