@@ -169,6 +169,26 @@ pub enum Error {
     /// different runs (names the file).
     #[error("BOP shard {path}: {msg}")]
     Shard { path: PathBuf, msg: String },
+
+    // --- synthetic scenes -------------------------------------------------
+    /// An object template or background image that cannot be used.
+    #[error("{path}: {reason}")]
+    SynthImage { path: PathBuf, reason: String },
+
+    /// A folder or list (`objects.json`, `backgrounds.json`) that is wrong.
+    #[error("{path}: {reason}")]
+    SynthList { path: PathBuf, reason: String },
+
+    /// A generator option out of range.
+    #[error("synth option `{option}`: {reason}")]
+    SynthConfig {
+        option: &'static str,
+        reason: String,
+    },
+
+    /// The output dataset cannot be written as asked.
+    #[error("{path}: {reason}")]
+    SynthOutput { path: PathBuf, reason: String },
 }
 
 /// `Result` with [`Error`].
