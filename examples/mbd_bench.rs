@@ -35,7 +35,7 @@ struct Args {
     /// Timed repetitions per size and round (single-threaded).
     #[arg(long, default_value_t = 20)]
     iters: usize,
-    /// Alternating rounds (C++, scalar, AVX-512) per size.
+    /// Alternating rounds (C++, scalar, the vector kernel) per size.
     #[arg(long, default_value_t = 3)]
     rounds: usize,
     /// Number of boxes for the threaded run.
@@ -306,20 +306,24 @@ fn main() -> Result<()> {
     } else {
         Some(build_cpp(&dir)?)
     };
-    let avx = MbdKernel::Avx512.is_available();
+    let kernel = MbdKernel::detect();
     println!(
-        "MBD raster solver, {} ({}x{}), {} rounds x {} runs, load average {}, AVX-512 {}",
+        "MBD raster solver, {} ({}x{}), {} rounds x {} runs, load average {}, vector kernel {:?}",
         args.image,
         img.width(),
         img.height(),
         args.rounds,
         args.iters,
         loadavg(),
-        if avx { "yes" } else { "no" }
+        kernel
     );
     println!(
         "{:>8} | {:>15} | {:>15} | {:>15} | {:>10} | exact",
-        "HxW", "C++ Mpix/s", "scalar Mpix/s", "AVX-512 Mpix/s", "ours/C++"
+        "HxW",
+        "C++ Mpix/s",
+        "scalar Mpix/s",
+        format!("{kernel:?} Mpix/s"),
+        "ours/C++"
     );
     println!(
         "{:>8} | {:>7} {:>7} | {:>7} {:>7} | {:>7} {:>7} | {:>10} |",

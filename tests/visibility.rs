@@ -382,7 +382,12 @@ fn every_kernel_is_bit_exact_on_fixture_crops() {
     use candle_radet::visibility::mbd::MbdKernel;
     let f = fixture();
     let st = SafeTensors::deserialize(&f.tensors).unwrap();
-    for kernel in [MbdKernel::Scalar, MbdKernel::Avx512, MbdKernel::Auto] {
+    for kernel in [
+        MbdKernel::Scalar,
+        MbdKernel::Avx512,
+        MbdKernel::Avx2,
+        MbdKernel::Auto,
+    ] {
         if !kernel.is_available() {
             eprintln!("{kernel:?} not available on this CPU; skipped");
             continue;
@@ -478,4 +483,90 @@ fn avx512_kernel_equals_scalar_on_random_crops() {
     for (m, c) in many.iter().zip(&crops) {
         assert_eq!(m, &c.3, "mbd_many on {}x{}", c.1, c.2);
     }
+}
+
+/// The AVX2 wavefront (12-row bands of 4-lane vectors) and the scalar
+/// passes agree bit for bit: sizes around the band height and the vector
+/// width, 1-row and 1-column strips, tiny and odd crops, 60 random sizes,
+/// the large-crop distance rule, other pass counts and seed spacings, and
+/// one workspace reused across all of them.
+#[test]
+fn avx2_kernel_equals_scalar_on_random_crops() {
+    use candle_radet::visibility::mbd::MbdKernel;
+    if !MbdKernel::Avx2.is_available() {
+        eprintln!("AVX2/FMA not available on this CPU; skipped");
+        let err = MbdWorkspace::with_kernel(MbdKernel::Avx2)
+            .solve(&[0; 12], 2, 2, &MbdConfig::default())
+            .unwrap_err();
+        assert!(err.to_string().contains("lacks AVX2"), "{err}");
+        return;
+    }
+    let mut rng = Rng::new(77);
+    let mut sizes: Vec<(usize, usize)> = vec![(1, 1), (1, 2), (2, 1), (2, 2), (3, 3), (1, 5)];
+    sizes.extend([(1, 513), (513, 1), (1, 4), (4, 1), (5, 1)]);
+    for h in [3, 4, 5, 11, 12, 13, 23, 24, 25, 36, 37] {
+        for w in [1, 2, 3, 7, 12, 13] {
+            sizes.push((h, w));
+        }
+    }
+    for _ in 0..60 {
+        sizes.push((
+            1 + (rng.next_u64() % 120) as usize,
+            1 + (rng.next_u64() % 120) as usize,
+        ));
+    }
+    // h·w ≥ 300²: the larger distance divisor.
+    sizes.push((301, 311));
+    let mut scalar = MbdWorkspace::with_kernel(MbdKernel::Scalar);
+    let mut avx2 = MbdWorkspace::with_kernel(MbdKernel::Avx2);
+    assert_eq!(avx2.kernel(), MbdKernel::Avx2);
+    for (n, &(h, w)) in sizes.iter().enumerate() {
+        let img: Vec<u8> = (0..h * w * 3)
+            .map(|i| {
+                let (x, y) = ((i / 3) % w, (i / 3) / w);
+                match n % 3 {
+                    0 => (rng.next_u64() >> 56) as u8,
+                    // Blocky: long flat runs (ties) and sharp edges.
+                    1 if (x / 5 + y / 7) % 3 == 0 => (rng.next_u64() >> 56) as u8,
+                    1 => (40 * ((x / 9 + y / 4 + i % 3) % 5)) as u8,
+                    // Smooth ramps: long paths.
+                    _ => ((x * 3 + y * 2 + i % 3 * 17) % 256) as u8,
+                }
+            })
+            .collect();
+        let cfg = match n % 4 {
+            0 | 1 => MbdConfig::default(),
+            2 => MbdConfig {
+                niter: 1 + n % 6,
+                ..MbdConfig::default()
+            },
+            _ => MbdConfig {
+                interval: 1 + n % 7,
+                ..MbdConfig::default()
+            },
+        };
+        let want = scalar.solve(&img, h, w, &cfg).unwrap();
+        let got = avx2.solve(&img, h, w, &cfg).unwrap();
+        let differ = got
+            .iter()
+            .zip(&want)
+            .filter(|(a, b)| a.to_bits() != b.to_bits())
+            .count();
+        assert_eq!(
+            differ, 0,
+            "Avx2 vs Scalar on {h}x{w} {cfg:?}: {differ} pixels differ"
+        );
+    }
+}
+
+/// Kernel names parse (for command-line flags) and `detect` names a real kernel.
+#[test]
+fn kernel_names_parse() {
+    use candle_radet::visibility::mbd::MbdKernel;
+    assert_eq!("avx2".parse::<MbdKernel>().unwrap(), MbdKernel::Avx2);
+    assert_eq!("AVX512".parse::<MbdKernel>().unwrap(), MbdKernel::Avx512);
+    assert_eq!("scalar".parse::<MbdKernel>().unwrap(), MbdKernel::Scalar);
+    assert!("sse".parse::<MbdKernel>().is_err());
+    let k = MbdKernel::detect();
+    assert!(k != MbdKernel::Auto && k.is_available());
 }

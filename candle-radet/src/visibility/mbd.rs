@@ -9,10 +9,11 @@
 //! from. All arithmetic follows the C++ exactly (f64 costs, α² in f32, integer
 //! size rule, strict `<`, in-place updates), so the f64 maps are identical.
 //!
-//! Two kernels, chosen at run time ([`MbdKernel`]): an AVX-512 skewed
+//! Three kernels, chosen at run time ([`MbdKernel`]): an AVX-512 skewed
 //! wavefront that relaxes 16 rows at once (structure-of-arrays planes, see
-//! `wave`), and scalar passes (one 16-byte cell per pixel, four rows
-//! interleaved) for other CPUs. Both give the official maps bit for bit.
+//! `wave`), the same wavefront on AVX2 + FMA (12 rows, 4 f64 lanes a vector,
+//! see `wave2`), and scalar passes (one 16-byte cell per pixel, four rows
+//! interleaved) for other CPUs. All give the official maps bit for bit.
 
 use rayon::prelude::*;
 
@@ -74,7 +75,8 @@ impl std::str::FromStr for MbdMode {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum MbdKernel {
     /// The AVX-512 wavefront when the CPU has AVX-512F/BW (detected at run
-    /// time) and the crop is not extremely thin, else the scalar passes.
+    /// time), else the AVX2 one when it has AVX2 and FMA, provided the crop
+    /// is not extremely thin; else the scalar passes.
     #[default]
     Auto,
     /// The scalar passes: one pixel at a time, four rows interleaved.
@@ -82,6 +84,9 @@ pub enum MbdKernel {
     /// The AVX-512 wavefront (16 rows at once); solving fails where the CPU
     /// lacks AVX-512F/BW or a side is 2^26 or more.
     Avx512,
+    /// The AVX2 + FMA wavefront (12 rows at once); solving fails where the
+    /// CPU lacks AVX2/FMA or a side is 2^26 or more.
+    Avx2,
 }
 
 impl MbdKernel {
@@ -98,6 +103,42 @@ impl MbdKernel {
             Self::Avx512 => wave::available(),
             #[cfg(not(target_arch = "x86_64"))]
             Self::Avx512 => false,
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx2 => wave2::available(),
+            #[cfg(not(target_arch = "x86_64"))]
+            Self::Avx2 => false,
+        }
+    }
+
+    /// The kernel [`Auto`](Self::Auto) picks on this CPU for a crop of
+    /// ordinary shape (a vector kernel if there is one, else scalar).
+    ///
+    /// ```
+    /// use candle_radet::visibility::mbd::MbdKernel;
+    /// assert_ne!(MbdKernel::detect(), MbdKernel::Auto);
+    /// ```
+    pub fn detect() -> Self {
+        if Self::Avx512.is_available() {
+            Self::Avx512
+        } else if Self::Avx2.is_available() {
+            Self::Avx2
+        } else {
+            Self::Scalar
+        }
+    }
+}
+
+impl std::str::FromStr for MbdKernel {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "auto" => Ok(Self::Auto),
+            "scalar" => Ok(Self::Scalar),
+            "avx512" | "avx-512" => Ok(Self::Avx512),
+            "avx2" => Ok(Self::Avx2),
+            _ => Err(Error::InvalidArgument(format!(
+                "unknown MBD kernel {s:?} (expected auto, scalar, avx512 or avx2)"
+            ))),
         }
     }
 }
@@ -188,6 +229,8 @@ pub struct MbdWorkspace {
     kernel: MbdKernel,
     #[cfg(target_arch = "x86_64")]
     bands: wave::Bands,
+    #[cfg(target_arch = "x86_64")]
+    bands2: wave2::Bands,
     cells: Vec<Cell>,
     pix: Vec<u64>,
     seeds: Vec<[i32; 2]>,
@@ -267,10 +310,18 @@ impl MbdWorkspace {
             )));
         }
         let seeds = seeds(h, w, cfg.interval);
-        if self.use_wave(h, w)? {
+        match self.vector_kernel(h, w)? {
             #[cfg(target_arch = "x86_64")]
-            wave::solve(&mut self.bands, img, h, w, &seeds, cfg, out);
-            return Ok(());
+            Some(MbdKernel::Avx512) => {
+                wave::solve(&mut self.bands, img, h, w, &seeds, cfg, out);
+                return Ok(());
+            }
+            #[cfg(target_arch = "x86_64")]
+            Some(MbdKernel::Avx2) => {
+                wave2::solve(&mut self.bands2, img, h, w, &seeds, cfg, out);
+                return Ok(());
+            }
+            _ => {}
         }
         if seeds.len() > MAX_SEEDS {
             out.copy_from_slice(&solve_plain(img, h, w, cfg));
@@ -337,26 +388,39 @@ impl MbdWorkspace {
 }
 
 impl MbdWorkspace {
-    /// Whether this crop runs on the wavefront kernel.
-    fn use_wave(&self, h: usize, w: usize) -> Result<bool> {
+    /// The vector kernel this crop runs on (`None`: the scalar passes).
+    fn vector_kernel(&self, h: usize, w: usize) -> Result<Option<MbdKernel>> {
         #[cfg(target_arch = "x86_64")]
-        let (fits, compact) = (
+        let (fits, compact512, compact2) = (
             h < wave::MAX_SIDE && w < wave::MAX_SIDE,
             // Very thin crops (1 x 10^5, 10^5 x 1) would be mostly padding.
             wave::padded_cells(h, w) <= 8 * h * w + 65536,
+            wave2::padded_cells(h, w) <= 8 * h * w + 65536,
         );
         #[cfg(not(target_arch = "x86_64"))]
-        let (fits, compact) = (false, false);
+        let (fits, compact512, compact2) = (false, false, false);
+        let check = |k: MbdKernel, what: &str| {
+            if !k.is_available() {
+                Err(Error::InvalidArgument(format!(
+                    "MBD kernel {k:?}: this CPU lacks {what}"
+                )))
+            } else if !fits {
+                Err(Error::InvalidArgument(format!(
+                    "MBD kernel {k:?}: crop {h}x{w} has a side of 2^26 or more"
+                )))
+            } else {
+                Ok(Some(k))
+            }
+        };
         match self.kernel {
-            MbdKernel::Scalar => Ok(false),
-            MbdKernel::Auto => Ok(fits && compact && MbdKernel::Avx512.is_available()),
-            MbdKernel::Avx512 if !MbdKernel::Avx512.is_available() => Err(Error::InvalidArgument(
-                "MBD kernel Avx512: this CPU lacks AVX-512F/BW".into(),
-            )),
-            MbdKernel::Avx512 if !fits => Err(Error::InvalidArgument(format!(
-                "MBD kernel Avx512: crop {h}x{w} has a side of 2^26 or more"
-            ))),
-            MbdKernel::Avx512 => Ok(true),
+            MbdKernel::Scalar => Ok(None),
+            MbdKernel::Auto => Ok(match MbdKernel::detect() {
+                MbdKernel::Avx512 if fits && compact512 => Some(MbdKernel::Avx512),
+                MbdKernel::Avx2 if fits && compact2 => Some(MbdKernel::Avx2),
+                _ => None,
+            }),
+            MbdKernel::Avx512 => check(MbdKernel::Avx512, "AVX-512F/BW"),
+            MbdKernel::Avx2 => check(MbdKernel::Avx2, "AVX2/FMA"),
         }
     }
 }
@@ -934,6 +998,398 @@ mod wave {
     }
 }
 
+/// The wavefront of [`wave`] on 256-bit vectors (AVX2 + FMA, e.g. AMD Zen 2/3,
+/// Intel Haswell and later without AVX-512).
+///
+/// Same skewed band layout and same lane-wise arithmetic (f64 distances and
+/// seed coordinates, the exact reciprocal division, strict `<`, up before
+/// left), so the maps are the official ones bit for bit. A vector holds 4
+/// f64 lanes, so a band of `R = 4·G` rows is `G` vectors per slot; the
+/// neighbour one row up (down) is the vector shifted by one lane with the
+/// last (first) lane of the vector above (below) shifted in, which AVX2 does
+/// with a 128-bit lane permute and an in-lane shuffle. AVX2 has no mask
+/// registers: "take" is an all-ones/all-zeros f64 lane mask and updates are
+/// blends.
+#[cfg(target_arch = "x86_64")]
+mod wave2 {
+    use std::arch::x86_64::*;
+
+    /// Vectors per band: four independent chains hide the ~30-cycle latency
+    /// of a relaxation; more would spill the 16 ymm registers.
+    const G: usize = 3;
+    /// Rows per band.
+    const R: usize = 4 * G;
+    /// Largest side the f64 distance term is exact for (|dx|² + |dy|² < 2^53).
+    pub(super) const MAX_SIDE: usize = 1 << 26;
+
+    /// Cells (crop and padding) the planes hold for an `h`x`w` crop.
+    pub(super) fn padded_cells(h: usize, w: usize) -> usize {
+        let g = Geo::new(h, w);
+        (g.nb + 2) * g.slots * R
+    }
+
+    #[derive(Clone, Copy)]
+    #[repr(C, align(32))]
+    pub(super) struct F4([f64; 4]);
+    #[derive(Clone, Copy)]
+    #[repr(C, align(32))]
+    pub(super) struct U4([u64; 4]);
+
+    /// The cells in skewed band layout, one plane per field.
+    #[derive(Default)]
+    pub(super) struct Bands {
+        d: Vec<F4>,
+        sy: Vec<F4>,
+        sx: Vec<F4>,
+        aux: Vec<U4>,
+        pix: Vec<U4>,
+    }
+
+    pub(super) fn available() -> bool {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+
+    /// Band `b` (0 and nb+1 are the padding bands), slot `s`: vector index
+    /// of the first of its `G` vectors.
+    #[derive(Clone, Copy)]
+    struct Geo {
+        w: usize,
+        nb: usize,
+        slots: usize,
+    }
+
+    impl Geo {
+        fn new(h: usize, w: usize) -> Self {
+            // As in `wave`: slots k ∈ [−(R−1), w + 2R − 3].
+            Self {
+                w,
+                nb: h.div_ceil(R),
+                slots: w + 3 * R - 3,
+            }
+        }
+        fn vec(&self, band: usize, slot: usize) -> usize {
+            (band * self.slots + slot) * G
+        }
+        /// Slot of column x in row r.
+        fn slot(x: usize, r: usize) -> usize {
+            x + r + R - 1
+        }
+    }
+
+    fn lanes_f(v: &mut [F4]) -> &mut [f64] {
+        // SAFETY: F4 is repr(C) [f64; 4].
+        unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr().cast(), v.len() * 4) }
+    }
+    fn lanes_u(v: &mut [U4]) -> &mut [u64] {
+        // SAFETY: U4 is repr(C) [u64; 4].
+        unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr().cast(), v.len() * 4) }
+    }
+
+    /// Solve an `h`x`w`x3 crop, writing the f64 map. Callers check
+    /// `h, w < MAX_SIDE` and `available()`.
+    pub(super) fn solve(
+        b: &mut Bands,
+        img: &[u8],
+        h: usize,
+        w: usize,
+        seeds: &[(usize, usize)],
+        cfg: &super::MbdConfig,
+        out: &mut [f64],
+    ) {
+        let factor = super::distance_factor(h, w, cfg);
+        debug_assert!(available() && h < MAX_SIDE && w < MAX_SIDE);
+        let geo = Geo::new(h, w);
+        let nv = (geo.nb + 2) * geo.slots * G;
+        fn grow<V: Copy>(v: &mut Vec<V>, n: usize, z: V) {
+            if v.len() != n {
+                v.clear();
+                v.resize(n, z);
+            }
+        }
+        grow(&mut b.d, nv, F4([0.0; 4]));
+        grow(&mut b.sy, nv, F4([0.0; 4]));
+        grow(&mut b.sx, nv, F4([0.0; 4]));
+        grow(&mut b.aux, nv, U4([0; 4]));
+        grow(&mut b.pix, nv, U4([0; 4]));
+        let d = lanes_f(&mut b.d);
+        d.fill(f64::NAN);
+        {
+            let pix = lanes_u(&mut b.pix);
+            let aux = lanes_u(&mut b.aux);
+            for (y, row) in img.chunks_exact(w * 3).enumerate() {
+                let r = y % R;
+                // Lane of (x, y) = e0 + x·R.
+                let e0 = geo.vec(y / R + 1, Geo::slot(0, r)) * 4 + r;
+                for (x, px) in row.chunks_exact(3).enumerate() {
+                    let e = e0 + x * R;
+                    let v = super::pack_pixel(px);
+                    d[e] = 255.0;
+                    pix[e] = v;
+                    aux[e] = v;
+                }
+            }
+        }
+        let sy = lanes_f(&mut b.sy);
+        let sx = lanes_f(&mut b.sx);
+        for &(y, x) in seeds {
+            let e = geo.vec(y / R + 1, Geo::slot(x, y % R)) * 4 + y % R;
+            d[e] = 0.0;
+            sy[e] = y as f64;
+            sx[e] = x as f64;
+        }
+        for i in 0..cfg.niter {
+            // SAFETY: available() was checked by the caller; every index the
+            // passes touch lies inside the planes (see Geo::new).
+            unsafe {
+                if i % 2 == 0 {
+                    for band in 1..=geo.nb {
+                        forward(b, &geo, band, factor);
+                    }
+                } else {
+                    for band in (1..=geo.nb).rev() {
+                        backward(b, &geo, band, factor);
+                    }
+                }
+            }
+        }
+        let d = lanes_f(&mut b.d);
+        for (y, row) in out.chunks_exact_mut(w).enumerate() {
+            let r = y % R;
+            let e0 = geo.vec(y / R + 1, Geo::slot(0, r)) * 4 + r;
+            for (x, o) in row.iter_mut().enumerate() {
+                *o = d[e0 + x * R];
+            }
+        }
+    }
+
+    /// One vector of cells (`aux` kept as f64 bits: it is only moved and
+    /// blended, never computed on, in this form).
+    #[derive(Clone, Copy)]
+    struct St {
+        d: __m256d,
+        sy: __m256d,
+        sx: __m256d,
+        aux: __m256d,
+    }
+
+    struct Planes {
+        d: *mut f64,
+        sy: *mut f64,
+        sx: *mut f64,
+        aux: *mut f64,
+        pix: *const __m256i,
+    }
+
+    impl Planes {
+        fn of(b: &mut Bands) -> Self {
+            Self {
+                d: b.d.as_mut_ptr().cast(),
+                sy: b.sy.as_mut_ptr().cast(),
+                sx: b.sx.as_mut_ptr().cast(),
+                aux: b.aux.as_mut_ptr().cast(),
+                pix: b.pix.as_ptr().cast(),
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn load(p: &Planes, v: usize) -> St {
+        St {
+            d: _mm256_load_pd(p.d.add(v * 4)),
+            sy: _mm256_load_pd(p.sy.add(v * 4)),
+            sx: _mm256_load_pd(p.sx.add(v * 4)),
+            aux: _mm256_load_pd(p.aux.add(v * 4)),
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn store(p: &Planes, v: usize, c: &St, changed: __m256d) {
+        // Skip unchanged vectors: after the first pass most do not change,
+        // and their cache lines then stay clean (no write-back).
+        if _mm256_movemask_pd(changed) != 0 {
+            _mm256_store_pd(p.d.add(v * 4), c.d);
+            _mm256_store_pd(p.sy.add(v * 4), c.sy);
+            _mm256_store_pd(p.sx.add(v * 4), c.sx);
+            _mm256_store_pd(p.aux.add(v * 4), c.aux);
+        }
+    }
+
+    /// `[b3, a0, a1, a2]`: the cells one row up of `a`'s rows, `b` being
+    /// the vector of the 4 rows above `a`'s.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn shift_up(a: &St, b: &St) -> St {
+        let f = |a: __m256d, b: __m256d| {
+            // [b2, b3, a0, a1], then pick lanes 1, a0, 3, a2.
+            let t = _mm256_permute2f128_pd::<0x21>(b, a);
+            _mm256_shuffle_pd::<0b0101>(t, a)
+        };
+        St {
+            d: f(a.d, b.d),
+            sy: f(a.sy, b.sy),
+            sx: f(a.sx, b.sx),
+            aux: f(a.aux, b.aux),
+        }
+    }
+
+    /// `[b1, b2, b3, a0]`: the cells one row down of `b`'s rows, `a` being
+    /// the vector of the 4 rows below `b`'s.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn shift_down(a: &St, b: &St) -> St {
+        let f = |a: __m256d, b: __m256d| {
+            // [b2, b3, a0, a1], then pick b1, lane 0, b3, lane 2.
+            let t = _mm256_permute2f128_pd::<0x21>(b, a);
+            _mm256_shuffle_pd::<0b0101>(b, t)
+        };
+        St {
+            d: f(a.d, b.d),
+            sy: f(a.sy, b.sy),
+            sx: f(a.sx, b.sx),
+            aux: f(a.aux, b.aux),
+        }
+    }
+
+    /// The official relaxation of the cells `c` from their neighbours `n`,
+    /// lane by lane (see `wave::relax`). Returns the lanes that took it, as
+    /// an all-ones/all-zeros mask.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn relax(
+        c: &mut St,
+        n: &St,
+        pix: __m256i,
+        x: __m256d,
+        y: __m256d,
+        f: __m256d,
+    ) -> __m256d {
+        // Bytes 0-2 hi, 3-5 255−lo: one unsigned max updates both bounds.
+        let v = _mm256_max_epu8(_mm256_castpd_si256(n.aux), pix);
+        let lo = _mm256_xor_si256(_mm256_srli_epi64::<24>(v), _mm256_set1_epi64x(0xFF_FFFF));
+        let r = _mm256_sub_epi8(v, lo); // bytes 0-2: hi − lo ≥ 0
+        let t = _mm256_max_epu8(r, _mm256_srli_epi64::<8>(r));
+        let t = _mm256_max_epu8(t, _mm256_srli_epi64::<16>(r));
+        // (t & 0xFF) | bits(2^52), minus 2^52: the byte as an exact f64.
+        let mb = _mm256_or_si256(
+            _mm256_and_si256(t, _mm256_set1_epi64x(0xFF)),
+            _mm256_set1_epi64x(0x4330_0000_0000_0000),
+        );
+        let m = _mm256_sub_pd(
+            _mm256_castsi256_pd(mb),
+            _mm256_set1_pd(4_503_599_627_370_496.0),
+        );
+        // m / 255 correctly rounded (see `reciprocal_division_is_exact`).
+        let inv = _mm256_set1_pd(1.0 / 255.0);
+        let q0 = _mm256_mul_pd(m, inv);
+        let res = _mm256_fnmadd_pd(q0, _mm256_set1_pd(255.0), m);
+        let b = _mm256_fmadd_pd(res, inv, q0);
+        let dy = _mm256_sub_pd(n.sy, y);
+        let dx = _mm256_sub_pd(n.sx, x);
+        // Integers below 2^53: exact, as the C++ int64 sum. No FMA here:
+        // the C++ rounds each product.
+        let dist = _mm256_add_pd(_mm256_mul_pd(dy, dy), _mm256_mul_pd(dx, dx));
+        let cost = _mm256_add_pd(_mm256_mul_pd(b, b), _mm256_mul_pd(f, dist));
+        let labelled = _mm256_cmp_pd::<_CMP_LT_OQ>(n.d, _mm256_set1_pd(255.0));
+        let take = _mm256_and_pd(labelled, _mm256_cmp_pd::<_CMP_LT_OQ>(cost, c.d));
+        c.d = _mm256_blendv_pd(c.d, cost, take);
+        c.sy = _mm256_blendv_pd(c.sy, n.sy, take);
+        c.sx = _mm256_blendv_pd(c.sx, n.sx, take);
+        c.aux = _mm256_blendv_pd(c.aux, _mm256_castsi256_pd(v), take);
+        take
+    }
+
+    /// Lane r of vector g holds row 4g + r: its offset in the band.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn rows(g: usize) -> __m256d {
+        _mm256_add_pd(
+            _mm256_set_pd(3.0, 2.0, 1.0, 0.0),
+            _mm256_set1_pd((4 * g) as f64),
+        )
+    }
+
+    /// Forward pass over one band (top-left to bottom-right; up, then left).
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn forward(b: &mut Bands, geo: &Geo, band: usize, factor: f64) {
+        let p = Planes::of(b);
+        let f = _mm256_set1_pd(factor);
+        let one = _mm256_set1_pd(1.0);
+        let y0 = _mm256_set1_pd(((band - 1) * R) as f64);
+        let mut yv = [_mm256_setzero_pd(); G];
+        let mut xv = [_mm256_setzero_pd(); G];
+        for g in 0..G {
+            yv[g] = _mm256_add_pd(y0, rows(g));
+            xv[g] = _mm256_sub_pd(_mm256_setzero_pd(), rows(g)); // slot k = 0
+        }
+        // Slot k = −1 is all padding.
+        let mut prev = [load(&p, geo.vec(band, R - 2)); G];
+        for (g, pr) in prev.iter_mut().enumerate() {
+            *pr = load(&p, geo.vec(band, R - 2) + g);
+        }
+        for k in 0..geo.w + R - 1 {
+            let s = k + R - 1;
+            let cur = geo.vec(band, s);
+            // Row R−1 of the band above, column x = k.
+            let above = load(&p, geo.vec(band - 1, s + R - 1) + G - 1);
+            let mut next = prev;
+            for g in 0..G {
+                let up = shift_up(&prev[g], if g == 0 { &above } else { &prev[g - 1] });
+                let mut c = load(&p, cur + g);
+                let px = _mm256_load_si256(p.pix.add(cur + g));
+                let k1 = relax(&mut c, &up, px, xv[g], yv[g], f);
+                let k2 = relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                store(&p, cur + g, &c, _mm256_or_pd(k1, k2));
+                next[g] = c;
+                xv[g] = _mm256_add_pd(xv[g], one);
+            }
+            prev = next;
+        }
+    }
+
+    /// Backward pass over one band (bottom-right to top-left; down, then right).
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn backward(b: &mut Bands, geo: &Geo, band: usize, factor: f64) {
+        let p = Planes::of(b);
+        let f = _mm256_set1_pd(factor);
+        let one = _mm256_set1_pd(1.0);
+        let y0 = _mm256_set1_pd(((band - 1) * R) as f64);
+        let steps = geo.w + R - 1;
+        let k0 = _mm256_set1_pd((steps - 1) as f64);
+        let mut yv = [_mm256_setzero_pd(); G];
+        let mut xv = [_mm256_setzero_pd(); G];
+        for g in 0..G {
+            yv[g] = _mm256_add_pd(y0, rows(g));
+            xv[g] = _mm256_sub_pd(k0, rows(g));
+        }
+        // Slot k = steps is all padding.
+        let last = geo.vec(band, steps + R - 1);
+        let mut prev = [load(&p, last); G];
+        for (g, pr) in prev.iter_mut().enumerate() {
+            *pr = load(&p, last + g);
+        }
+        for k in (0..steps).rev() {
+            let s = k + R - 1;
+            let cur = geo.vec(band, s);
+            // Row 0 of the band below, column x = k − (R−1).
+            let below = load(&p, geo.vec(band + 1, s + 1 - R));
+            let mut next = prev;
+            for g in 0..G {
+                let down = shift_down(if g == G - 1 { &below } else { &prev[g + 1] }, &prev[g]);
+                let mut c = load(&p, cur + g);
+                let px = _mm256_load_si256(p.pix.add(cur + g));
+                let k1 = relax(&mut c, &down, px, xv[g], yv[g], f);
+                let k2 = relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                store(&p, cur + g, &c, _mm256_or_pd(k1, k2));
+                next[g] = c;
+                xv[g] = _mm256_sub_pd(xv[g], one);
+            }
+            prev = next;
+        }
+    }
+}
+
 /// The official algorithm written the plain way (labels, seed table,
 /// bounds checks): the fallback for crops with more than 65 535 seeds, and
 /// the yardstick the fast passes are tested against.
@@ -1143,7 +1599,12 @@ mod tests {
     #[test]
     fn kernels_agree_with_plain_algorithm() {
         let cfg = MbdConfig::default();
-        let kernels = [MbdKernel::Scalar, MbdKernel::Avx512, MbdKernel::Auto];
+        let kernels = [
+            MbdKernel::Scalar,
+            MbdKernel::Avx512,
+            MbdKernel::Avx2,
+            MbdKernel::Auto,
+        ];
         let mut sizes = vec![(1, 1), (1, 2), (2, 1), (2, 2), (1, 37), (37, 1), (3, 3)];
         sizes.extend([
             (15, 9),
