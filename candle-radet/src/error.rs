@@ -149,6 +149,14 @@ pub enum Error {
     /// A BOP dataset that does not follow the standard layout.
     #[error("BOP dataset {path}: {msg}")]
     Bop { path: PathBuf, msg: String },
+    // --- training data ---------------------------------------------------
+    /// A training image, mask or annotation that cannot be used (names the file).
+    #[error("{path}: {msg}")]
+    TrainData { path: PathBuf, msg: String },
+
+    /// The training data loader stopped or could not start.
+    #[error("training data loader: {0}")]
+    Loader(String),
 }
 
 /// `Result` with [`Error`].

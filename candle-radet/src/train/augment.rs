@@ -1,0 +1,571 @@
+//! The official training augmentation (SPEC §6), in the official order:
+//! keep-ratio resize → random background behind the visible masks →
+//! CosyPose colour augmentation → horizontal flip.
+//!
+//! Everything is a pure function of the sample and a `u64` seed (each stage
+//! draws from its own [`Rng`] stream derived from the seed, so switching one
+//! stage off does not change the draws of the others). Images are 8-bit RGB,
+//! boxes `[x1, y1, x2, y2]` in f32 pixels (x2 = x + w of BOP's
+//! `[x, y, w, h]`, mmdet's convention, no +1), masks 8-bit with non-zero =
+//! visible.
+//!
+//! The colour operations follow Pillow's C code (`ImageEnhance` blends,
+//! `GaussianBlur` as three extended box blurs, the SMOOTH kernel of
+//! `Sharpness`); they have not been compared with Pillow bit for bit.
+
+use std::path::{Path, PathBuf};
+
+use image::{GrayImage, RgbImage};
+
+use super::{splitmix64, TrainSample};
+use crate::visibility::Rng;
+use crate::{imgops, Error, Result};
+
+/// One `ImageEnhance` operation: applied with probability `p`, factor drawn
+/// uniformly from `range` (Python's `random.uniform`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Enhance {
+    pub p: f64,
+    pub range: (f64, f64),
+}
+
+/// CosyPose colour augmentation (`CosyPoseAug` of the official configs).
+///
+/// With probability `p` the image goes through, in order: Gaussian blur of
+/// an integer radius drawn from `blur_radius` (inclusive, always applied),
+/// then sharpness, contrast, brightness and colour enhancement, each with
+/// its own probability. `None` in a field switches that operation off.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ColorAug {
+    /// Probability of the whole chain (0.8).
+    pub p: f64,
+    /// Blur radius range, inclusive ((1, 3)).
+    pub blur_radius: Option<(u32, u32)>,
+    /// p 0.3, factor 0-50.
+    pub sharpness: Option<Enhance>,
+    /// p 0.3, factor 0.2-50.
+    pub contrast: Option<Enhance>,
+    /// p 0.5, factor 0.1-6.
+    pub brightness: Option<Enhance>,
+    /// p 0.3, factor 0-20.
+    pub color: Option<Enhance>,
+}
+
+impl Default for ColorAug {
+    fn default() -> Self {
+        Self {
+            p: 0.8,
+            blur_radius: Some((1, 3)),
+            sharpness: Some(Enhance {
+                p: 0.3,
+                range: (0.0, 50.0),
+            }),
+            contrast: Some(Enhance {
+                p: 0.3,
+                range: (0.2, 50.0),
+            }),
+            brightness: Some(Enhance {
+                p: 0.5,
+                range: (0.1, 6.0),
+            }),
+            color: Some(Enhance {
+                p: 0.3,
+                range: (0.0, 20.0),
+            }),
+        }
+    }
+}
+
+/// The augmentation settings. Defaults are the official training pipeline,
+/// except that the random background needs a folder ([`Backgrounds`]),
+/// passed separately.
+///
+/// ```
+/// use candle_radet::train::augment::AugmentConfig;
+/// let cfg = AugmentConfig::default();
+/// assert_eq!((cfg.size, cfg.background_prob, cfg.flip_prob), ((640, 480), 0.3, 0.5));
+/// let plain = AugmentConfig::none(); // resize only
+/// assert!(plain.color.is_none() && plain.flip_prob == 0.0);
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct AugmentConfig {
+    /// Keep-ratio target `(long, short)` as mmcv's `img_scale` ((640, 480)).
+    pub size: (u32, u32),
+    /// Resize at all (off: images keep their size).
+    pub resize: bool,
+    /// Probability of replacing the pixels outside the visible masks by a
+    /// background image (0.3). Needs masks and a [`Backgrounds`] folder.
+    pub background_prob: f64,
+    /// CosyPose colour augmentation (on).
+    pub color: Option<ColorAug>,
+    /// Probability of a horizontal flip (0.5).
+    pub flip_prob: f64,
+}
+
+impl Default for AugmentConfig {
+    fn default() -> Self {
+        Self {
+            size: (640, 480),
+            resize: true,
+            background_prob: 0.3,
+            color: Some(ColorAug::default()),
+            flip_prob: 0.5,
+        }
+    }
+}
+
+impl AugmentConfig {
+    /// Only the resize: no random stage (the official pipeline "without its
+    /// random parts", as in the training-step fixture).
+    pub fn none() -> Self {
+        Self {
+            background_prob: 0.0,
+            color: None,
+            flip_prob: 0.0,
+            ..Self::default()
+        }
+    }
+}
+
+/// A folder of background images (`*.jpg`, `*.jpeg`, `*.png`, sorted by
+/// name so that a seed picks the same file everywhere). Listed at open,
+/// decoded when drawn.
+#[derive(Debug, Clone)]
+pub struct Backgrounds {
+    files: Vec<PathBuf>,
+}
+
+impl Backgrounds {
+    /// Lists the images of `dir`; an error if it has none.
+    pub fn open(dir: impl AsRef<Path>) -> Result<Self> {
+        let dir = dir.as_ref();
+        let rd = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
+        let mut files = Vec::new();
+        for e in rd {
+            let p = e.map_err(|e| Error::io(dir, e))?.path();
+            let ext = p
+                .extension()
+                .map(|e| e.to_string_lossy().to_ascii_lowercase())
+                .unwrap_or_default();
+            if p.is_file() && matches!(ext.as_str(), "jpg" | "jpeg" | "png") {
+                files.push(p);
+            }
+        }
+        files.sort();
+        if files.is_empty() {
+            return Err(Error::InvalidArgument(format!(
+                "background folder {}: no .jpg or .png images",
+                dir.display()
+            )));
+        }
+        Ok(Self { files })
+    }
+
+    /// The listed files, in draw order.
+    pub fn files(&self) -> &[PathBuf] {
+        &self.files
+    }
+
+    /// Decodes file `i` as RGB (errors name the file).
+    pub fn load(&self, i: usize) -> Result<RgbImage> {
+        let p = &self.files[i % self.files.len()];
+        let img = crate::preprocess::load_image(p)?;
+        Ok(crate::preprocess::to_rgb8(&img))
+    }
+}
+
+/// Stage streams: each stage's draws depend only on the seed and the stage.
+const STAGE_BACKGROUND: u64 = 1;
+const STAGE_COLOR: u64 = 2;
+const STAGE_FLIP: u64 = 3;
+
+fn stage_rng(seed: u64, stage: u64) -> Rng {
+    Rng::new(splitmix64(
+        seed ^ splitmix64(stage.wrapping_mul(0x5851_F42D)),
+    ))
+}
+
+/// Python's `random.uniform(a, b)`.
+fn uniform(rng: &mut Rng, (a, b): (f64, f64)) -> f64 {
+    a + (b - a) * rng.next_f64()
+}
+
+/// Applies the whole augmentation to a decoded sample (image and masks in
+/// original pixels), with all randomness from `seed`.
+///
+/// ```
+/// use candle_radet::train::{augment::{augment, AugmentConfig}, TrainSample};
+/// let s = TrainSample {
+///     image: image::RgbImage::new(1280, 960),
+///     boxes: vec![[100.0, 200.0, 300.0, 400.0]],
+///     labels: vec![0],
+///     masks: None,
+///     source: "example".into(),
+/// };
+/// let out = augment(s, &AugmentConfig::none(), None, 7).unwrap();
+/// assert_eq!(out.image.dimensions(), (640, 480));
+/// assert_eq!(out.boxes[0], [50.0, 100.0, 150.0, 200.0]);
+/// ```
+pub fn augment(
+    mut s: TrainSample,
+    cfg: &AugmentConfig,
+    backgrounds: Option<&Backgrounds>,
+    seed: u64,
+) -> Result<TrainSample> {
+    if cfg.resize {
+        resize_sample(&mut s, cfg.size)?;
+    }
+    if let (Some(bg), Some(masks)) = (backgrounds, s.masks.as_ref()) {
+        let mut rng = stage_rng(seed, STAGE_BACKGROUND);
+        if rng.next_f64() < cfg.background_prob {
+            let pick = (rng.next_u64() % bg.files().len() as u64) as usize;
+            let back = bg.load(pick)?;
+            replace_background(&mut s.image, masks, &back);
+        }
+    }
+    if let Some(c) = &cfg.color {
+        let mut rng = stage_rng(seed, STAGE_COLOR);
+        color_augment(&mut s.image, c, &mut rng);
+    }
+    let mut rng = stage_rng(seed, STAGE_FLIP);
+    if rng.next_f64() < cfg.flip_prob {
+        flip_sample(&mut s);
+    }
+    Ok(s)
+}
+
+/// mmdet's keep-ratio `Resize`: the image with OpenCV's bilinear resize
+/// (bit-exact, [`imgops::resize_bilinear_u8`]), boxes times the f32 scale
+/// factors `(new_w / w, new_h / h)` and clipped to the new image, masks
+/// nearest-neighbour.
+pub fn resize_sample(s: &mut TrainSample, size: (u32, u32)) -> Result<()> {
+    let (w, h) = (s.image.width() as usize, s.image.height() as usize);
+    if w == 0 || h == 0 {
+        return Err(Error::EmptyImage {
+            width: w as u32,
+            height: h as u32,
+        });
+    }
+    let (nw, nh) = crate::preprocess::rescale_size(w, h, size);
+    if (nw, nh) == (w, h) {
+        return Ok(());
+    }
+    let data = imgops::resize_bilinear_u8(s.image.as_raw(), w, h, 3, nw, nh);
+    s.image = RgbImage::from_raw(nw as u32, nh as u32, data).expect("sized buffer");
+    let (sx, sy) = ((nw as f64 / w as f64) as f32, (nh as f64 / h as f64) as f32);
+    for b in &mut s.boxes {
+        *b = [
+            (b[0] * sx).clamp(0.0, nw as f32),
+            (b[1] * sy).clamp(0.0, nh as f32),
+            (b[2] * sx).clamp(0.0, nw as f32),
+            (b[3] * sy).clamp(0.0, nh as f32),
+        ];
+    }
+    if let Some(masks) = &mut s.masks {
+        for m in masks.iter_mut() {
+            *m = resize_nearest(m, nw, nh);
+        }
+    }
+    Ok(())
+}
+
+/// OpenCV `INTER_NEAREST`: source index ⌊d · src/dst⌋ (in f64), clamped.
+pub fn resize_nearest(m: &GrayImage, nw: usize, nh: usize) -> GrayImage {
+    let (w, h) = (m.width() as usize, m.height() as usize);
+    let map = |n: usize, src: usize| -> Vec<usize> {
+        let inv = 1.0 / (n as f64 / src as f64);
+        (0..n)
+            .map(|d| ((d as f64 * inv).floor() as usize).min(src - 1))
+            .collect()
+    };
+    let (xs, ys) = (map(nw, w), map(nh, h));
+    let src = m.as_raw();
+    let mut out = Vec::with_capacity(nw * nh);
+    for &y in &ys {
+        let row = &src[y * w..(y + 1) * w];
+        out.extend(xs.iter().map(|&x| row[x]));
+    }
+    GrayImage::from_raw(nw as u32, nh as u32, out).expect("sized buffer")
+}
+
+/// The official `RandomBackground`: `back` is resized to the image
+/// (OpenCV bilinear) and replaces every pixel outside the union of the
+/// visible masks; pixels of any mask keep their colour.
+pub fn replace_background(img: &mut RgbImage, masks: &[GrayImage], back: &RgbImage) {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let back = if back.dimensions() == img.dimensions() {
+        back.as_raw().clone()
+    } else {
+        imgops::resize_bilinear_u8(
+            back.as_raw(),
+            back.width() as usize,
+            back.height() as usize,
+            3,
+            w,
+            h,
+        )
+    };
+    let px = img.as_mut();
+    for i in 0..w * h {
+        let fg = masks
+            .iter()
+            .any(|m| m.as_raw().get(i).is_some_and(|&v| v != 0));
+        if !fg {
+            px[i * 3..i * 3 + 3].copy_from_slice(&back[i * 3..i * 3 + 3]);
+        }
+    }
+}
+
+/// mmdet's horizontal `RandomFlip`: the image and masks mirrored, boxes
+/// `x1' = w − x2`, `x2' = w − x1`.
+pub fn flip_sample(s: &mut TrainSample) {
+    let w = s.image.width() as f32;
+    image::imageops::flip_horizontal_in_place(&mut s.image);
+    for b in &mut s.boxes {
+        *b = [w - b[2], b[1], w - b[0], b[3]];
+    }
+    if let Some(masks) = &mut s.masks {
+        for m in masks.iter_mut() {
+            image::imageops::flip_horizontal_in_place(m);
+        }
+    }
+}
+
+/// The CosyPose chain on one image (see [`ColorAug`]).
+pub fn color_augment(img: &mut RgbImage, cfg: &ColorAug, rng: &mut Rng) {
+    // `if random.random() > p: skip`.
+    if rng.next_f64() > cfg.p {
+        return;
+    }
+    if let Some((lo, hi)) = cfg.blur_radius {
+        let k = lo + (rng.next_u64() % (hi.saturating_sub(lo) as u64 + 1)) as u32;
+        pil_gaussian_blur(img, k as f32);
+    }
+    type Op = fn(&mut RgbImage, f32);
+    let ops: [(Option<Enhance>, Op); 4] = [
+        (cfg.sharpness, enhance_sharpness),
+        (cfg.contrast, enhance_contrast),
+        (cfg.brightness, enhance_brightness),
+        (cfg.color, enhance_color),
+    ];
+    for (e, f) in ops {
+        if let Some(e) = e {
+            // `if random.random() <= p: enhance(random.uniform(a, b))`.
+            if rng.next_f64() <= e.p {
+                f(img, uniform(rng, e.range) as f32);
+            }
+        }
+    }
+}
+
+/// Pillow's `Image.blend(degenerate, img, factor)` in f32, truncated and
+/// clipped to 0..=255 (what every `ImageEnhance` does).
+fn blend_into(img: &mut [u8], degenerate: impl Fn(usize) -> u8, factor: f32) {
+    for (i, v) in img.iter_mut().enumerate() {
+        let d = degenerate(i) as f32;
+        let t = d + factor * (*v as f32 - d);
+        *v = if t <= 0.0 {
+            0
+        } else if t >= 255.0 {
+            255
+        } else {
+            t as u8
+        };
+    }
+}
+
+/// Pillow's RGB → L: `(19595 R + 38470 G + 7471 B + 2^15) >> 16`.
+fn luma(p: &[u8]) -> u8 {
+    ((p[0] as u32 * 19595 + p[1] as u32 * 38470 + p[2] as u32 * 7471 + 0x8000) >> 16) as u8
+}
+
+/// `ImageEnhance.Brightness(img).enhance(f)`: blend with black.
+pub fn enhance_brightness(img: &mut RgbImage, f: f32) {
+    blend_into(img.as_mut(), |_| 0, f);
+}
+
+/// `ImageEnhance.Color(img).enhance(f)`: blend with the grey (L) image.
+pub fn enhance_color(img: &mut RgbImage, f: f32) {
+    let grey: Vec<u8> = img.as_raw().chunks_exact(3).map(luma).collect();
+    blend_into(img.as_mut(), |i| grey[i / 3], f);
+}
+
+/// `ImageEnhance.Contrast(img).enhance(f)`: blend with the mean grey level
+/// `int(mean(L) + 0.5)`.
+pub fn enhance_contrast(img: &mut RgbImage, f: f32) {
+    let n = (img.width() as u64 * img.height() as u64).max(1);
+    let sum: u64 = img.as_raw().chunks_exact(3).map(|p| luma(p) as u64).sum();
+    let mean = (sum as f64 / n as f64 + 0.5) as u8;
+    blend_into(img.as_mut(), |_| mean, f);
+}
+
+/// `ImageEnhance.Sharpness(img).enhance(f)`: blend with the image under
+/// Pillow's 3x3 SMOOTH kernel (1 1 1 / 1 5 1 / 1 1 1, ÷13; border pixels
+/// unfiltered).
+pub fn enhance_sharpness(img: &mut RgbImage, f: f32) {
+    let smooth = smooth3x3(img);
+    blend_into(img.as_mut(), |i| smooth[i], f);
+}
+
+fn smooth3x3(img: &RgbImage) -> Vec<u8> {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let src = img.as_raw();
+    let mut out = src.clone();
+    if w < 3 || h < 3 {
+        return out;
+    }
+    let (k1, k5) = (1.0f32 / 13.0, 5.0f32 / 13.0);
+    let kernel = [k1, k1, k1, k1, k5, k1, k1, k1, k1];
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            for c in 0..3 {
+                let at = |yy: usize, xx: usize| src[(yy * w + xx) * 3 + c] as f32;
+                let mut ss = 0.0f32;
+                for (r, yy) in [y + 1, y, y - 1].into_iter().enumerate() {
+                    let k = &kernel[r * 3..r * 3 + 3];
+                    ss += at(yy, x - 1) * k[0] + at(yy, x) * k[1] + at(yy, x + 1) * k[2];
+                }
+                out[(y * w + x) * 3 + c] = if ss <= 0.0 {
+                    0
+                } else if ss >= 255.0 {
+                    255
+                } else {
+                    (ss + 0.5) as u8
+                };
+            }
+        }
+    }
+    out
+}
+
+/// The box radius of Pillow's `GaussianBlur(radius)` for `passes` box
+/// blurs (Gwosdek et al. 2011, "extended box"), in f32 as Pillow computes it.
+pub fn pil_box_radius(radius: f32, passes: u32) -> f32 {
+    let sigma2 = radius * radius / passes as f32;
+    let l_big = ((12.0 * sigma2 + 1.0) as f64).sqrt() as f32;
+    let l = ((l_big - 1.0) / 2.0).floor();
+    let mut a = (2.0 * l + 1.0) * (l * (l + 1.0) - 3.0 * sigma2);
+    a /= 6.0 * (sigma2 - (l + 1.0) * (l + 1.0));
+    l + a
+}
+
+/// `img.filter(ImageFilter.GaussianBlur(radius))`: three horizontal box
+/// blurs of radius [`pil_box_radius`], then three vertical ones; edge
+/// pixels extend.
+pub fn pil_gaussian_blur(img: &mut RgbImage, radius: f32) {
+    let r = pil_box_radius(radius, 3);
+    if r <= 0.0 {
+        return;
+    }
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let px = img.as_mut();
+    let mut line = Vec::new();
+    let mut out = Vec::new();
+    for _ in 0..3 {
+        for y in 0..h {
+            for c in 0..3 {
+                line.clear();
+                line.extend((0..w).map(|x| px[(y * w + x) * 3 + c]));
+                box_blur_line(&line, r, &mut out);
+                for (x, &v) in out.iter().enumerate() {
+                    px[(y * w + x) * 3 + c] = v;
+                }
+            }
+        }
+    }
+    for _ in 0..3 {
+        for x in 0..w {
+            for c in 0..3 {
+                line.clear();
+                line.extend((0..h).map(|y| px[(y * w + x) * 3 + c]));
+                box_blur_line(&line, r, &mut out);
+                for (y, &v) in out.iter().enumerate() {
+                    px[(y * w + x) * 3 + c] = v;
+                }
+            }
+        }
+    }
+}
+
+/// Pillow's `ImagingLineBoxBlur`: the 2⌊r⌋+1 pixels around x weighted
+/// `ww = ⌊2^24 / (2r + 1)⌋`, the two next ones `fw` (the fractional part),
+/// indices clamped to the line, `(sum + 2^23) >> 24`.
+fn box_blur_line(line: &[u8], radius: f32, out: &mut Vec<u8>) {
+    let n = line.len() as i64;
+    let ri = radius as i64;
+    let ww = ((1u32 << 24) as f32 / (radius * 2.0 + 1.0)) as u64;
+    let fw = ((1u64 << 24) - (ri as u64 * 2 + 1) * ww) / 2;
+    let at = |i: i64| line[i.clamp(0, n - 1) as usize] as u64;
+    out.clear();
+    // Running window sum over clamped indices x−ri..=x+ri.
+    let mut acc: u64 = (-ri..=ri).map(|k| at(k - 1)).sum();
+    for x in 0..n {
+        acc = acc + at(x + ri) - at(x - ri - 1);
+        let bulk = acc * ww + (at(x - ri - 1) + at(x + ri + 1)) * fw;
+        out.push(((bulk + (1 << 23)) >> 24) as u8);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn box_blur_keeps_flat_lines_and_matches_direct_sum() {
+        let flat = vec![77u8; 20];
+        let mut out = Vec::new();
+        box_blur_line(&flat, 1.7, &mut out);
+        assert!(out.iter().all(|&v| v == 77), "{out:?}");
+        // Against the direct formula at every position.
+        let line: Vec<u8> = (0..23).map(|i| ((i * 37) % 251) as u8).collect();
+        for r in [0.25f32, 1.0, 2.6, 7.3, 40.0] {
+            box_blur_line(&line, r, &mut out);
+            let ri = r as i64;
+            let ww = ((1u32 << 24) as f32 / (r * 2.0 + 1.0)) as u64;
+            let fw = ((1u64 << 24) - (ri as u64 * 2 + 1) * ww) / 2;
+            let at = |i: i64| line[i.clamp(0, 22) as usize] as u64;
+            for x in 0..23i64 {
+                let s: u64 = (x - ri..=x + ri).map(at).sum();
+                let b = s * ww + (at(x - ri - 1) + at(x + ri + 1)) * fw;
+                assert_eq!(out[x as usize] as u64, (b + (1 << 23)) >> 24, "r {r} x {x}");
+            }
+        }
+    }
+
+    #[test]
+    fn gaussian_radius_rule() {
+        // radius 1, 3 passes: σ² = 1/3, L = √5, l = 0, a = 0.25.
+        assert!((pil_box_radius(1.0, 3) - 0.25).abs() < 1e-6);
+        assert!(pil_box_radius(3.0, 3) > pil_box_radius(2.0, 3));
+    }
+
+    #[test]
+    fn enhance_factors() {
+        let mut img = RgbImage::from_fn(5, 4, |x, y| image::Rgb([x as u8 * 40, y as u8 * 50, 100]));
+        let orig = img.clone();
+        for f in [
+            enhance_brightness,
+            enhance_color,
+            enhance_contrast,
+            enhance_sharpness,
+        ] {
+            // Factor 1 is the identity.
+            let mut c = orig.clone();
+            f(&mut c, 1.0);
+            assert_eq!(c, orig);
+        }
+        enhance_brightness(&mut img, 0.0);
+        assert!(img.as_raw().iter().all(|&v| v == 0));
+        let mut c = orig.clone();
+        enhance_color(&mut c, 0.0);
+        assert!(c.pixels().all(|p| p[0] == p[1] && p[1] == p[2]));
+        let mut c = orig.clone();
+        enhance_contrast(&mut c, 0.0);
+        let first = c.as_raw()[0];
+        assert!(c.as_raw().iter().all(|&v| v == first));
+        let mut c = orig.clone();
+        enhance_brightness(&mut c, 6.0);
+        assert_eq!(c.get_pixel(4, 3).0, [255, 255, 255]);
+        assert_eq!(c.get_pixel(1, 0).0, [240, 0, 255]);
+    }
+}
