@@ -400,8 +400,9 @@ pub fn enhance_contrast(img: &mut RgbImage, f: f32) {
 }
 
 /// `ImageEnhance.Sharpness(img).enhance(f)`: blend with the image under
-/// Pillow's 3x3 SMOOTH kernel (1 1 1 / 1 5 1 / 1 1 1, ÷13; border pixels
-/// unfiltered).
+/// Pillow's 3x3 SMOOTH kernel (1 1 1 / 1 5 1 / 1 1 1, ÷13 in f32, rows
+/// summed below-centre-above onto a 0.5 rounding offset and truncated;
+/// border pixels unfiltered).
 pub fn enhance_sharpness(img: &mut RgbImage, f: f32) {
     let smooth = smooth3x3(img);
     blend_into(img.as_mut(), |i| smooth[i], f);
@@ -420,7 +421,7 @@ fn smooth3x3(img: &RgbImage) -> Vec<u8> {
         for x in 1..w - 1 {
             for c in 0..3 {
                 let at = |yy: usize, xx: usize| src[(yy * w + xx) * 3 + c] as f32;
-                let mut ss = 0.0f32;
+                let mut ss = 0.5f32;
                 for (r, yy) in [y + 1, y, y - 1].into_iter().enumerate() {
                     let k = &kernel[r * 3..r * 3 + 3];
                     ss += at(yy, x - 1) * k[0] + at(yy, x) * k[1] + at(yy, x + 1) * k[2];
@@ -430,7 +431,7 @@ fn smooth3x3(img: &RgbImage) -> Vec<u8> {
                 } else if ss >= 255.0 {
                     255
                 } else {
-                    (ss + 0.5) as u8
+                    ss as u8
                 };
             }
         }
@@ -439,11 +440,12 @@ fn smooth3x3(img: &RgbImage) -> Vec<u8> {
 }
 
 /// The box radius of Pillow's `GaussianBlur(radius)` for `passes` box
-/// blurs (Gwosdek et al. 2011, "extended box"), in f32 as Pillow computes it.
+/// blurs (Gwosdek et al. 2011, "extended box"), with Pillow's mix of f32
+/// variables and f64 intermediate expressions.
 pub fn pil_box_radius(radius: f32, passes: u32) -> f32 {
     let sigma2 = radius * radius / passes as f32;
-    let l_big = ((12.0 * sigma2 + 1.0) as f64).sqrt() as f32;
-    let l = ((l_big - 1.0) / 2.0).floor();
+    let l_big = (12.0 * sigma2 as f64 + 1.0).sqrt() as f32;
+    let l = ((l_big as f64 - 1.0) / 2.0).floor() as f32;
     let mut a = (2.0 * l + 1.0) * (l * (l + 1.0) - 3.0 * sigma2);
     a /= 6.0 * (sigma2 - (l + 1.0) * (l + 1.0));
     l + a
@@ -451,7 +453,8 @@ pub fn pil_box_radius(radius: f32, passes: u32) -> f32 {
 
 /// `img.filter(ImageFilter.GaussianBlur(radius))`: three horizontal box
 /// blurs of radius [`pil_box_radius`], then three vertical ones; edge
-/// pixels extend.
+/// pixels extend. Runs per channel on planes, vertical passes on the
+/// transposed plane (as Pillow does), so every pass reads contiguous lines.
 pub fn pil_gaussian_blur(img: &mut RgbImage, radius: f32) {
     let r = pil_box_radius(radius, 3);
     if r <= 0.0 {
@@ -459,50 +462,70 @@ pub fn pil_gaussian_blur(img: &mut RgbImage, radius: f32) {
     }
     let (w, h) = (img.width() as usize, img.height() as usize);
     let px = img.as_mut();
-    let mut line = Vec::new();
-    let mut out = Vec::new();
-    for _ in 0..3 {
-        for y in 0..h {
-            for c in 0..3 {
-                line.clear();
-                line.extend((0..w).map(|x| px[(y * w + x) * 3 + c]));
-                box_blur_line(&line, r, &mut out);
-                for (x, &v) in out.iter().enumerate() {
-                    px[(y * w + x) * 3 + c] = v;
-                }
-            }
+    let mut plane = vec![0u8; w * h];
+    let mut t = vec![0u8; w * h];
+    let mut scratch = Vec::new();
+    for c in 0..3 {
+        for (p, v) in plane.iter_mut().zip(px.iter().skip(c).step_by(3)) {
+            *p = *v;
+        }
+        for _ in 0..3 {
+            plane
+                .chunks_exact_mut(w)
+                .for_each(|l| box_blur_line(l, r, &mut scratch));
+        }
+        transpose(&plane, w, h, &mut t);
+        for _ in 0..3 {
+            t.chunks_exact_mut(h)
+                .for_each(|l| box_blur_line(l, r, &mut scratch));
+        }
+        transpose(&t, h, w, &mut plane);
+        for (v, p) in px.iter_mut().skip(c).step_by(3).zip(&plane) {
+            *v = *p;
         }
     }
-    for _ in 0..3 {
-        for x in 0..w {
-            for c in 0..3 {
-                line.clear();
-                line.extend((0..h).map(|y| px[(y * w + x) * 3 + c]));
-                box_blur_line(&line, r, &mut out);
-                for (y, &v) in out.iter().enumerate() {
-                    px[(y * w + x) * 3 + c] = v;
+}
+
+/// `src` is `h` rows of `w`; `dst` becomes `w` rows of `h`.
+fn transpose(src: &[u8], w: usize, h: usize, dst: &mut [u8]) {
+    const B: usize = 32;
+    for y0 in (0..h).step_by(B) {
+        for x0 in (0..w).step_by(B) {
+            for y in y0..(y0 + B).min(h) {
+                for x in x0..(x0 + B).min(w) {
+                    dst[x * h + y] = src[y * w + x];
                 }
             }
         }
     }
 }
 
-/// Pillow's `ImagingLineBoxBlur`: the 2⌊r⌋+1 pixels around x weighted
-/// `ww = ⌊2^24 / (2r + 1)⌋`, the two next ones `fw` (the fractional part),
-/// indices clamped to the line, `(sum + 2^23) >> 24`.
-fn box_blur_line(line: &[u8], radius: f32, out: &mut Vec<u8>) {
-    let n = line.len() as i64;
-    let ri = radius as i64;
-    let ww = ((1u32 << 24) as f32 / (radius * 2.0 + 1.0)) as u64;
-    let fw = ((1u64 << 24) - (ri as u64 * 2 + 1) * ww) / 2;
-    let at = |i: i64| line[i.clamp(0, n - 1) as usize] as u64;
-    out.clear();
-    // Running window sum over clamped indices x−ri..=x+ri.
-    let mut acc: u64 = (-ri..=ri).map(|k| at(k - 1)).sum();
-    for x in 0..n {
-        acc = acc + at(x + ri) - at(x - ri - 1);
-        let bulk = acc * ww + (at(x - ri - 1) + at(x + ri + 1)) * fw;
-        out.push(((bulk + (1 << 23)) >> 24) as u8);
+/// Pillow's `ImagingLineBoxBlur8`, in place: the 2⌊r⌋+1 pixels around x
+/// weighted `ww = ⌊2^24 / (2r + 1)⌋`, the two next ones `fw` (the
+/// fractional part), indices clamped to the line, `(sum + 2^23) >> 24`.
+fn box_blur_line(line: &mut [u8], radius: f32, pad: &mut Vec<u32>) {
+    let n = line.len();
+    if n == 0 {
+        return;
+    }
+    let ri = radius as usize;
+    let ww = ((1u32 << 24) as f32 / (radius * 2.0 + 1.0)) as u32;
+    let fw = ((1u32 << 24) - (ri as u32 * 2 + 1) * ww) / 2;
+    // The line with ri + 1 copies of each end pixel on either side: padded
+    // index i + ri + 1 is the clamped source index i.
+    let e = ri + 1;
+    pad.clear();
+    pad.resize(e, line[0] as u32);
+    pad.extend(line.iter().map(|&v| v as u32));
+    pad.resize(n + 2 * e, line[n - 1] as u32);
+    // Window sum for x = −1: source −1−ri ..= −1+ri.
+    let mut acc: u32 = pad[0..2 * ri + 1].iter().sum();
+    for (x, out) in line.iter_mut().enumerate() {
+        // Padded indices of x−ri−1, x+ri, x+ri+1.
+        let (far_l, add, far_r) = (x, x + 2 * ri + 1, x + 2 * ri + 2);
+        acc = acc + pad[add] - pad[far_l];
+        let bulk = acc * ww + (pad[far_l] + pad[far_r]) * fw;
+        *out = ((bulk + (1 << 23)) >> 24) as u8;
     }
 }
 
@@ -512,14 +535,15 @@ mod tests {
 
     #[test]
     fn box_blur_keeps_flat_lines_and_matches_direct_sum() {
-        let flat = vec![77u8; 20];
-        let mut out = Vec::new();
-        box_blur_line(&flat, 1.7, &mut out);
-        assert!(out.iter().all(|&v| v == 77), "{out:?}");
+        let mut flat = vec![77u8; 20];
+        let mut pad = Vec::new();
+        box_blur_line(&mut flat, 1.7, &mut pad);
+        assert!(flat.iter().all(|&v| v == 77), "{flat:?}");
         // Against the direct formula at every position.
         let line: Vec<u8> = (0..23).map(|i| ((i * 37) % 251) as u8).collect();
         for r in [0.25f32, 1.0, 2.6, 7.3, 40.0] {
-            box_blur_line(&line, r, &mut out);
+            let mut out = line.clone();
+            box_blur_line(&mut out, r, &mut pad);
             let ri = r as i64;
             let ww = ((1u32 << 24) as f32 / (r * 2.0 + 1.0)) as u64;
             let fw = ((1u64 << 24) - (ri as u64 * 2 + 1) * ww) / 2;
