@@ -485,7 +485,7 @@ fn avx512_kernel_equals_scalar_on_random_crops() {
     }
 }
 
-/// The AVX2 wavefront (12-row bands of 4-lane vectors) and the scalar
+/// The AVX2 wavefront (8-row bands of 4-lane vectors) and the scalar
 /// passes agree bit for bit: sizes around the band height and the vector
 /// width, 1-row and 1-column strips, tiny and odd crops, 60 random sizes,
 /// the large-crop distance rule, other pass counts and seed spacings, and
@@ -504,7 +504,7 @@ fn avx2_kernel_equals_scalar_on_random_crops() {
     let mut rng = Rng::new(77);
     let mut sizes: Vec<(usize, usize)> = vec![(1, 1), (1, 2), (2, 1), (2, 2), (3, 3), (1, 5)];
     sizes.extend([(1, 513), (513, 1), (1, 4), (4, 1), (5, 1)]);
-    for h in [3, 4, 5, 11, 12, 13, 23, 24, 25, 36, 37] {
+    for h in [3, 4, 5, 7, 8, 9, 11, 12, 13, 15, 16, 17, 23, 24, 25] {
         for w in [1, 2, 3, 7, 12, 13] {
             sizes.push((h, w));
         }

@@ -302,19 +302,13 @@ impl BopTrainSet {
                 Err(e) => return Err(e),
             };
             stats.scenes += 1;
-            let info_path = scene.dir.join("scene_gt_info.json");
-            let gt_path = scene.dir.join("scene_gt.json");
             for (&im, insts) in &scene.gt {
                 match index_image(&scene, im, insts, &classes, &cfg, &mut stats) {
                     Ok(Some(item)) => items.push(item),
                     Ok(None) => {}
-                    Err(msg) => {
+                    Err((file, msg)) => {
                         let e = Error::TrainData {
-                            path: if msg.starts_with("object") {
-                                gt_path.clone()
-                            } else {
-                                info_path.clone()
-                            },
+                            path: scene.dir.join(file),
                             msg: format!("image {im}: {msg}"),
                         };
                         if cfg.skip_bad {
@@ -419,7 +413,8 @@ impl BopTrainSet {
     }
 }
 
-/// The kept instances of one image; `Err(message)` for unusable data.
+/// The kept instances of one image; `Err((annotation file, message))` for
+/// unusable data.
 fn index_image(
     scene: &BopScene,
     im: u32,
@@ -427,7 +422,9 @@ fn index_image(
     classes: &Classes,
     cfg: &TrainDataConfig,
     stats: &mut IndexStats,
-) -> std::result::Result<Option<Item>, String> {
+) -> std::result::Result<Option<Item>, (&'static str, String)> {
+    const GT: &str = "scene_gt.json";
+    const INFO: &str = "scene_gt_info.json";
     let mut kept = Vec::new();
     for (gt, inst) in insts.iter().enumerate() {
         if inst.visib_fract.is_some_and(|v| v < cfg.min_visib_frac) {
@@ -441,18 +438,21 @@ fn index_image(
                     continue;
                 }
                 UnknownObjects::Error => {
-                    return Err(format!(
-                        "object {} of instance {gt} is not among the classes",
-                        inst.obj_id
+                    return Err((
+                        GT,
+                        format!(
+                            "object {} of instance {gt} is not among the classes",
+                            inst.obj_id
+                        ),
                     ))
                 }
             }
         };
         let b = inst
             .bbox_obj
-            .ok_or_else(|| format!("instance {gt} has no bbox_obj"))?;
+            .ok_or_else(|| (INFO, format!("instance {gt} has no bbox_obj")))?;
         if !b.iter().all(|v| v.is_finite()) {
-            return Err(format!("instance {gt}: bbox_obj {b:?} is not finite"));
+            return Err((INFO, format!("instance {gt}: bbox_obj {b:?} is not finite")));
         }
         if b[2] < 1.0 || b[3] < 1.0 {
             stats.empty_boxes += 1;
@@ -470,7 +470,10 @@ fn index_image(
             stats.empty_images += 1;
             return Ok(None);
         }
-        return Err("no usable ground truth (every instance was filtered out)".into());
+        return Err((
+            INFO,
+            "no usable ground truth (every instance was filtered out)".into(),
+        ));
     }
     Ok(Some(Item {
         scene: scene.scene_id,

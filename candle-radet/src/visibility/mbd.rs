@@ -11,7 +11,7 @@
 //!
 //! Three kernels, chosen at run time ([`MbdKernel`]): an AVX-512 skewed
 //! wavefront that relaxes 16 rows at once (structure-of-arrays planes, see
-//! `wave`), the same wavefront on AVX2 + FMA (12 rows, 4 f64 lanes a vector,
+//! `wave`), the same wavefront on AVX2 + FMA (8 rows, 4 f64 lanes a vector,
 //! see `wave2`), and scalar passes (one 16-byte cell per pixel, four rows
 //! interleaved) for other CPUs. All give the official maps bit for bit.
 
@@ -84,7 +84,7 @@ pub enum MbdKernel {
     /// The AVX-512 wavefront (16 rows at once); solving fails where the CPU
     /// lacks AVX-512F/BW or a side is 2^26 or more.
     Avx512,
-    /// The AVX2 + FMA wavefront (12 rows at once); solving fails where the
+    /// The AVX2 + FMA wavefront (8 rows at once); solving fails where the
     /// CPU lacks AVX2/FMA or a side is 2^26 or more.
     Avx2,
 }
@@ -1014,9 +1014,11 @@ mod wave {
 mod wave2 {
     use std::arch::x86_64::*;
 
-    /// Vectors per band: four independent chains hide the ~30-cycle latency
-    /// of a relaxation; more would spill the 16 ymm registers.
-    const G: usize = 3;
+    /// Vectors per band. Each slot's relaxation is a ~30-cycle chain; two
+    /// independent vectors (and the two neighbours' costs, which do not
+    /// depend on each other) fill the pipes. 3 and 4 vectors measured no
+    /// faster on Zen 3 (the 16 ymm registers spill) and pad more rows.
+    const G: usize = 2;
     /// Rows per band.
     const R: usize = 4 * G;
     /// Largest side the f64 distance term is exact for (|dx|² + |dy|² < 2^53).
