@@ -730,3 +730,29 @@ fn skip_mode_counts() {
     assert!(e.contains("every one of the 2 samples failed"), "{e}");
     assert!(l.next().is_none());
 }
+
+/// A source whose sample 1 panics.
+struct Panicky;
+
+impl SampleSource for Panicky {
+    fn len(&self) -> usize {
+        3
+    }
+    fn sample(&self, index: usize, _seed: u64) -> candle_radet::Result<TrainSample> {
+        assert_ne!(index, 1, "sample 1 is broken");
+        Ok(sample_with(8, 8))
+    }
+    fn categories(&self) -> Vec<(u32, String)> {
+        vec![(1, "a".into())]
+    }
+}
+
+#[test]
+fn a_panicking_sample_is_an_error_not_the_end() {
+    let mut l = Loader::new(Arc::new(Panicky), 3, 0, 0, 2).unwrap();
+    let e = l.next().unwrap().unwrap_err().to_string();
+    assert!(e.contains("batch 0 panicked"), "{e}");
+    assert!(l.next().is_none());
+    // Bad arguments.
+    assert!(Loader::new(Arc::new(Panicky), 0, 0, 0, 1).is_err());
+}

@@ -642,10 +642,25 @@ impl Iterator for Loader {
 
     /// The next batch; `None` after an error has been returned.
     fn next(&mut self) -> Option<Self::Item> {
-        let (iter, r) = self.rx.as_ref()?.recv().ok()?;
-        debug_assert_eq!(iter, self.next_iter);
-        self.next_iter = iter + 1;
-        Some(r)
+        match self.rx.as_ref()?.recv() {
+            Ok((iter, r)) => {
+                debug_assert_eq!(iter, self.next_iter);
+                self.next_iter = iter + 1;
+                Some(r)
+            }
+            Err(_) => {
+                // The producer ended: after an error it yielded, or by a
+                // panic in a sample, which must not look like the end.
+                self.rx = None;
+                let panicked = self.handle.take().is_some_and(|h| h.join().is_err());
+                panicked.then(|| {
+                    Err(Error::Loader(format!(
+                        "preparing batch {} panicked",
+                        self.next_iter
+                    )))
+                })
+            }
+        }
     }
 }
 
