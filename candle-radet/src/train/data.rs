@@ -230,6 +230,7 @@ struct Item {
 /// ```no_run
 /// use std::sync::Arc;
 /// use candle_radet::train::data::{BopTrainSet, Classes, Loader, TrainDataConfig};
+/// use candle_radet::train::SampleSource;
 /// let cfg = TrainDataConfig {
 ///     classes: Some(Classes::preset("lmo")?),
 ///     background_dir: Some("data/coco/train2017".into()),
