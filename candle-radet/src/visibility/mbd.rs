@@ -1009,7 +1009,7 @@ mod wave {
 /// last (first) lane of the vector above (below) shifted in, which AVX2 does
 /// with a 128-bit lane permute and an in-lane shuffle. AVX2 has no mask
 /// registers: "take" is an all-ones/all-zeros f64 lane mask and updates are
-/// blends.
+/// blends, and every vector is stored back.
 #[cfg(target_arch = "x86_64")]
 mod wave2 {
     use std::arch::x86_64::*;
@@ -1207,15 +1207,14 @@ mod wave2 {
 
     #[target_feature(enable = "avx2,fma")]
     #[inline]
-    unsafe fn store(p: &Planes, v: usize, c: &St, changed: __m256d) {
-        // Skip unchanged vectors: after the first pass most do not change,
-        // and their cache lines then stay clean (no write-back).
-        if _mm256_movemask_pd(changed) != 0 {
-            _mm256_store_pd(p.d.add(v * 4), c.d);
-            _mm256_store_pd(p.sy.add(v * 4), c.sy);
-            _mm256_store_pd(p.sx.add(v * 4), c.sx);
-            _mm256_store_pd(p.aux.add(v * 4), c.aux);
-        }
+    unsafe fn store(p: &Planes, v: usize, c: &St) {
+        // Unconditional: skipping unchanged vectors on a movemask branch
+        // (mispredicted where many pixels still change) and `vmaskmovpd`
+        // both measured slower on Zen 3.
+        _mm256_store_pd(p.d.add(v * 4), c.d);
+        _mm256_store_pd(p.sy.add(v * 4), c.sy);
+        _mm256_store_pd(p.sx.add(v * 4), c.sx);
+        _mm256_store_pd(p.aux.add(v * 4), c.aux);
     }
 
     /// `[b3, a0, a1, a2]`: the cells one row up of `a`'s rows, `b` being
@@ -1255,18 +1254,10 @@ mod wave2 {
     }
 
     /// The official relaxation of the cells `c` from their neighbours `n`,
-    /// lane by lane (see `wave::relax`). Returns the lanes that took it, as
-    /// an all-ones/all-zeros mask.
+    /// lane by lane (see `wave::relax`).
     #[target_feature(enable = "avx2,fma")]
     #[inline]
-    unsafe fn relax(
-        c: &mut St,
-        n: &St,
-        pix: __m256i,
-        x: __m256d,
-        y: __m256d,
-        f: __m256d,
-    ) -> __m256d {
+    unsafe fn relax(c: &mut St, n: &St, pix: __m256i, x: __m256d, y: __m256d, f: __m256d) {
         // Bytes 0-2 hi, 3-5 255−lo: one unsigned max updates both bounds.
         let v = _mm256_max_epu8(_mm256_castpd_si256(n.aux), pix);
         let lo = _mm256_xor_si256(_mm256_srli_epi64::<24>(v), _mm256_set1_epi64x(0xFF_FFFF));
@@ -1299,7 +1290,6 @@ mod wave2 {
         c.sy = _mm256_blendv_pd(c.sy, n.sy, take);
         c.sx = _mm256_blendv_pd(c.sx, n.sx, take);
         c.aux = _mm256_blendv_pd(c.aux, _mm256_castsi256_pd(v), take);
-        take
     }
 
     /// Lane r of vector g holds row 4g + r: its offset in the band.
@@ -1340,9 +1330,9 @@ mod wave2 {
                 let up = shift_up(&prev[g], if g == 0 { &above } else { &prev[g - 1] });
                 let mut c = load(&p, cur + g);
                 let px = _mm256_load_si256(p.pix.add(cur + g));
-                let k1 = relax(&mut c, &up, px, xv[g], yv[g], f);
-                let k2 = relax(&mut c, &prev[g], px, xv[g], yv[g], f);
-                store(&p, cur + g, &c, _mm256_or_pd(k1, k2));
+                relax(&mut c, &up, px, xv[g], yv[g], f);
+                relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                store(&p, cur + g, &c);
                 next[g] = c;
                 xv[g] = _mm256_add_pd(xv[g], one);
             }
@@ -1381,9 +1371,9 @@ mod wave2 {
                 let down = shift_down(if g == G - 1 { &below } else { &prev[g + 1] }, &prev[g]);
                 let mut c = load(&p, cur + g);
                 let px = _mm256_load_si256(p.pix.add(cur + g));
-                let k1 = relax(&mut c, &down, px, xv[g], yv[g], f);
-                let k2 = relax(&mut c, &prev[g], px, xv[g], yv[g], f);
-                store(&p, cur + g, &c, _mm256_or_pd(k1, k2));
+                relax(&mut c, &down, px, xv[g], yv[g], f);
+                relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                store(&p, cur + g, &c);
                 next[g] = c;
                 xv[g] = _mm256_sub_pd(xv[g], one);
             }
