@@ -189,6 +189,15 @@ pub enum Error {
     /// The output dataset cannot be written as asked.
     #[error("{path}: {reason}")]
     SynthOutput { path: PathBuf, reason: String },
+
+    // --- training data ---------------------------------------------------
+    /// A training image, mask or annotation that cannot be used (names the file).
+    #[error("{path}: {msg}")]
+    TrainData { path: PathBuf, msg: String },
+
+    /// The training data loader stopped or could not start.
+    #[error("training data loader: {0}")]
+    Loader(String),
 }
 
 /// `Result` with [`Error`].
