@@ -133,6 +133,19 @@ pub enum Error {
     /// Inconsistent sampler inputs (levels, ranges, map count).
     #[error("assign: {0}")]
     Assign(String),
+
+    /// A training input or state that does not fit (shapes, counts, files).
+    #[error("train: {0}")]
+    Train(String),
+
+    /// The loss stopped being finite: training cannot continue from here.
+    #[error("iteration {iter}: non-finite loss (loss_cls {cls}, loss_bbox {bbox}, loss_iou {iou})")]
+    NonFiniteLoss {
+        iter: u64,
+        cls: f32,
+        bbox: f32,
+        iou: f32,
+    },
     // --- BOP / evaluation -----------------------------------------------
     /// A JSON file (ground truth, detections, BOP annotations) that does not parse.
     #[error("{path}: invalid JSON: {source}")]

@@ -5,6 +5,11 @@
 //! [`crate::assign`] → per-cell targets → the network in training mode →
 //! losses → backward → AdamW.
 
+pub mod losses;
+pub mod net;
+pub mod optim;
+pub mod targets;
+
 /// One augmented training image and its ground truth, ready for the sampler.
 ///
 /// Produced by the data pipeline, consumed by the training step; the two
