@@ -326,6 +326,70 @@ pub fn visibility_sampling(
     })
 }
 
+/// A visible mask as a visibility map (the released configs'
+/// `GenerateDistanceMap(with_gt_mask=True)`): 1 where visible, 0 elsewhere.
+///
+/// The official loader reads a BOP `mask_visib` PNG as `(png / 255)` cast to
+/// `uint8` (255 → 1, anything else → 0) and hands those 0/1 masks to the
+/// sampler unchanged, which clips cell values at [`EPS`]: a box whose mask
+/// misses every candidate cell still draws its `k` positives, uniformly.
+/// Here any non-zero value is visible (the [`crate::train::TrainSample`]
+/// contract), the same for 0/255 and 0/1 masks.
+///
+/// ```
+/// assert_eq!(candle_radet::assign::mask_visibility(&[0, 255, 1, 0]), vec![0.0, 1.0, 1.0, 0.0]);
+/// ```
+pub fn mask_visibility(mask: &[u8]) -> Vec<f32> {
+    mask.iter()
+        .map(|&v| if v != 0 { 1.0 } else { 0.0 })
+        .collect()
+}
+
+/// [`visibility_sampling`] with each box's visible mask (`img_h`x`img_w`,
+/// row-major, non-zero = visible) as its visibility map.
+///
+/// ```
+/// use candle_radet::assign::{mask_sampling, AssignConfig, Grid, Rng};
+/// let (h, w) = (64, 64);
+/// let cfg = AssignConfig::default();
+/// let grid = Grid::new(h, w, &cfg.strides).unwrap();
+/// // Only the left half of the box is visible: positives land there.
+/// let mask: Vec<u8> = (0..h * w).map(|i| if i % w < 32 { 255 } else { 0 }).collect();
+/// let a = mask_sampling(&grid, &[[4.0, 4.0, 60.0, 60.0]], &[&mask[..]], h, w, &cfg, &mut Rng::new(0)).unwrap();
+/// assert!(a.positives_of(0).iter().all(|&i| grid.points[i][0] < 32.0));
+/// ```
+pub fn mask_sampling(
+    grid: &Grid,
+    boxes: &[[f32; 4]],
+    masks: &[&[u8]],
+    img_h: usize,
+    img_w: usize,
+    cfg: &AssignConfig,
+    rng: &mut Rng,
+) -> Result<Assignment> {
+    if masks.len() != boxes.len() {
+        return Err(Error::Assign(format!(
+            "{} boxes but {} masks",
+            boxes.len(),
+            masks.len()
+        )));
+    }
+    for (index, m) in masks.iter().enumerate() {
+        if m.len() != img_h * img_w {
+            return Err(Error::MaskSize {
+                index,
+                what: "mask",
+                got: format!("{} values", m.len()),
+                img_w,
+                img_h,
+            });
+        }
+    }
+    let maps: Vec<Vec<f32>> = masks.iter().map(|m| mask_visibility(m)).collect();
+    let refs: Vec<&[f32]> = maps.iter().map(|m| &m[..]).collect();
+    visibility_sampling(grid, boxes, &refs, img_h, img_w, cfg, rng)
+}
+
 fn check_grid(grid: &Grid, cfg: &AssignConfig) -> Result<()> {
     if grid.points.len() != grid.level.len() {
         return Err(Error::Assign(format!(

@@ -139,7 +139,9 @@ pub enum Error {
     Train(String),
 
     /// The loss stopped being finite: training cannot continue from here.
-    #[error("iteration {iter}: non-finite loss (loss_cls {cls}, loss_bbox {bbox}, loss_iou {iou})")]
+    #[error(
+        "iteration {iter}: non-finite loss (loss_cls {cls}, loss_bbox {bbox}, loss_iou {iou})"
+    )]
     NonFiniteLoss {
         iter: u64,
         cls: f32,

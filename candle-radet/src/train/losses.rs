@@ -161,12 +161,7 @@ pub fn tblr_decode_tensor(tblr: &Tensor, anchors: &[[f32; 4]], normalizer: f64) 
     let left = part(2)?.mul(&w)?;
     let right = part(3)?.mul(&w)?;
     Tensor::cat(
-        &[
-            (&cx - left)?,
-            (&cy - top)?,
-            (&cx + right)?,
-            (&cy + bottom)?,
-        ],
+        &[(&cx - left)?, (&cy - top)?, (&cx + right)?, (&cy + bottom)?],
         1,
     )
 }
@@ -270,10 +265,7 @@ pub fn radet_losses(
         .maximum(&(iou_t.ones_like()? * IOU_WEIGHT_EPS)?)?
         .mul(&pw)?;
     let w_sum = w.sum_all()?;
-    let loss_bbox = ((giou.affine(-1.0, 1.0)? * &w)?
-        .sum_all()?
-        .div(&w_sum)?
-        * cfg.bbox_weight)?;
+    let loss_bbox = ((giou.affine(-1.0, 1.0)? * &w)?.sum_all()?.div(&w_sum)? * cfg.bbox_weight)?;
     let iou_pred = flat_iou.index_select(&idx, 0)?.squeeze(1)?;
     let loss_iou = ((bce_with_logits(&iou_pred, &iou_t)? * &pw)?.sum_all()? / num_pos as f64)?;
     let loss_iou = (loss_iou * cfg.iou_weight)?;
@@ -330,7 +322,10 @@ mod tests {
             let num = (fp - fm) / (2.0 * h);
             worst = worst.max((num - got[i]).abs() / gmax);
         }
-        assert!(worst < 1e-6, "{name}: worst relative gradient error {worst}");
+        assert!(
+            worst < 1e-6,
+            "{name}: worst relative gradient error {worst}"
+        );
         Ok(())
     }
 
@@ -479,7 +474,10 @@ mod tests {
         let (cl, rg, io) = split(v.as_tensor())?;
         let l = radet_losses(&cl, &rg, &io, &t, &cfg)?;
         let (b, i) = (l.bbox.to_scalar::<f64>()?, l.iou.to_scalar::<f64>()?);
-        assert!(b.is_finite() && b > 0.0 && i.is_finite() && i > 0.0, "{b} {i}");
+        assert!(
+            b.is_finite() && b > 0.0 && i.is_finite() && i > 0.0,
+            "{b} {i}"
+        );
         let g = l.total()?.backward()?;
         let gv: Vec<f64> = g.get(v.as_tensor()).expect("grad").to_vec1()?;
         assert!(gv.iter().all(|v| v.is_finite()));

@@ -8,6 +8,7 @@
 pub mod losses;
 pub mod net;
 pub mod optim;
+pub mod prep;
 pub mod targets;
 
 /// One augmented training image and its ground truth, ready for the sampler.

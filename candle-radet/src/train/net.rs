@@ -87,6 +87,7 @@ pub struct TrainNet {
     order: Vec<(String, Vec<usize>)>,
     vars: HashMap<String, Var>,
     device: Device,
+    dtype: DType,
 }
 
 impl std::fmt::Debug for TrainNet {
@@ -110,6 +111,18 @@ impl TrainNet {
         opts: NetOptions,
         device: &Device,
     ) -> Result<Self> {
+        Self::from_tensors_as(cfg, tensors, opts, device, DType::F32)
+    }
+
+    /// [`Self::from_tensors`] holding every tensor as `dtype` (f64 for
+    /// precision checks; training runs f32).
+    pub fn from_tensors_as(
+        cfg: &Config,
+        tensors: &HashMap<String, Tensor>,
+        opts: NetOptions,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self> {
         cfg.validate()?;
         let order = expected_tensors(cfg)?;
         let varmap = VarMap::new();
@@ -124,7 +137,7 @@ impl TrainNet {
                     t.dims()
                 )));
             }
-            let v = Var::from_tensor(&t.to_dtype(DType::F32)?.to_device(device)?)?;
+            let v = Var::from_tensor(&t.to_dtype(dtype)?.to_device(device)?)?;
             vars.insert(name.clone(), v.clone());
             varmap
                 .data()
@@ -139,7 +152,14 @@ impl TrainNet {
             order,
             vars,
             device: device.clone(),
+            dtype,
         })
+    }
+
+    /// A copy of this network holding its tensors as `dtype`.
+    pub fn with_dtype(&self, dtype: DType) -> Result<Self> {
+        let t: HashMap<String, Tensor> = self.tensors()?.into_iter().collect();
+        Self::from_tensors_as(&self.cfg, &t, self.opts.clone(), &self.device, dtype)
     }
 
     /// From a converted `.safetensors` (its config from the metadata).
@@ -291,7 +311,7 @@ impl TrainNet {
         let bb = &self.cfg.backbone;
         let blocks = bb.stage_blocks()?;
         let mut x = conv(x, &self.p("backbone.conv1.weight")?, None, 2, 3)?;
-        x = self.bn(&x, "backbone.bn1", train)?.relu()?;
+        x = relu(&self.bn(&x, "backbone.bn1", train)?)?;
         x = max_pool_3x3_s2(&x)?;
         let mut outs = Vec::with_capacity(4);
         for (i, &n) in blocks.iter().enumerate() {
@@ -309,11 +329,11 @@ impl TrainNet {
         let w = |s: &str| self.p(&format!("{pre}.{s}.weight"));
         let bn = |t: &Tensor, s: &str| self.bn(t, &format!("{pre}.{s}"), train);
         let y = if self.cfg.backbone.bottleneck() {
-            let y = bn(&conv(x, &w("conv1")?, None, 1, 0)?, "bn1")?.relu()?;
-            let y = bn(&conv(&y, &w("conv2")?, None, stride, 1)?, "bn2")?.relu()?;
+            let y = relu(&bn(&conv(x, &w("conv1")?, None, 1, 0)?, "bn1")?)?;
+            let y = relu(&bn(&conv(&y, &w("conv2")?, None, stride, 1)?, "bn2")?)?;
             bn(&conv(&y, &w("conv3")?, None, 1, 0)?, "bn3")?
         } else {
-            let y = bn(&conv(x, &w("conv1")?, None, stride, 1)?, "bn1")?.relu()?;
+            let y = relu(&bn(&conv(x, &w("conv1")?, None, stride, 1)?, "bn1")?)?;
             bn(&conv(&y, &w("conv2")?, None, 1, 1)?, "bn2")?
         };
         let ds = format!("{pre}.downsample.0.weight");
@@ -323,7 +343,7 @@ impl TrainNet {
         } else {
             x.clone()
         };
-        (y + short)?.relu().map_err(Into::into)
+        relu(&(y + short)?).map_err(Into::into)
     }
 
     fn bn(&self, x: &Tensor, pre: &str, train: bool) -> Result<Tensor> {
@@ -432,13 +452,12 @@ impl TrainNet {
                 for i in 0..h.stacked_convs {
                     let pre = format!("bbox_head.{name}.{i}");
                     y = conv(&y, &self.p(&format!("{pre}.conv.weight"))?, None, 1, 1)?;
-                    y = group_norm(
+                    y = relu(&group_norm(
                         &y,
                         h.gn_groups,
                         &self.p(&format!("{pre}.gn.weight"))?,
                         &self.p(&format!("{pre}.gn.bias"))?,
-                    )?
-                    .relu()?;
+                    )?)?;
                 }
                 Ok(y)
             };
@@ -447,7 +466,7 @@ impl TrainNet {
             let scale = self.p(&format!("bbox_head.scales.{l}.scale"))?;
             out.cls.push(pred(&c, "atss_cls")?);
             out.reg
-                .push(pred(&r, "atss_reg")?.broadcast_mul(&scale)?.relu()?);
+                .push(relu(&pred(&r, "atss_reg")?.broadcast_mul(&scale)?)?);
             out.iou.push(pred(&r, "atss_centerness")?);
         }
         Ok(out)
@@ -483,7 +502,7 @@ impl TrainNet {
                     t.dims()
                 )));
             }
-            self.vars[name].set(&t.to_dtype(DType::F32)?.to_device(&self.device)?)?;
+            self.vars[name].set(&t.to_dtype(self.dtype)?.to_device(&self.device)?)?;
         }
         Ok(())
     }
@@ -564,6 +583,13 @@ pub fn conv(
     }
 }
 
+/// ReLU with PyTorch's gradient: zero where the input is not positive
+/// (candle's own `relu` passes the gradient at exactly 0).
+pub fn relu(x: &Tensor) -> candle_core::Result<Tensor> {
+    let mask = x.gt(&x.zeros_like()?)?.to_dtype(x.dtype())?;
+    x * mask
+}
+
 /// GroupNorm (biased variance, eps 1e-5) from differentiable ops.
 pub fn group_norm(
     x: &Tensor,
@@ -590,7 +616,9 @@ pub fn upsample_nearest(x: &Tensor, h: usize, w: usize) -> candle_core::Result<T
         return Ok(x.clone());
     }
     let idx = |out: usize, inp: usize| {
-        let v: Vec<u32> = (0..out).map(|d| ((d * inp) / out).min(inp - 1) as u32).collect();
+        let v: Vec<u32> = (0..out)
+            .map(|d| ((d * inp) / out).min(inp - 1) as u32)
+            .collect();
         Tensor::from_vec(v, out, x.device())
     };
     x.index_select(&idx(h, ih)?, 2)?
@@ -654,7 +682,10 @@ impl CustomOp1 for MaxPool3x3S2 {
         let (oh, ow) = pool_dims(h, w);
         let shape = Shape::from((n, c, oh, ow));
         let gather = |x: Vec<f64>| -> Vec<f64> {
-            pool_argmax(&x, n * c, h, w).into_iter().map(|i| x[i]).collect()
+            pool_argmax(&x, n * c, h, w)
+                .into_iter()
+                .map(|i| x[i])
+                .collect()
         };
         match s {
             CpuStorage::F32(v) => {

@@ -183,7 +183,11 @@ impl OneCycle {
     pub fn lr(&self, iter: u64) -> f64 {
         let base = self.max_lr / self.div_factor;
         let phases = [
-            (self.pct_start * self.total_steps as f64 - 1.0, 1.0, self.div_factor),
+            (
+                self.pct_start * self.total_steps as f64 - 1.0,
+                1.0,
+                self.div_factor,
+            ),
             (
                 self.total_steps as f64 - 1.0,
                 self.div_factor,

@@ -162,7 +162,10 @@ impl BatchTargets {
             return Err(Error::Train("no images in the batch".into()));
         };
         let n = first.labels.len();
-        if images.iter().any(|t| t.labels.len() != n || t.level != first.level) {
+        if images
+            .iter()
+            .any(|t| t.labels.len() != n || t.level != first.level)
+        {
             return Err(Error::Train(
                 "images of one batch must share one grid (the same resized size)".into(),
             ));
