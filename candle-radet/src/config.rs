@@ -205,6 +205,22 @@ impl Config {
         Self::with_widths(50, 64, 256, classes)
     }
 
+    /// The `small` training preset: ResNet-18 at base width 32, FPN 64, a
+    /// head of width 64 with 2 stacked conv + GN(16) + ReLU per tower
+    /// (≈3.2 M parameters), trained from scratch with batch-statistics BN.
+    ///
+    /// ```
+    /// let cfg = candle_radet::Config::small(vec!["a".into(); 3]);
+    /// assert_eq!(cfg.neck.in_channels, vec![64, 128, 256]);
+    /// assert_eq!((cfg.head.stacked_convs, cfg.head.gn_groups), (2, 16));
+    /// ```
+    pub fn small(classes: Vec<String>) -> Self {
+        let mut c = Self::with_widths(18, 32, 64, classes);
+        c.head.stacked_convs = 2;
+        c.head.gn_groups = 16;
+        c
+    }
+
     /// A ResNet-FPN-RADet architecture: ResNet `depth` with `base_channels`,
     /// FPN and head of width `width`.
     pub fn with_widths(

@@ -844,6 +844,35 @@ pub fn checked_config(
 mod tests {
     use super::*;
 
+    /// BasicBlock ResNets (18, 34) and the `small` training preset: the
+    /// architecture inferred from the tensor shapes alone is the one that
+    /// made them (GN groups aside, which come from the config text).
+    #[test]
+    fn infers_basic_block_architectures() {
+        let names = |n: usize| (0..n).map(|i| format!("c{i}")).collect::<Vec<_>>();
+        for want in [
+            Config::with_widths(18, 64, 256, names(3)),
+            Config::with_widths(34, 16, 64, names(2)),
+            Config::small(names(5)),
+        ] {
+            let tensors = weights::expected_tensors(&want).unwrap();
+            let got = infer_config(&tensors).unwrap();
+            assert_eq!(got.backbone, want.backbone);
+            assert_eq!(got.neck, want.neck);
+            assert_eq!(got.head.stacked_convs, want.head.stacked_convs);
+            assert_eq!(got.head.feat_channels, want.head.feat_channels);
+            assert_eq!(got.classes.len(), want.classes.len());
+            assert!(!got.backbone.bottleneck());
+            let mut same = got.clone();
+            same.head.gn_groups = want.head.gn_groups;
+            weights::check_tensors(&same, &tensors, Path::new("x")).unwrap();
+        }
+        // A basic-block stage layout that matches no depth is refused.
+        let mut t = weights::expected_tensors(&Config::with_widths(18, 8, 32, names(1))).unwrap();
+        t.retain(|(n, _)| !n.starts_with("backbone.layer4.1."));
+        assert!(infer_config(&t).is_err());
+    }
+
     const TEXT: &str = "img_norm_cfg = dict(\n    mean=[1.5, 2.0, 3.0], std=[4.0, 5.0, 6.0], to_rgb=True)\n\
 train_pipeline = [dict(type='Pad', size_divisor=16)]\n\
 test_pipeline = [\n    dict(type='LoadImageFromFile'),\n    dict(\n        type='MultiScaleFlipAug',\n        img_scale=(720, 540),\n        flip=False,\n        transforms=[\n            dict(type='Pad', size_divisor=64),\n        ])\n]\n\
