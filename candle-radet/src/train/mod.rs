@@ -10,6 +10,7 @@ pub mod net;
 pub mod optim;
 pub mod prep;
 pub mod targets;
+pub mod trainer;
 
 /// One augmented training image and its ground truth, ready for the sampler.
 ///
