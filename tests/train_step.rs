@@ -550,17 +550,10 @@ fn own_pipeline_and_sampler_match_the_official_sets() {
     let refs: Vec<&[u8]> = ours.iter().map(|m| m.as_raw().as_slice()).collect();
     for seed in [0u64, 1, 7, 123] {
         let a = mask_sampling(&grid, &boxes, &refs, h, w, &acfg, &mut Rng::new(seed)).unwrap();
-        for i in 0..grid.len() {
-            assert_eq!(
-                a.gt[i] >= 0,
-                gt_ref[i] >= 0,
-                "seed {seed}: cell {i} non-negative?"
-            );
-            assert_eq!(
-                a.gt[i] == -1,
-                gt_ref[i] == -1,
-                "seed {seed}: cell {i} negative?"
-            );
+        assert_eq!(a.gt.len(), gt_ref.len());
+        for (i, (&g, &gr)) in a.gt.iter().zip(&gt_ref).enumerate() {
+            assert_eq!(g >= 0, gr >= 0, "seed {seed}: cell {i} non-negative?");
+            assert_eq!(g == -1, gr == -1, "seed {seed}: cell {i} negative?");
         }
         for g in 0..boxes.len() {
             let s: f32 = a.positives_of(g).iter().map(|&i| a.weight[i]).sum();

@@ -207,10 +207,11 @@ impl TrainNet {
                 }
             } else if name == "bbox_head.atss_cls.bias" {
                 vec![-((1.0f64 - 0.01) / 0.01).ln() as f32; n]
-            } else if name.ends_with(".bias") {
+            } else if name.ends_with(".bias")
+                || (name.starts_with("backbone.layer") && name.contains(last_bn))
+            {
+                // Biases, and the BN γ of each block's last norm.
                 vec![0.0; n]
-            } else if name.starts_with("backbone.layer") && name.contains(last_bn) {
-                vec![0.0; n] // BN γ of a block's last norm
             } else {
                 vec![1.0; n] // BN / GN γ
             };
@@ -781,7 +782,7 @@ mod tests {
         let xv: Vec<f64> = x.as_tensor().flatten_all()?.to_vec1()?;
         let yv: Vec<f64> = y.flatten_all()?.to_vec1()?;
         let at = |c: usize, yy: isize, xx: isize| {
-            if yy < 0 || yy >= 5 || xx < 0 || xx >= 8 {
+            if !(0..5).contains(&yy) || !(0..8).contains(&xx) {
                 f64::NEG_INFINITY
             } else {
                 xv[c * 40 + yy as usize * 8 + xx as usize]

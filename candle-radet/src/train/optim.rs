@@ -249,7 +249,7 @@ mod tests {
         let n = clip_grad_norm(&mut [&mut a[..]], 35.0);
         assert!((n - 5f64.sqrt()).abs() < 1e-12);
         assert_eq!(a, vec![1.0, 2.0]);
-        let mut b = vec![30.0f32, 40.0];
+        let mut b = [30.0f32, 40.0];
         let n = clip_grad_norm(&mut [&mut b[..]], 35.0);
         assert_eq!(n, 50.0);
         let after = ((b[0] as f64).powi(2) + (b[1] as f64).powi(2)).sqrt();
