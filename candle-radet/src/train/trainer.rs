@@ -241,6 +241,41 @@ impl Trainer {
         Ok(stats)
     }
 
+    /// The three losses on `samples` without learning: BatchNorm on its
+    /// running statistics, no backward, no step (validation).
+    pub fn evaluate(&self, samples: &[TrainSample]) -> Result<StepStats> {
+        let (x, (h, w)) = self.batch_tensor(samples)?;
+        let hc = self.net.config().head.clone();
+        let grid = Grid::new(h, w, &hc.strides)?;
+        let mut per = Vec::with_capacity(samples.len());
+        for (k, s) in samples.iter().enumerate() {
+            let seed = splitmix64(self.cfg.seed ^ 0xE7A1 ^ (k as u64).rotate_left(40));
+            let a = self.assign(s, &grid, seed)?;
+            per.push(image_targets(
+                &grid,
+                &s.boxes,
+                &s.labels,
+                &a,
+                hc.num_classes,
+                hc.octave_base_scale,
+                hc.normalizer,
+            )?);
+        }
+        let targets = BatchTargets::new(&per, hc.num_classes, hc.normalizer)?;
+        let out = self.net.forward(&x, false)?;
+        let losses = radet_losses(&out.cls, &out.reg, &out.iou, &targets, &self.cfg.loss)?;
+        let (lc, lb, li) = losses.values()?;
+        Ok(StepStats {
+            iter: self.iter,
+            lr: self.schedule.lr(self.iter),
+            loss_cls: lc,
+            loss_bbox: lb,
+            loss_iou: li,
+            grad_norm: 0.0,
+            positives: targets.positive_weight(),
+        })
+    }
+
     /// Writes the training checkpoint (weights, AdamW moments, step count,
     /// iteration, seed) atomically: a temporary file, then rename.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
