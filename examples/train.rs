@@ -101,11 +101,17 @@ struct Args {
     resume: bool,
 }
 
+/// One image's usable instances: (instance index, label, amodal xyxy box).
+type Instances = Vec<(usize, usize, [f32; 4])>;
+
+/// A loss series of the curves and its colour.
+type Series = (fn(&StepStats) -> f32, [u8; 3]);
+
 /// A BOP split's images with their boxes and visible masks.
 struct BopSource {
     ds: BopDataset,
     /// (scene, image, [(instance, label, xyxy)]).
-    items: Vec<(u32, u32, Vec<(usize, usize, [f32; 4])>)>,
+    items: Vec<(u32, u32, Instances)>,
     size: (u32, u32),
     cats: Vec<(u32, String)>,
     masks: bool,
@@ -269,7 +275,7 @@ fn draw_curves(path: &Path, log: &[StepStats]) -> Result<()> {
     let (w, h) = (800u32, 400u32);
     let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
     if log.len() >= 2 {
-        let series: [(fn(&StepStats) -> f32, [u8; 3]); 4] = [
+        let series: [Series; 4] = [
             (|s| s.total(), [0, 0, 0]),
             (|s| s.loss_cls, [200, 30, 30]),
             (|s| s.loss_bbox, [30, 30, 200]),
@@ -395,7 +401,7 @@ fn main() -> Result<()> {
             "loss_iou": s.loss_iou, "loss": s.total(), "grad_norm": s.grad_norm, "seconds": secs,
         });
         if let Some(v) = &val {
-            if args.eval_every > 0 && (it + 1) % args.eval_every == 0 {
+            if args.eval_every > 0 && (it + 1).is_multiple_of(args.eval_every) {
                 let vb = batch(v, args.batch, args.seed ^ 0x5A1, 0)?;
                 let e = trainer.evaluate(&vb)?;
                 line["val_loss"] = serde_json::json!(e.total());
@@ -405,7 +411,7 @@ fn main() -> Result<()> {
         bar.set_message(format!("loss {:.3} lr {:.2e}", s.total(), s.lr));
         bar.inc(1);
         log.push(s);
-        if trainer.iter % 50 == 0 || trainer.iter == args.iters {
+        if trainer.iter.is_multiple_of(50) || trainer.iter == args.iters {
             trainer.save_checkpoint(&last)?;
             draw_curves(&args.out.join("curves.png"), &log)?;
         }
