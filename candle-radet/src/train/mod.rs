@@ -7,6 +7,12 @@
 
 pub mod augment;
 pub mod data;
+pub mod losses;
+pub mod net;
+pub mod optim;
+pub mod prep;
+pub mod targets;
+pub mod trainer;
 
 /// One augmented training image and its ground truth, ready for the sampler.
 ///
