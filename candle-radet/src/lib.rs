@@ -26,6 +26,7 @@
 
 pub mod config;
 pub mod error;
+pub mod fsutil;
 pub mod presets;
 pub mod weights;
 

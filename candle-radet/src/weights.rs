@@ -7,7 +7,8 @@
 //! - [`read_header`] / [`read_config`]: parse only the header, with every
 //!   declared size checked against the file before anything is allocated.
 //! - [`check`]: header + tensors agree with the configuration.
-//! - [`write_safetensors`]: the atomic writer the converter uses.
+//! - [`write_safetensors`]: the atomic writer the converter uses
+//!   ([`write_safetensors_with_progress`] reports each tensor written).
 //!
 //! Metadata keys written by `radet-convert` (all strings):
 //!
@@ -24,7 +25,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::{Read, Seek, SeekFrom, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use crate::config::{Config, FORMAT_KEY, FORMAT_VERSION, METADATA_KEY};
 use crate::{Error, Result};
@@ -544,20 +545,40 @@ pub struct TensorView<'a> {
 }
 
 /// Writes `tensors` (in the given order) as `out` (F32 or F16) with
-/// `metadata`, atomically: a temporary file in the same directory, fsync,
-/// then rename. On error the temporary file is removed and `path` is
-/// untouched. Converts element types in small chunks, so memory stays at the
-/// size of the inputs.
-///
-/// Test hook: with `RADET_WRITE_FAILPOINT=abort` in the environment the
-/// process aborts half-way through the data (used to show that an
-/// interrupted conversion leaves no output); with `=stall` it waits there
-/// until killed (to test signal handling mid-write).
+/// `metadata`, atomically ([`crate::fsutil::write_atomic`]): on error `path`
+/// is untouched and no temporary file is left. Converts element types in
+/// small chunks, so memory stays at the size of the inputs.
 pub fn write_safetensors(
     path: &Path,
     tensors: &[TensorView<'_>],
     out: Dtype,
     metadata: &BTreeMap<String, String>,
+) -> Result<()> {
+    write_safetensors_with_progress(path, tensors, out, metadata, |_, _| Ok(()))
+}
+
+/// [`write_safetensors`], calling `progress(done, total)` before the first
+/// tensor and after each one, once its bytes have been handed to the
+/// operating system (so the temporary file holds them). An error returned by
+/// `progress` stops the write like an I/O error: nothing is written. For
+/// progress bars and cancellation; the converter's interrupt tests stop the
+/// process from it half-way through.
+///
+/// ```no_run
+/// # use candle_radet::weights::{write_safetensors_with_progress, Dtype};
+/// # let (tensors, meta) = (vec![], std::collections::BTreeMap::new());
+/// write_safetensors_with_progress("out.safetensors".as_ref(), &tensors, Dtype::F32, &meta, |done, total| {
+///     eprint!("\r{done}/{total} tensors");
+///     Ok(())
+/// })?;
+/// # Ok::<(), candle_radet::Error>(())
+/// ```
+pub fn write_safetensors_with_progress(
+    path: &Path,
+    tensors: &[TensorView<'_>],
+    out: Dtype,
+    metadata: &BTreeMap<String, String>,
+    mut progress: impl FnMut(usize, usize) -> std::io::Result<()>,
 ) -> Result<()> {
     if !matches!(out, Dtype::F32 | Dtype::F16) {
         return Err(Error::InvalidArgument(format!(
@@ -596,57 +617,19 @@ pub fn write_safetensors(
     while !json.len().is_multiple_of(8) {
         json.push(' ');
     }
-    let tmp = temp_path(path);
-    let result = (|| -> std::io::Result<()> {
-        let file = std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&tmp)?;
-        let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
+    crate::fsutil::write_atomic(path, |w| {
         w.write_all(&(json.len() as u64).to_le_bytes())?;
         w.write_all(json.as_bytes())?;
-        let failpoint = std::env::var("RADET_WRITE_FAILPOINT").unwrap_or_default();
+        w.flush()?;
+        progress(0, tensors.len())?;
         let mut chunk = Vec::with_capacity(1 << 16);
         for (i, t) in tensors.iter().enumerate() {
-            if i == tensors.len() / 2 && matches!(failpoint.as_str(), "abort" | "stall") {
-                w.flush()?;
-                if failpoint == "abort" {
-                    std::process::abort();
-                }
-                loop {
-                    std::thread::sleep(std::time::Duration::from_secs(1));
-                }
-            }
-            write_converted(&mut w, t, out, &mut chunk)?;
+            write_converted(w, t, out, &mut chunk)?;
+            w.flush()?;
+            progress(i + 1, tensors.len())?;
         }
-        let file = w.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
         Ok(())
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(Error::io(&tmp, e));
-    }
-    if let Err(e) = std::fs::rename(&tmp, path) {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(Error::io(path, e));
-    }
-    // Make the rename itself durable.
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        if let Ok(d) = File::open(dir) {
-            let _ = d.sync_all();
-        }
-    }
-    Ok(())
-}
-
-/// `.<name>.tmp-<pid>` next to `path`.
-fn temp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "out".into());
-    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+    })
 }
 
 fn write_converted<W: Write>(

@@ -458,6 +458,32 @@ pub fn convert(
     output: &Path,
     opts: &ConvertOptions,
 ) -> Result<Summary, ConvertError> {
+    convert_with_progress(input, output, opts, |_, _| Ok(()))
+}
+
+/// [`convert`], calling `progress(tensors written, total)` while the output
+/// is written (see [`weights::write_safetensors_with_progress`]): for a
+/// progress bar, or to cancel by returning an error (nothing is written).
+///
+/// ```no_run
+/// use radet_convert::{convert_with_progress, ConvertOptions};
+/// let summary = convert_with_progress(
+///     "ycbv.pth".as_ref(),
+///     "ycbv.safetensors".as_ref(),
+///     &ConvertOptions::default(),
+///     |done, total| {
+///         eprint!("\r{done}/{total}");
+///         Ok(())
+///     },
+/// )?;
+/// # Ok::<(), radet_convert::ConvertError>(())
+/// ```
+pub fn convert_with_progress(
+    input: &Path,
+    output: &Path,
+    opts: &ConvertOptions,
+    progress: impl FnMut(usize, usize) -> std::io::Result<()>,
+) -> Result<Summary, ConvertError> {
     if same_file(input, output) {
         return Err(ConvertError::SameAsInput {
             path: output.to_path_buf(),
@@ -540,7 +566,7 @@ pub fn convert(
     );
     let out_dtype = if opts.half { Dtype::F16 } else { Dtype::F32 };
     let removed_temps = remove_stale_temp_files(output);
-    weights::write_safetensors(output, &views, out_dtype, &meta)?;
+    weights::write_safetensors_with_progress(output, &views, out_dtype, &meta, progress)?;
     Ok(Summary {
         input: input.to_path_buf(),
         output: output.to_path_buf(),
@@ -556,16 +582,12 @@ pub fn convert(
 }
 
 /// The temporary file that process `pid` writes `output` through before the
-/// rename: `.<name>.tmp-<pid>` next to it (the naming of
-/// [`candle_radet::weights::write_safetensors`]). A run killed mid-write
-/// (SIGKILL, power loss) leaves it behind; the CLI removes it itself on
-/// SIGINT/SIGTERM/SIGHUP.
+/// rename: `.<name>.tmp-<pid>` next to it ([`candle_radet::fsutil::temp_path`],
+/// which [`candle_radet::weights::write_safetensors`] writes through). A run
+/// killed mid-write (SIGKILL, power loss) leaves it behind; the CLI removes
+/// it itself on SIGINT/SIGTERM/SIGHUP.
 pub fn temp_path(output: &Path, pid: u32) -> PathBuf {
-    let name = output
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "out".into());
-    output.with_file_name(format!(".{name}.tmp-{pid}"))
+    candle_radet::fsutil::temp_path(output, pid)
 }
 
 /// Removes temporary files for `output` (see [`temp_path`]) whose process

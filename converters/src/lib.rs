@@ -25,8 +25,8 @@ pub mod pth;
 use std::path::PathBuf;
 
 pub use convert::{
-    checked_config, convert, load_state_dict, remove_stale_temp_files, state_dict_from_bytes,
-    temp_path, ConvertOptions, LoadedCheckpoint, Summary,
+    checked_config, convert, convert_with_progress, load_state_dict, remove_stale_temp_files,
+    state_dict_from_bytes, temp_path, ConvertOptions, LoadedCheckpoint, Summary,
 };
 
 /// Everything that can go wrong while converting; each variant says what

@@ -4,8 +4,30 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use clap::Parser;
-use radet_convert::{convert, ConvertOptions};
+use clap::{Parser, ValueEnum};
+use radet_convert::{convert_with_progress, ConvertOptions};
+
+/// `--dataset`: the BOP datasets with official RADet checkpoints.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Dataset {
+    Lmo,
+    Tless,
+    Tudl,
+    Icbin,
+    Itodd,
+    Hb,
+    Ycbv,
+}
+
+/// What the hidden `--interrupt-halfway` test hook does half-way through
+/// writing the output.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Interrupt {
+    /// Abort the process, like a SIGKILL: the temporary file stays.
+    Abort,
+    /// Wait until killed, so a test can send a signal mid-write.
+    Stall,
+}
 
 #[derive(Parser, Debug)]
 #[command(
@@ -18,8 +40,8 @@ struct Args {
     /// The safetensors file to write.
     output: PathBuf,
     /// BOP dataset: class names and category ids when the checkpoint has none.
-    #[arg(long, value_parser = ["lmo", "tless", "tudl", "icbin", "itodd", "hb", "ycbv"])]
-    dataset: Option<String>,
+    #[arg(long, value_enum)]
+    dataset: Option<Dataset>,
     /// Class names, comma separated, overriding the checkpoint's.
     #[arg(long, value_delimiter = ',')]
     classes: Option<Vec<String>>,
@@ -32,12 +54,18 @@ struct Args {
     /// Convert even if some weights are NaN or Inf.
     #[arg(long)]
     allow_nonfinite: bool,
+    /// Test hook (the interrupt tests): stop half-way through the write.
+    #[arg(long, value_enum, hide = true)]
+    interrupt_halfway: Option<Interrupt>,
 }
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let opts = ConvertOptions {
-        dataset: args.dataset,
+        dataset: args
+            .dataset
+            .and_then(|d| d.to_possible_value())
+            .map(|v| v.get_name().to_string()),
         classes: args.classes,
         half: args.half,
         force: args.force,
@@ -47,13 +75,26 @@ fn main() -> anyhow::Result<()> {
     // the signal as usual (a SIGKILL'd run's file is removed by the next run).
     #[cfg(unix)]
     signals::remove_on_signal(&radet_convert::temp_path(&args.output, std::process::id()));
-    let summary = convert(&args.input, &args.output, &opts).with_context(|| {
-        format!(
-            "converting {} to {}",
-            args.input.display(),
-            args.output.display()
-        )
-    })?;
+    let interrupt = args.interrupt_halfway;
+    let progress = |done: usize, total: usize| {
+        if let Some(how) = interrupt.filter(|_| done == total / 2) {
+            if how == Interrupt::Abort {
+                std::process::abort();
+            }
+            loop {
+                std::thread::sleep(std::time::Duration::from_secs(1));
+            }
+        }
+        Ok(())
+    };
+    let summary =
+        convert_with_progress(&args.input, &args.output, &opts, progress).with_context(|| {
+            format!(
+                "converting {} to {}",
+                args.input.display(),
+                args.output.display()
+            )
+        })?;
     println!("{summary}");
     Ok(())
 }

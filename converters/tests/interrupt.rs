@@ -8,10 +8,7 @@ fn fixtures() -> PathBuf {
     if let Ok(p) = std::env::var("RADET_FIXTURES") {
         return PathBuf::from(p);
     }
-    PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../tests/fixtures"
-    ))
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/fixtures"))
 }
 
 /// Killing the converter mid-write leaves no output and an intact input.
@@ -26,7 +23,7 @@ fn interrupted_conversion_leaves_no_output() {
     let status = std::process::Command::new(env!("CARGO_BIN_EXE_radet-convert"))
         .arg(&input)
         .arg(&out)
-        .env("RADET_WRITE_FAILPOINT", "abort")
+        .arg("--interrupt-halfway=abort")
         .stderr(std::process::Stdio::null())
         .status()
         .unwrap();
@@ -70,7 +67,7 @@ fn interrupted_conversion_leaves_no_output() {
         .arg(&input)
         .arg(&out)
         .arg("--force")
-        .env("RADET_WRITE_FAILPOINT", "abort")
+        .arg("--interrupt-halfway=abort")
         .stderr(std::process::Stdio::null())
         .status()
         .unwrap();
@@ -100,9 +97,7 @@ fn signalled_conversion_removes_its_temporary_file() {
             std::fs::write(&out, b"previous").unwrap();
         }
         let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_radet-convert"));
-        cmd.arg(&input)
-            .arg(&out)
-            .env("RADET_WRITE_FAILPOINT", "stall");
+        cmd.arg(&input).arg(&out).arg("--interrupt-halfway=stall");
         if force {
             cmd.arg("--force");
         }
