@@ -19,9 +19,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, ensure, Context, Result};
 use candle_radet::draw::{draw_box, draw_label, palette};
+use candle_radet::fsutil::write_atomic;
 use candle_radet::fusion::{try_fuse, Fused};
-use candle_radet::{Fusion, FusionConfig};
+use candle_radet::FusionConfig;
 use clap::Parser;
+use radet_apps::FusionArg;
 use serde::{Deserialize, Serialize};
 
 #[derive(Parser, Debug)]
@@ -40,9 +42,9 @@ struct Args {
     #[arg(long)]
     image: Option<PathBuf>,
 
-    /// Fusion method: vote, global-vote or nms.
-    #[arg(long, default_value = "vote")]
-    method: String,
+    /// Fusion method.
+    #[arg(long, value_enum, default_value_t = FusionArg::Vote)]
+    method: FusionArg,
 
     /// IoU above which a candidate joins a cluster.
     #[arg(long, default_value_t = 0.65)]
@@ -142,7 +144,6 @@ fn read_candidates(path: &Path) -> Result<Cands> {
 }
 
 /// Candidates of a model on an image (`--weights` mode).
-/// Candidates of a model on an image (`--weights` mode).
 fn model_candidates(weights: &Path, image: &Path) -> Result<(Cands, Vec<String>)> {
     let device = candle_core::Device::Cpu;
     let det = candle_radet::detector::Detector::load(weights, &device)
@@ -233,14 +234,16 @@ fn draw(image: &Path, out: &Path, fused: &[Fused], c: &Cands, classes: &[String]
         let text = format!("{k}:{name} n={} {:.2}", f.members.len(), f.score);
         draw_label(&mut rgb, f.bbox, &text, palette(k));
     }
-    rgb.save(out)
-        .with_context(|| format!("writing {}", out.display()))?;
+    write_atomic(out, |f| {
+        rgb.write_to(f, image::ImageFormat::Png)
+            .map_err(std::io::Error::other)
+    })
+    .with_context(|| format!("writing {}", out.display()))?;
     Ok(())
 }
 
 fn main() -> Result<()> {
     let args = Args::parse();
-    let method: Fusion = args.method.parse()?;
     ensure!(
         args.iou_thr.is_finite() && (0.0..=1.0).contains(&args.iou_thr),
         "--iou-thr must be in [0, 1], got {}",
@@ -265,7 +268,7 @@ fn main() -> Result<()> {
         _ => bail!("give either --candidates C.json or --weights W.safetensors --image I"),
     };
     let cfg = FusionConfig {
-        method,
+        method: args.method.into(),
         iou_threshold: args.iou_thr,
         iou_enable: args.iou_enable,
         sigma: args.sigma,
@@ -315,8 +318,10 @@ fn main() -> Result<()> {
                 })
                 .collect(),
         };
-        let text = serde_json::to_string_pretty(&out)?;
-        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+        write_atomic(path, |f| {
+            serde_json::to_writer_pretty(f, &out).map_err(std::io::Error::other)
+        })
+        .with_context(|| format!("writing {}", path.display()))?;
         println!("wrote {}", path.display());
     }
     Ok(())

@@ -20,10 +20,39 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, ensure, Context, Result};
 use candle_radet::assign::{center_sampling, visibility_sampling, AssignConfig, Grid};
 use candle_radet::draw::{self, heatmap};
+use candle_radet::fsutil::write_atomic;
 use candle_radet::visibility::boxmap::{box_maps, mask_maps, BoxMap, BoxMapConfig, Mask};
 use candle_radet::visibility::{MbdMode, Rng};
-use clap::Parser;
+use clap::{Parser, ValueEnum};
 use image::RgbImage;
+
+/// `--mode`: how the MBD map of a box is computed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Mode {
+    /// Training's: the crop resized to short side 150 and blurred, solved,
+    /// resized back.
+    Center,
+    /// The solver on the crop as it is.
+    Raw,
+}
+
+impl From<Mode> for MbdMode {
+    fn from(m: Mode) -> Self {
+        match m {
+            Mode::Center => MbdMode::Center,
+            Mode::Raw => MbdMode::Raw,
+        }
+    }
+}
+
+/// Writes `img` as a PNG atomically.
+fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
+    write_atomic(path, |f| {
+        img.write_to(f, image::ImageFormat::Png)
+            .map_err(std::io::Error::other)
+    })
+    .with_context(|| format!("writing {}", path.display()))
+}
 
 #[derive(Parser, Debug)]
 #[command(about = "RADet visibility maps and visibility-guided positive sampling")]
@@ -42,9 +71,9 @@ struct Args {
     /// all boxes, or one per box in box order (nonzero maximum = visible).
     #[arg(long, num_args = 1..)]
     mask: Vec<PathBuf>,
-    /// MBD mode: center (training's: short side 150, blur) or raw.
-    #[arg(long, default_value = "center")]
-    mode: String,
+    /// MBD mode.
+    #[arg(long, value_enum, default_value_t = Mode::Center)]
+    mode: Mode,
     /// Each box side grows by ⌈side · pad⌉ before solving (official 0.05).
     #[arg(long, default_value_t = 0.05)]
     pad: f64,
@@ -149,7 +178,7 @@ fn shade_square(img: &mut RgbImage, cx: f32, cy: f32, side: f32, color: [u8; 3],
 
 fn main() -> Result<()> {
     let args = Args::parse();
-    let mode: MbdMode = args.mode.parse()?;
+    let mode: MbdMode = args.mode.into();
     let dynimg = image::open(&args.image)
         .with_context(|| format!("reading image {}", args.image.display()))?;
     let img = dynimg.to_rgb8();
@@ -224,7 +253,10 @@ fn main() -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let source = if args.mask.is_empty() {
-        args.mode.as_str()
+        match args.mode {
+            Mode::Center => "center",
+            Mode::Raw => "raw",
+        }
     } else {
         "mask"
     };
@@ -247,9 +279,7 @@ fn main() -> Result<()> {
             cp.len()
         );
         let pic = map_picture(&img, m, &format!("box {i} ({source})"));
-        let path = args.out.join(format!("box{i}_map.png"));
-        pic.save(&path)
-            .with_context(|| format!("writing {}", path.display()))?;
+        save_png(&pic, &args.out.join(format!("box{i}_map.png")))?;
     }
 
     // assign.png
@@ -302,8 +332,7 @@ fn main() -> Result<()> {
         1,
     );
     let path = args.out.join("assign.png");
-    pic.save(&path)
-        .with_context(|| format!("writing {}", path.display()))?;
+    save_png(&pic, &path)?;
 
     if let Some(dump) = &args.dump {
         write_dump(dump, &maps, mode, !args.mask.is_empty())?;
@@ -343,9 +372,7 @@ fn write_dump(path: &Path, maps: &[BoxMap], mode: MbdMode, masks: bool) -> Resul
         .iter()
         .map(|(n, d, s)| Ok((n.clone(), TensorView::new(dtype, s.clone(), d)?)))
         .collect::<Result<_>>()?;
-    let tmp = path.with_extension("safetensors.tmp");
-    safetensors::serialize_to_file(views, None, &tmp)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    let bytes = safetensors::serialize(views, None).context("serialising the maps")?;
+    write_atomic(path, |f| std::io::Write::write_all(f, &bytes))
+        .with_context(|| format!("writing {}", path.display()))
 }

@@ -1,6 +1,6 @@
-//! The `detect` example and `Detector` on the tiny fixture: JSON output,
-//! drawn image, tensor dump, and clear errors (with no output files) on bad
-//! input.
+//! The `detect` and `dump` examples and `Detector` on the tiny fixture:
+//! JSON output, drawn image, tensor dump, and clear errors (with no output
+//! files) on bad input.
 
 mod common;
 
@@ -44,19 +44,15 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// The JSON, picture and dump paths `detect` is asked to write in `dir`.
-fn outputs(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
-    (
-        dir.join("d.json"),
-        dir.join("d.png"),
-        dir.join("t.safetensors"),
-    )
+/// The JSON and picture paths `detect` is asked to write in `dir`.
+fn outputs(dir: &Path) -> (PathBuf, PathBuf) {
+    (dir.join("d.json"), dir.join("d.png"))
 }
 
 #[test]
-fn detect_example_writes_json_png_and_dump() {
+fn detect_example_writes_json_and_png() {
     let dir = common::tmpdir("detect-ok");
-    let (json, png, dump) = outputs(&dir);
+    let (json, png) = outputs(&dir);
     let img = tiny("image.png");
     let o = run(
         &[
@@ -68,8 +64,6 @@ fn detect_example_writes_json_png_and_dump() {
             s(&json),
             "--out",
             s(&png),
-            "--dump",
-            s(&dump),
         ],
         &dir,
     );
@@ -116,14 +110,81 @@ fn detect_example_writes_json_png_and_dump() {
     assert_eq!((drawn.width(), drawn.height()), (600, 400));
     let orig = image::open(&img).unwrap().to_rgb8();
     assert_ne!(drawn.to_rgb8(), orig, "boxes were drawn");
+    assert_no_temporary_files(&dir);
+}
 
-    // The dump has the fixture's names and shapes.
-    let d = candle_core::safetensors::load(&dump, &Device::Cpu).unwrap();
-    for (name, t) in &r {
+/// `dump` writes every tensor of the fixture under its name, shape and
+/// dtype, with the official values: the input bit for bit, features and
+/// head outputs within 1e-4 of each tensor's largest magnitude, the fused
+/// detections within 0.01 px and the same labels.
+#[test]
+fn dump_example_writes_the_fixture_tensors() {
+    let dir = common::tmpdir("dump-ok");
+    let out = dir.join("t.safetensors");
+    let o = common::run_example(
+        "dump",
+        &[
+            "--weights",
+            s(weights()),
+            "--image",
+            s(&tiny("image.png")),
+            "--out",
+            s(&out),
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = candle_core::safetensors::load(tiny("reference.safetensors"), &Device::Cpu).unwrap();
+    let d = candle_core::safetensors::load(&out, &Device::Cpu).unwrap();
+    assert_eq!(d.len(), r.len(), "tensor count");
+    for (name, want) in &r {
         let got = d.get(name).unwrap_or_else(|| panic!("dump lacks {name}"));
-        assert_eq!(got.dims(), t.dims(), "{name}");
-        assert_eq!(got.dtype(), t.dtype(), "{name}");
+        assert_eq!(got.dims(), want.dims(), "{name}");
+        assert_eq!(got.dtype(), want.dtype(), "{name}");
+        let rel = |tol: f32| {
+            let diff = common::max_abs_diff(got, want);
+            let scale = common::max_abs(want).max(f32::MIN_POSITIVE);
+            assert!(diff <= tol * scale, "{name}: {diff} of {scale}");
+        };
+        match name.as_str() {
+            "input" => rel(0.0),
+            "detections" => {
+                let (g, w) = (
+                    got.to_vec2::<f32>().unwrap(),
+                    want.to_vec2::<f32>().unwrap(),
+                );
+                for (i, (g, w)) in g.iter().zip(&w).enumerate() {
+                    for k in 0..4 {
+                        assert!((g[k] - w[k]).abs() <= 0.01, "detection {i}: {g:?} vs {w:?}");
+                    }
+                    assert!((g[4] - w[4]).abs() <= 1e-4, "detection {i}: {g:?} vs {w:?}");
+                }
+            }
+            "detection_labels" => assert_eq!(
+                got.to_vec1::<i64>().unwrap(),
+                want.to_vec1::<i64>().unwrap()
+            ),
+            n if n.starts_with("backbone.") || n.starts_with("neck.") || n.starts_with("head.") => {
+                rel(1e-4)
+            }
+            // Candidates: same count (checked by the shape); their order
+            // and values are the parity test's business.
+            _ => {}
+        }
     }
+    assert_no_temporary_files(&dir);
+}
+
+fn assert_no_temporary_files(dir: &Path) {
+    let leftovers: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert!(
+        leftovers
+            .iter()
+            .all(|n| !n.to_string_lossy().contains(".tmp")),
+        "temporary files left: {leftovers:?}"
+    );
 }
 
 #[test]
@@ -176,26 +237,17 @@ fn assert_fails(args: &[&str], dir: &Path, needle: &str, outputs: &[&Path]) {
     for p in outputs {
         assert!(!p.exists(), "{} written despite the error", p.display());
     }
-    let leftovers: Vec<_> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name())
-        .collect();
-    assert!(
-        leftovers
-            .iter()
-            .all(|n| !n.to_string_lossy().contains(".tmp")),
-        "temporary files left: {leftovers:?}"
-    );
+    assert_no_temporary_files(dir);
 }
 
 #[test]
 fn bad_inputs_give_clear_errors_and_no_output() {
     let dir = common::tmpdir("detect-bad");
-    let (json, png, dump) = outputs(&dir);
-    let outs = ["--json", s(&json), "--out", s(&png), "--dump", s(&dump)];
-    let all = [json.as_path(), png.as_path(), dump.as_path()];
+    let (json, png) = outputs(&dir);
+    let outs = ["--json", s(&json), "--out", s(&png)];
+    let all = [json.as_path(), png.as_path()];
     let w = s(weights());
-    // `--weights W --image I EXTRA… --json … --out … --dump …` must fail
+    // `--weights W --image I EXTRA… --json … --out …` must fail
     // mentioning `needle`, with no output written.
     let bad = |weights: &str, image: &str, extra: &[&str], needle: &str| {
         let mut args = vec!["--weights", weights, "--image", image];
@@ -316,7 +368,7 @@ fn status_mb(key: &str) -> f64 {
         / 1024.0
 }
 
-/// Issue 5's load test: 1,000 detections on one shared `Detector` from four
+/// The load test: 1,000 detections on one shared `Detector` from four
 /// threads with stable memory. The network is the full-size official R50
 /// (316 tensors, 32.2 M parameters, seeded random weights, 21 classes) so the
 /// weights and activations are those of a real model; the test input is

@@ -373,7 +373,10 @@ fn example_bad_inputs_fail_clearly() {
     let e = run(&["--box", "10,10,50,50", "--mask", small.to_str().unwrap()]);
     assert!(e.contains("box 0") && e.contains("mask is 10x10"), "{e}");
     let e = run(&["--box", "10,10,50,50", "--mode", "fast"]);
-    assert!(e.contains("unknown MBD mode"), "{e}");
+    assert!(
+        e.contains("'fast'") && e.contains("possible values: center, raw"),
+        "{e}"
+    );
 }
 
 /// Every kernel on this CPU reproduces the official raw maps bit for bit.
