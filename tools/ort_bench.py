@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Same-machine ONNX Runtime reference for the RADet R50 network (issue 4).
+"""Same-machine ONNX Runtime reference for the RADet R50 network.
 
 Builds ResNet-50 + FPN + RADet head as an ONNX graph with random weights,
 using only the ``onnx`` helper API (no torch), and times it with

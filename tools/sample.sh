@@ -9,7 +9,7 @@
 #   PROBE=/tmp/probe PAUSE=/tmp/sample.pause tools/sample.sh target/release/examples/bench /tmp/log.tsv
 #
 # The median of the totals over an hour or more is the "typical phase" figure
-# of the README; stop it with kill.
+# of docs/benchmarks.md; stop it with kill.
 bench=${1:?bench binary}
 log=${2:?log file}
 interval=${3:-120}
