@@ -44,6 +44,9 @@ struct Args {
     /// Candidate threshold on sigmoid(cls) (official 0.05).
     #[arg(long)]
     score_thr: Option<f32>,
+    /// Refuse images with more pixels than this, read from the header; 0: no limit.
+    #[arg(long, default_value_t = preprocess::DEFAULT_MAX_PIXELS)]
+    max_pixels: u64,
     /// Run on CPU even if a GPU backend is compiled in.
     #[arg(long)]
     cpu: bool,
@@ -96,7 +99,11 @@ fn main() -> Result<()> {
     if let Some(t) = args.score_thr {
         det.set_score_thr(t);
     }
-    let img = preprocess::load_image(&args.image)
+    let limits = match args.max_pixels {
+        0 => preprocess::LoadOptions::unlimited(),
+        n => preprocess::LoadOptions::with_max_pixels(n),
+    };
+    let img = preprocess::load_image_with(&args.image, &limits)
         .with_context(|| format!("reading image {}", args.image.display()))?;
     let t0 = std::time::Instant::now();
     let dets = det

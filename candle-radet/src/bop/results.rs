@@ -1,6 +1,5 @@
 //! BOP detection results (SPEC §7) and the category-id mapping.
 
-use std::io::Write;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -104,30 +103,7 @@ pub fn write_results(path: impl AsRef<Path>, results: &[BopResult]) -> Result<()
         path: path.to_path_buf(),
         source,
     })?;
-    write_atomic(path, &json)
-}
-
-/// Writes `bytes` to `path` through a temporary file in the same folder.
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let name = path
-        .file_name()
-        .ok_or_else(|| Error::InvalidArgument(format!("{}: not a file path", path.display())))?;
-    let tmp = path.with_file_name(format!(
-        ".{}.tmp{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    let res = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = res {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(Error::io(path, e));
-    }
-    Ok(())
+    crate::fsutil::write_bytes_atomic(path, &json)
 }
 
 /// Reads a BOP results file.

@@ -46,7 +46,8 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-use super::results::{read_results, write_atomic, write_results, BopResult};
+use super::results::{read_results, write_results, BopResult};
+use crate::fsutil::write_bytes_atomic;
 use crate::{Error, Result};
 
 /// The `format` of the manifests this version writes and reads.
@@ -262,7 +263,7 @@ pub fn write_shard(
         path: mpath.clone(),
         source,
     })?;
-    write_atomic(&mpath, &json)
+    write_bytes_atomic(&mpath, &json)
 }
 
 /// One shard's results and manifest.
