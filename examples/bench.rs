@@ -57,14 +57,10 @@ struct Args {
     /// Run the f32 AVX-512 microkernel even where AMX is available.
     #[arg(long)]
     no_amx: bool,
-    /// Run as on a CPU without AVX-512 (the `gemm`-crate lowering, or with
-    /// `--avx2-micro` our AVX2 microkernel) even where AVX-512 is available.
+    /// Run as on a CPU without AVX-512 (the `gemm`-crate lowering) even
+    /// where AVX-512 is available.
     #[arg(long)]
     no_avx512: bool,
-    /// Use our AVX2 microkernel on CPUs without AVX-512 instead of the
-    /// `gemm`-crate lowering (opt-in: it measured no faster on AMD Zen 3).
-    #[arg(long)]
-    avx2_micro: bool,
     /// On the `gemm`-crate path (CPUs without AVX-512), lower 3x3 convs to
     /// shifted GEMMs instead of Winograd.
     #[arg(long)]
@@ -76,8 +72,7 @@ struct Args {
     /// instead of on all pyramid levels at once.
     #[arg(long)]
     no_levels: bool,
-    /// Tuning: pack the full im2col of stride-1 convs (no row shift), on
-    /// AMX and AVX2.
+    /// Tuning: pack the full im2col of stride-1 convs (no row shift) on AMX.
     #[arg(long, hide = true, alias = "amx-no-rows")]
     no_rows: bool,
     /// Tuning: the most K rows per packed block of the f32 microkernels.
@@ -205,12 +200,10 @@ fn main() -> Result<()> {
         use candle_radet::kernels as k;
         k::set_amx(!args.no_amx);
         k::set_avx512(!args.no_avx512);
-        k::set_avx2_microkernel(args.avx2_micro);
         k::set_winograd(!args.no_winograd);
         k::set_winograd_f4(!args.winograd_f2);
         k::set_levels(!args.no_levels);
         k::set_amx_rows(!args.no_rows);
-        k::set_avx2_rows(!args.no_rows);
         if let Some(kc) = args.kc {
             k::set_kc(kc);
         }

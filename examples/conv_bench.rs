@@ -79,11 +79,6 @@ struct Args {
     #[arg(long)]
     no_avx512: bool,
 
-    /// "ours" is our AVX2 microkernel on CPUs without AVX-512 (else the
-    /// `gemm`-crate lowering, their default path).
-    #[arg(long)]
-    avx2_micro: bool,
-
     /// No Winograd on the `gemm`-crate path.
     #[arg(long)]
     no_winograd: bool,
@@ -96,10 +91,6 @@ struct Args {
     /// default (F(4x4, 3x3)), on the `gemm`-crate path.
     #[arg(long)]
     f2: bool,
-
-    /// Tuning: no row-shift packing on the AVX2 kernel.
-    #[arg(long, hide = true)]
-    no_rows: bool,
 
     /// Number of classes of the head (width of atss_cls).
     #[arg(long, default_value_t = 21)]
@@ -362,10 +353,8 @@ fn main() -> Result<()> {
     let iters = args.iters.max(1);
     candle_radet::kernels::set_amx(!args.no_amx);
     candle_radet::kernels::set_avx512(!args.no_avx512);
-    candle_radet::kernels::set_avx2_microkernel(args.avx2_micro);
     candle_radet::kernels::set_winograd(!args.no_winograd);
     candle_radet::kernels::set_winograd_f4(!args.winograd_f2);
-    candle_radet::kernels::set_avx2_rows(!args.no_rows);
     if let Some(kc) = args.kc {
         set_kc(kc);
     }

@@ -69,14 +69,6 @@ fn check(c: &Case) {
     for amx in [true, false] {
         candle_radet::kernels::with_amx(amx, || check_path(c, amx));
     }
-    with_avx2(|| check_epilogues(c, false, "avx2"));
-}
-
-/// `f` with new convolutions on the AVX2 microkernel (opt-in), also on CPUs
-/// with AVX-512.
-fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
-    use candle_radet::kernels::{with_avx2_microkernel, with_avx512};
-    with_avx512(false, || with_avx2_microkernel(true, f))
 }
 
 fn check_path(c: &Case, amx: bool) {
@@ -427,7 +419,6 @@ fn summed_convs_match_candle() {
     for amx in [true, false] {
         candle_radet::kernels::with_amx(amx, || summed_convs_path(amx));
     }
-    with_avx2(|| summed_convs_path(false));
 }
 
 fn summed_convs_path(amx: bool) {

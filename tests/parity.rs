@@ -100,17 +100,6 @@ fn features_match_reference_without_amx() {
     });
 }
 
-/// The same on the (opt-in) AVX2 microkernel, also where AVX-512 is
-/// present.
-#[cfg(target_arch = "x86_64")]
-#[test]
-fn features_match_reference_on_avx2() {
-    use candle_radet::kernels::{with_avx2_microkernel, with_avx512};
-    check_features_on("parity-features-avx2", |load| {
-        with_avx512(false, || with_avx2_microkernel(true, load))
-    });
-}
-
 /// The same on the `gemm`-crate lowering (with Winograd for the 3x3 convs),
 /// the default path of CPUs without AVX-512.
 #[cfg(target_arch = "x86_64")]

@@ -3,8 +3,7 @@
 //! candle's own `conv2d` gathers patches element by element and reorders
 //! layouts on one thread (~43 GFLOP/s here). On x86-64 with AVX-512 every
 //! convolution runs on our microkernels (`igemm`, `amx`). Elsewhere (AVX2
-//! CPUs such as AMD Zen 3, unless the AVX2 microkernel is opted in, and other
-//! architectures) this lowers it to large GEMMs on the `gemm` crate's
+//! CPUs such as AMD Zen 3, and other architectures) this lowers it to large GEMMs on the `gemm` crate's
 //! kernels, with the weights packed once at load:
 //!
 //! - 3x3, stride 1, padding 1 (8+ channels in and out): Winograd
@@ -89,18 +88,17 @@ enum Algo {
     /// 3x3, stride 1, padding 1: Winograd F(2×2, 3×3) or F(4×4, 3×3), 16
     /// or 36 GEMMs with 4/9 or 1/4 of the multiply-adds (`winograd.rs`).
     Winograd,
-    /// Any shape: implicit GEMM on our own AVX-512 or AVX2 microkernel
-    /// (`igemm`).
+    /// Any shape: implicit GEMM on our own AVX-512 microkernel (`igemm`).
     #[cfg(target_arch = "x86_64")]
-    Micro(super::igemm::Isa),
+    Micro,
 }
 
 impl Algo {
-    /// [`Algo::Micro`] on the microkernel new convolutions use, if any (x86-64
-    /// with AVX-512F or AVX2 + FMA, unless switched off for tests).
+    /// [`Algo::Micro`] if new convolutions use the microkernel (x86-64
+    /// with AVX-512F, unless switched off for tests).
     fn micro() -> Option<Self> {
         #[cfg(target_arch = "x86_64")]
-        return super::igemm::isa().map(Algo::Micro);
+        return super::igemm::available().then_some(Algo::Micro);
         #[cfg(not(target_arch = "x86_64"))]
         None
     }
@@ -163,8 +161,7 @@ impl PackedConv {
             let oihw: Vec<f32> = weight.flatten_all()?.to_vec1()?;
             #[cfg(target_arch = "x86_64")]
             let micro = match algo {
-                Algo::Micro(isa) => Some(super::igemm::PackedA::new_conv(
-                    isa,
+                Algo::Micro => Some(super::igemm::PackedA::new_conv(
                     &oihw,
                     c_out,
                     c_in,
@@ -189,7 +186,7 @@ impl PackedConv {
                 // Winograd transforms the weights on first use per tile
                 // size, from `weight`.
                 #[cfg(target_arch = "x86_64")]
-                Algo::Micro(_) => Vec::new(),
+                Algo::Micro => Vec::new(),
                 Algo::Winograd => Vec::new(),
                 _ => oihw,
             };
@@ -445,7 +442,7 @@ impl PackedConv {
             Algo::Pointwise => "pointwise",
             Algo::Shifted => "shifted",
             Algo::Im2col => "im2col",
-            Algo::Micro(_) => "micro",
+            Algo::Micro => "micro",
         };
         super::igemm::record_layer(&[self.geom((h, w), ohw)], &format!("{how}{suffix}"), t);
     }
@@ -552,8 +549,8 @@ impl PackedConv {
                 residual,
                 relu,
             };
-            // SAFETY: the microkernel was chosen at pack time for an ISA the
-            // CPU has (AVX-512F, or AVX2 + FMA); `out` holds this image's
+            // SAFETY: the microkernel was chosen at pack time on a CPU with
+            // AVX-512F; `out` holds this image's
             // `Co·Ho·Wo` outputs.
             unsafe { super::igemm::conv_image(&g, a, x, out.get(), epi) };
             return;
@@ -678,7 +675,7 @@ impl PackedConv {
             }
             // Run by `run_image` before any band is cut.
             #[cfg(target_arch = "x86_64")]
-            Algo::Micro(_) => unreachable!("microkernel convolutions are not banded"),
+            Algo::Micro => unreachable!("microkernel convolutions are not banded"),
             Algo::Winograd => unreachable!("Winograd convolutions are not banded"),
             Algo::Shifted => {
                 let xp = xp.expect("padded input for the shifted GEMM");
@@ -1929,7 +1926,7 @@ mod tests {
             let wt = Tensor::randn(0f32, 0.2, (co, ci, k, k), &dev)?;
             let bias = Tensor::randn(0f32, 1.0, co, &dev)?;
             let pack = || PackedConv::new(&wt, Some(&bias), s, pad);
-            // The microkernels (AVX-512, opted-in AVX2) never accumulate.
+            // The microkernels never accumulate.
             #[cfg(target_arch = "x86_64")]
             let conv = super::super::igemm::with_microkernel(false, pack)?;
             #[cfg(not(target_arch = "x86_64"))]

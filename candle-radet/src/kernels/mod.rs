@@ -7,8 +7,7 @@
 //! AMX tiles (bf16x6, f32 accuracy) where the CPU and OS allow them, else
 //! the AVX-512 microkernel; on CPUs without AVX-512 (AMD Zen 3 and other
 //! AVX2 parts, and non-x86) the `gemm`-crate lowering with Winograd
-//! F(4×4, 3×3) or F(2×2, 3×3) for the 3x3 convs, or our AVX2 microkernel if
-//! opted in.
+//! F(4×4, 3×3) or F(2×2, 3×3) for the 3x3 convs.
 //!
 //! The fast paths cover f32 tensors on the CPU; everything else falls back
 //! to candle's own ops, so other devices keep working.
@@ -228,8 +227,8 @@ pub use conv::{PackedConv, PackedConvSum};
 #[cfg(target_arch = "x86_64")]
 #[doc(hidden)]
 pub use igemm::{
-    set_avx2_microkernel, set_avx2_rows, set_avx512, set_band_max, set_kc, set_microkernel,
-    set_profile, take_layer_times, with_avx2_microkernel, with_avx512, with_microkernel,
+    set_avx512, set_band_max, set_kc, set_microkernel, set_profile, take_layer_times, with_avx512,
+    with_microkernel,
 };
 pub use norm::FusedGroupNorm;
 pub use pool::{max_pool2d, max_pool2d_candle};
