@@ -7,7 +7,11 @@
 //! ```
 //!
 //! `--candle` runs candle's own ops everywhere (the fast kernels off): the
-//! baseline.
+//! baseline. `--ab KNOB` builds a second detector with that kernel option
+//! off and alternates the two.
+//!
+//! Besides the per-stage medians it reports `load_ms` (file to ready
+//! `Detector`) and `first_ms` (the first detection after it).
 //!
 //! Stages: preprocess (resize, normalise, pad; plus image decoding, reported
 //! separately as `decode_ms`, when `--image` is given), backbone, fpn, head,
@@ -17,8 +21,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use candle_core::Device;
 use candle_radet::detector::Detector;
+use candle_radet::kernels::{KernelOptions, LayerTimes, Winograd};
 use candle_radet::{preprocess, Config};
 use clap::Parser;
 use image::{DynamicImage, RgbImage};
@@ -84,35 +88,116 @@ struct Args {
     /// Tuning: the most output pixels per work item.
     #[arg(long, hide = true)]
     band_max: Option<usize>,
-    /// A/B in one process: every other timed run with this knob off
-    /// (`chain`: block-to-block band chaining in the backbone; `panel`:
-    /// im2col bands sized to their panel; `levels`: the head on all levels
-    /// at once), reporting both medians and the median of the paired
-    /// off/on ratios. Runs next to each other see the same machine phase,
-    /// so this resolves smaller differences than separate processes.
-    #[arg(long, value_parser = ["chain", "panel", "levels"])]
-    ab: Option<String>,
-    /// Run candle's own ops everywhere (`kernels::set_fast_path(false)`):
-    /// the baseline the fast kernels are measured against.
+    /// A/B in one process: a second detector built with this kernel
+    /// option off, every other timed run on it, reporting both medians and
+    /// the median of the paired off/on ratios. Runs next to each other see
+    /// the same machine phase, so this resolves smaller differences than
+    /// separate processes.
+    #[arg(long, value_enum)]
+    ab: Option<Knob>,
+    /// Run candle's own ops everywhere (`KernelOptions::candle()`): the
+    /// baseline the fast kernels are measured against.
     #[arg(long)]
     candle: bool,
+    /// Threads of the detector's own pool (default: rayon's global pool).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
-/// Sets the `--ab` knob.
-fn set_knob(name: &str, on: bool) {
-    use candle_radet::kernels as k;
-    match name {
-        "chain" => k::set_chain(on),
-        "panel" => k::set_panel_bands(on),
-        "levels" => k::set_levels(on),
-        _ => unreachable!("checked by clap"),
+/// The kernel options `--ab` can turn off.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum Knob {
+    /// Block-to-block band chaining in the backbone.
+    Chain,
+    /// im2col bands sized to their panel.
+    Panel,
+    /// The head's towers on all levels at once.
+    Levels,
+    /// Winograd for the 3x3 convs (shifted GEMMs instead).
+    Winograd,
+    /// The AVX2 Winograd transforms (the portable ones instead).
+    WinogradAvx2,
+    /// The fast kernels altogether (candle's ops instead).
+    Fast,
+}
+
+impl Knob {
+    /// `opts` with this knob off.
+    fn off(self, opts: &KernelOptions) -> KernelOptions {
+        let mut o = opts.clone();
+        match self {
+            Knob::Chain => o.chain = false,
+            Knob::Panel => o.panel_bands = false,
+            Knob::Levels => o.levels = false,
+            Knob::Winograd => o.winograd = Winograd::Off,
+            Knob::WinogradAvx2 => o.winograd_avx2 = false,
+            Knob::Fast => o.fast = false,
+        }
+        o
+    }
+}
+
+impl Args {
+    /// The kernel options the flags select.
+    fn options(&self) -> KernelOptions {
+        let d = KernelOptions::default();
+        KernelOptions {
+            fast: !self.candle,
+            amx: !self.no_amx,
+            avx512: !self.no_avx512,
+            winograd: match (self.no_winograd, self.winograd_f2) {
+                (true, _) => Winograd::Off,
+                (false, true) => Winograd::F2,
+                (false, false) => Winograd::F4,
+            },
+            levels: !self.no_levels,
+            threads: self.threads,
+            micro: candle_radet::kernels::MicroTuning {
+                kc: self.kc.unwrap_or(d.micro.kc),
+                amx_kc: self.amx_kc.unwrap_or(d.micro.amx_kc),
+                band_max: self.band_max.unwrap_or(d.micro.band_max),
+                amx_rows: !self.no_rows,
+            },
+            ..d
+        }
+    }
+}
+
+/// Loads the detector the arguments describe, for `opts`.
+fn load(args: &Args, opts: KernelOptions) -> Result<Detector> {
+    match (&args.weights, &args.random_weights) {
+        (Some(w), _) => Detector::builder(w)
+            .kernel_options(opts)
+            .build()
+            .with_context(|| format!("loading {}", w.display())),
+        (None, Some(arch)) => {
+            let depth: usize = arch
+                .trim_start_matches(['R', 'r'])
+                .parse()
+                .with_context(|| {
+                    format!("--random-weights {arch}: expected R18/R34/R50/R101/R152")
+                })?;
+            if args.classes == 0 {
+                bail!("--classes must be at least 1");
+            }
+            let cfg = Config::with_widths(
+                depth,
+                64,
+                256,
+                (0..args.classes).map(|i| format!("class_{i}")).collect(),
+            );
+            Ok(Detector::random_builder(cfg, 0)
+                .kernel_options(opts)
+                .build()?)
+        }
+        (None, None) => bail!("give --weights W.safetensors or --random-weights R50"),
     }
 }
 
 /// `--ab`: medians of the runs with the knob on (even) and off (odd), and
 /// of the off/on ratios of each pair of neighbouring runs, for the total
 /// and the backbone, FPN and head.
-fn ab_report(name: &str, times: &[[f64; 6]], totals: &[f64]) {
+fn ab_report(name: Knob, times: &[[f64; 6]], totals: &[f64]) {
     let pairs = totals.len() / 2;
     let col = |i: usize| -> Vec<f64> {
         match i {
@@ -120,7 +205,7 @@ fn ab_report(name: &str, times: &[[f64; 6]], totals: &[f64]) {
             _ => times.iter().map(|t| t[i]).collect(),
         }
     };
-    println!("A/B `{name}`, {pairs} pairs of neighbouring runs (on, off):");
+    println!("A/B `{name:?}`, {pairs} pairs of neighbouring runs (on, off):");
     println!("{:<10} {:>9} {:>9} {:>10}", "", "on ms", "off ms", "off/on");
     for (label, i) in [("total", 6), ("backbone", 2), ("fpn", 3), ("head", 4)] {
         let v = col(i);
@@ -193,50 +278,24 @@ const STAGES: [&str; 6] = [
 
 fn main() -> Result<()> {
     let args = Args::parse();
-    let dev = Device::Cpu;
-    candle_radet::kernels::set_fast_path(!args.candle);
-    #[cfg(target_arch = "x86_64")]
-    {
-        use candle_radet::kernels as k;
-        k::set_amx(!args.no_amx);
-        k::set_avx512(!args.no_avx512);
-        k::set_winograd(!args.no_winograd);
-        k::set_winograd_f4(!args.winograd_f2);
-        k::set_levels(!args.no_levels);
-        k::set_amx_rows(!args.no_rows);
-        if let Some(kc) = args.kc {
-            k::set_kc(kc);
-        }
-        if let Some(kc) = args.amx_kc {
-            k::set_amx_kc(kc);
-        }
-        if let Some(b) = args.band_max {
-            k::set_band_max(b);
-        }
-    }
-    let det = match (&args.weights, &args.random_weights) {
-        (Some(w), _) => {
-            Detector::load(w, &dev).with_context(|| format!("loading {}", w.display()))?
-        }
-        (None, Some(arch)) => {
-            let depth: usize = arch
-                .trim_start_matches(['R', 'r'])
-                .parse()
-                .with_context(|| {
-                    format!("--random-weights {arch}: expected R18/R34/R50/R101/R152")
-                })?;
-            if args.classes == 0 {
-                bail!("--classes must be at least 1");
-            }
-            let cfg = Config::with_widths(
-                depth,
-                64,
-                256,
-                (0..args.classes).map(|i| format!("class_{i}")).collect(),
-            );
-            Detector::random(cfg, 0, &dev)?
-        }
-        (None, None) => bail!("give --weights W.safetensors or --random-weights R50"),
+    let times = LayerTimes::default();
+    let opts = KernelOptions {
+        profile: args.layers.then(|| times.clone()),
+        ..args.options()
+    };
+    let t_load = Instant::now();
+    let det = load(&args, opts.clone())?;
+    let load_ms = t_load.elapsed().as_secs_f64() * 1e3;
+    // `--ab`: the same weights with the knob off (not profiled).
+    let det_off = match args.ab {
+        Some(knob) => Some(load(
+            &args,
+            KernelOptions {
+                profile: None,
+                ..knob.off(&opts)
+            },
+        )?),
+        None => None,
     };
     let (img, label) = match (&args.image, &args.size) {
         (Some(p), _) => (
@@ -248,7 +307,7 @@ fn main() -> Result<()> {
             (synthetic(w, h), format!("synthetic {w}x{h}"))
         }
     };
-    let threads = candle_core::utils::get_num_threads();
+    let threads = det.model().threads();
     let cfg = det.config();
     println!(
         "R{} base {} width {} classes {}, {label}, {threads} threads, {} warm-up + {} timed runs",
@@ -260,21 +319,29 @@ fn main() -> Result<()> {
         args.iters
     );
 
-    let mut times: Vec<[f64; 6]> = Vec::new();
+    let mut stage_times: Vec<[f64; 6]> = Vec::new();
     let mut totals = Vec::new();
     let mut n_cands = 0;
     let mut n_dets = 0;
-    let mut first_ms = f64::NAN;
+    // The first detection after loading (on an image decoded beforehand).
+    let t_first = Instant::now();
+    det.detect(&img)?;
+    let first_ms = t_first.elapsed().as_secs_f64() * 1e3;
+    times.take();
     let mut layer_ns: Vec<(String, Vec<u64>)> = Vec::new();
-    #[cfg(target_arch = "x86_64")]
-    candle_radet::kernels::set_profile(args.layers);
-    // On a pool thread, as `detect` runs (see `kernels::on_worker`).
-    candle_radet::kernels::on_worker(|| -> Result<()> {
-        for it in 0..args.warmup + args.iters.max(1) {
-            // With `--ab`, timed runs alternate on, off, on, ...
-            if let Some(name) = &args.ab {
-                set_knob(name, it < args.warmup || (it - args.warmup) % 2 == 0);
-            }
+    if let Some(off) = &det_off {
+        // Its first use (weights transformed on first use) off the clock.
+        off.detect(&img)?;
+    }
+    let n_runs = args.warmup + args.iters.max(1);
+    for it in 0..n_runs {
+        // With `--ab`, timed runs alternate on, off, on, ...
+        let det = match &det_off {
+            Some(off) if it >= args.warmup && (it - args.warmup) % 2 == 1 => off,
+            _ => &det,
+        };
+        // On the detector's threads, as `detect` runs.
+        det.install(|| -> Result<()> {
             let mut t = [0f64; 6];
             let start = Instant::now();
             let mut lap = Instant::now();
@@ -305,17 +372,13 @@ fn main() -> Result<()> {
             let total = start.elapsed().as_secs_f64() * 1e3;
             n_cands = cands.boxes.len();
             n_dets = dets.len();
-            if it == 0 {
-                first_ms = total;
-            }
             if it >= args.warmup {
-                times.push(t);
+                stage_times.push(t);
                 totals.push(total);
             }
-            #[cfg(target_arch = "x86_64")]
             if args.layers {
-                let rec = candle_radet::kernels::take_layer_times();
-                if it >= args.warmup {
+                let rec = times.take();
+                if it >= args.warmup && !rec.is_empty() {
                     if layer_ns.is_empty() {
                         layer_ns = rec.into_iter().map(|(d, ns)| (d, vec![ns])).collect();
                     } else {
@@ -325,9 +388,9 @@ fn main() -> Result<()> {
                     }
                 }
             }
-        }
-        Ok(())
-    })?;
+            Ok(())
+        })?;
+    }
     if !layer_ns.is_empty() {
         println!("{:<4} {:<44} {:>9}", "#", "conv (in-network)", "median ms");
         let mut sum = 0.0;
@@ -339,19 +402,20 @@ fn main() -> Result<()> {
         }
         println!("sum of conv medians {sum:.1} ms");
     }
-    if let Some(name) = &args.ab {
-        set_knob(name, true);
-        ab_report(name, &times, &totals);
+    if let Some(knob) = args.ab {
+        ab_report(knob, &stage_times, &totals);
         // The figures below (and the JSON): the runs with the knob on.
-        times = times.into_iter().step_by(2).collect();
+        stage_times = stage_times.into_iter().step_by(2).collect();
         totals = totals.into_iter().step_by(2).collect();
     }
     let stage_med: Vec<f64> = (0..6)
-        .map(|i| median(&times.iter().map(|t| t[i]).collect::<Vec<_>>()))
+        .map(|i| median(&stage_times.iter().map(|t| t[i]).collect::<Vec<_>>()))
         .collect();
     let total_med = median(&totals);
     let total_min = totals.iter().cloned().fold(f64::INFINITY, f64::min);
-    println!("first call {first_ms:.1} ms; {n_cands} candidates, {n_dets} detections");
+    println!(
+        "load {load_ms:.1} ms, first detection {first_ms:.1} ms; {n_cands} candidates, {n_dets} detections"
+    );
     println!("{:<12} {:>10}", "stage", "median ms");
     for (name, v) in STAGES.iter().zip(&stage_med) {
         if *name == "decode" && args.image.is_none() {
@@ -393,6 +457,7 @@ fn main() -> Result<()> {
         let j = serde_json::json!({
             "total_ms": total_med,
             "min_ms": total_min,
+            "load_ms": load_ms,
             "first_ms": first_ms,
             "stages": {
                 "decode_ms": stage_med[0],
@@ -404,7 +469,7 @@ fn main() -> Result<()> {
             },
             "threads": threads,
             "peak_rss_mb": rss,
-            "iters": times.len(),
+            "iters": stage_times.len(),
             "candidates": n_cands,
             "detections": n_dets,
             "batch": batch_json,

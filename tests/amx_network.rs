@@ -8,15 +8,24 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use candle_radet::detector::Detector;
-use candle_radet::kernels::{amx_supported, with_amx};
+use candle_radet::kernels::{amx_supported, KernelOptions};
 use candle_radet::Config;
 
 #[test]
 fn r50_on_amx_matches_the_f32_microkernel() {
     let dev = Device::Cpu;
     let cfg = Config::with_widths(50, 64, 256, (0..30).map(|i| format!("c{i}")).collect());
-    let amx = with_amx(true, || Detector::random(cfg.clone(), 3, &dev)).unwrap();
-    let f32k = with_amx(false, || Detector::random(cfg, 3, &dev)).unwrap();
+    let with = |amx| {
+        let opts = KernelOptions {
+            amx,
+            ..Default::default()
+        };
+        Detector::random_builder(cfg.clone(), 3)
+            .kernel_options(opts)
+            .build()
+            .unwrap()
+    };
+    let (amx, f32k) = (with(true), with(false));
     // One size with no width a multiple of 16 at any level, one (512x256)
     // where every level down to P5 has one (AMX's row-shift packing).
     for (h, w) in [(250, 333), (256, 512)] {
@@ -28,7 +37,7 @@ fn r50_on_amx_matches_the_f32_microkernel() {
 fn compare(amx: &Detector, f32k: &Detector, x: &Tensor) {
     let run = |d: &Detector| {
         let (c, p) = d.model().features(x).unwrap();
-        let h = d.model().head.forward(&p).unwrap();
+        let h = d.install(|| d.model().head.forward(&p)).unwrap();
         let mut all = c;
         all.extend(p);
         for l in 0..h.cls.len() {

@@ -3,7 +3,7 @@
 //! stride, 7x7, channel counts not divisible by 16, 1xN / Nx1 images, batch 2.
 
 use candle_core::{DType, Device, Tensor};
-use candle_radet::kernels::PackedConv;
+use candle_radet::kernels::{KernelOptions, PackedConv, Winograd};
 
 mod common;
 
@@ -62,53 +62,67 @@ fn expect_amx(amx: bool, co: usize) -> bool {
     amx && co >= 32 && candle_radet::kernels::amx_supported()
 }
 
-/// Runs every epilogue variant of one shape on each fast path (AMX where
-/// the CPU has it, the f32 AVX-512 microkernel where it has that, the AVX2
-/// microkernel) and compares with candle.
+/// Runs every epilogue variant of one shape on each default fast path (AMX
+/// where the CPU has it, the f32 AVX-512 microkernel where it has that, the
+/// `gemm` lowering elsewhere) and compares with candle.
 fn check(c: &Case) {
     for amx in [true, false] {
-        candle_radet::kernels::with_amx(amx, || check_path(c, amx));
+        let opts = KernelOptions {
+            amx,
+            ..Default::default()
+        };
+        check_epilogues(c, &opts, expect_amx(amx, c.co), &format!("amx={amx}"));
     }
 }
 
-fn check_path(c: &Case, amx: bool) {
-    check_epilogues(c, expect_amx(amx, c.co), &format!("amx={amx}"));
+/// The `gemm`-crate lowering, also where AVX-512 is present.
+fn gemm_lowering() -> KernelOptions {
+    KernelOptions {
+        avx512: false,
+        ..Default::default()
+    }
 }
 
 /// The `gemm`-crate lowering (no microkernel, so no AMX either), with
 /// Winograd for 3x3 stride-1 padding-1 convs of 8+ channels: F(4x4, 3x3) on
 /// images of 64+ 4x4 tiles with 32+ output channels, else F(2x2, 3x3); then
 /// F(2x2, 3x3) only, then no Winograd.
-#[cfg(target_arch = "x86_64")]
 fn check_lowering(c: &Case) {
-    use candle_radet::kernels::{with_winograd, with_winograd_f4};
     let wt = Tensor::zeros((c.co, c.ci, c.k.0, c.k.1), DType::F32, &Device::Cpu).unwrap();
+    let with = |winograd| KernelOptions {
+        winograd,
+        ..gemm_lowering()
+    };
     let tile = |f4: bool| {
-        with_winograd_f4(f4, || {
-            let conv = PackedConv::new(&wt, None, c.stride, c.pad).unwrap();
-            conv.winograd_tile(c.h, c.w)
-        })
+        let opts = with(if f4 { Winograd::F4 } else { Winograd::F2 });
+        let conv = PackedConv::with_options(&wt, None, c.stride, c.pad, &opts).unwrap();
+        conv.winograd_tile(c.h, c.w)
     };
     let winograd = c.k == (3, 3) && c.stride == 1 && c.pad == 1 && c.ci >= 8 && c.co >= 8;
     let f4 = winograd && c.co >= 32 && c.h.div_ceil(4) * c.w.div_ceil(4) >= 64;
     assert_eq!(tile(true), winograd.then_some(if f4 { 4 } else { 2 }));
-    check_epilogues(c, false, "gemm lowering");
+    check_epilogues(c, &gemm_lowering(), false, "gemm lowering");
     if winograd {
         assert_eq!(tile(false), Some(2));
         if f4 {
-            with_winograd_f4(false, || check_epilogues(c, false, "gemm lowering, F(2x2)"));
+            let opts = with(Winograd::F2);
+            check_epilogues(c, &opts, false, "gemm lowering, F(2x2)");
         }
-        with_winograd(false, || {
-            let conv = PackedConv::new(&wt, None, c.stride, c.pad).unwrap();
-            assert!(!conv.uses_winograd());
-            check_epilogues(c, false, "gemm lowering, shifted GEMMs");
-        });
+        let opts = with(Winograd::Off);
+        let conv = PackedConv::with_options(&wt, None, c.stride, c.pad, &opts).unwrap();
+        assert!(!conv.uses_winograd());
+        check_epilogues(c, &opts, false, "gemm lowering, shifted GEMMs");
+        let opts = KernelOptions {
+            winograd_avx2: false,
+            ..gemm_lowering()
+        };
+        check_epilogues(c, &opts, false, "gemm lowering, portable transforms");
     }
 }
 
-/// Every epilogue variant of one shape on the path the current switches
-/// select; `amx` says whether that path must be AMX.
-fn check_epilogues(c: &Case, amx: bool, path: &str) {
+/// Every epilogue variant of one shape on the path `opts` select; `amx`
+/// says whether that path must be AMX.
+fn check_epilogues(c: &Case, opts: &KernelOptions, amx: bool, path: &str) {
     let dev = Device::Cpu;
     let x = Tensor::randn(0f32, 1.0, (c.b, c.ci, c.h, c.w), &dev).unwrap();
     let wt = Tensor::randn(0f32, 0.2, (c.co, c.ci, c.k.0, c.k.1), &dev).unwrap();
@@ -120,7 +134,8 @@ fn check_epilogues(c: &Case, amx: bool, path: &str) {
         c.b, c.ci, c.co, c.h, c.w, c.k.0, c.k.1, c.stride, c.pad
     );
     for with_bias in [false, true] {
-        let conv = PackedConv::new(&wt, with_bias.then_some(&bias), c.stride, c.pad).unwrap();
+        let b = with_bias.then_some(&bias);
+        let conv = PackedConv::with_options(&wt, b, c.stride, c.pad, opts).unwrap();
         assert_eq!(conv.uses_amx(), amx, "{label}");
         for relu in [false, true] {
             for residual in [None, Some(&res)] {
@@ -352,12 +367,10 @@ fn max_pool_matches_candle_with_neg_inf_padding() {
     assert!(max_pool2d(&x, 2, 1, 1).is_err());
 }
 
-#[cfg(target_arch = "x86_64")]
 #[test]
 fn both_lowerings_match_candle() {
-    // On x86-64 with AVX-512 (or the opt-in AVX2 kernel) convolutions run
-    // on our microkernels; others (and this switch) use the `gemm`-crate
-    // lowering. Both must match candle on the same awkward shapes, including K split into several blocks (K > 192),
+    // On x86-64 with AVX-512 convolutions run on our microkernels; others
+    // (and `avx512: false`) use the `gemm`-crate lowering. Both must match candle on the same awkward shapes, including K split into several blocks (K > 192),
     // a last tile of fewer than 48 pixels and fewer than 8 output channels.
     let cases = [
         case(1, 300, 13, 7, 9, (1, 1), 1, 0),
@@ -382,7 +395,7 @@ fn both_lowerings_match_candle() {
     ];
     for c in &cases {
         check(c);
-        candle_radet::kernels::with_microkernel(false, || check_lowering(c));
+        check_lowering(c);
     }
 }
 
@@ -417,11 +430,15 @@ fn upsample_nearest_matches_candle() {
 #[test]
 fn summed_convs_match_candle() {
     for amx in [true, false] {
-        candle_radet::kernels::with_amx(amx, || summed_convs_path(amx));
+        summed_convs_path(amx);
     }
 }
 
 fn summed_convs_path(amx: bool) {
+    let opts = KernelOptions {
+        amx,
+        ..Default::default()
+    };
     use candle_radet::kernels::PackedConvSum;
     let dev = Device::Cpu;
     // (batch, (ci1, k1, pad1), (ci2, stride2), co, output h, w)
@@ -441,8 +458,8 @@ fn summed_convs_path(amx: bool) {
         let w2t = Tensor::randn(0f32, 0.1, (co, ci2, 1, 1), &dev).unwrap();
         let b1 = Tensor::randn(0f32, 1.0, co, &dev).unwrap();
         let b2 = Tensor::randn(0f32, 1.0, co, &dev).unwrap();
-        let c1 = PackedConv::new(&w1, Some(&b1), 1, p1).unwrap();
-        let c2 = PackedConv::new(&w2t, Some(&b2), s2, 0).unwrap();
+        let c1 = PackedConv::with_options(&w1, Some(&b1), 1, p1, &opts).unwrap();
+        let c2 = PackedConv::with_options(&w2t, Some(&b2), s2, 0, &opts).unwrap();
         let sum = PackedConvSum::new(&c1, &c2).unwrap();
         assert_eq!(sum.uses_amx(), expect_amx(amx, co));
         let r = |t: &Tensor| t.reshape((1, co, 1, 1)).unwrap();
@@ -521,10 +538,7 @@ fn banded_and_unbanded_runs_give_the_same_bits() {
         let wt = Tensor::randn(0f32, 0.1, (co, ci, k, k), &dev).unwrap();
         let bias = Tensor::randn(0f32, 1.0, co, &dev).unwrap();
         // The gemm lowering (the default without AVX-512).
-        let conv = candle_radet::kernels::with_microkernel(false, || {
-            PackedConv::new(&wt, Some(&bias), s, pad)
-        })
-        .unwrap();
+        let conv = PackedConv::with_options(&wt, Some(&bias), s, pad, &gemm_lowering()).unwrap();
         let run = |p: &rayon::ThreadPool| -> Vec<u32> {
             let y = p.install(|| conv.forward(&x, true, None)).unwrap();
             let v: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();

@@ -474,20 +474,26 @@ fn features_leave_the_input_alone_and_repeat_exactly() {
 
 /// The backbone's speed knobs change no bit of its features: chaining a
 /// block's last conv with the next block's first conv band by band
-/// (`set_chain`), and im2col bands sized to their panel (`set_panel_bands`),
-/// against running each conv alone with bands of the default size. The
-/// input is large enough for layers 1-2 to be cut into bands (which is
-/// where both apply), and the features are compared with those of one
-/// thread too, where nothing is banded (the batch path runs so).
+/// (`KernelOptions::chain`), and im2col bands sized to their panel
+/// (`KernelOptions::panel_bands`), against running each conv alone with
+/// bands of the default size. The input is large enough for layers 1-2 to
+/// be cut into bands (which is where both apply), and the features are
+/// compared with those of one thread too, where nothing is banded (the
+/// batch path runs so).
 #[test]
 fn backbone_knobs_and_threads_give_the_same_bits() {
     use candle_core::Tensor;
-    use candle_radet::kernels::{with_chain, with_panel_bands};
+    use candle_radet::kernels::KernelOptions;
     let cfg = candle_radet::Config::with_widths(50, 16, 64, vec!["a".into(); 3]);
-    let det = Detector::random(cfg, 4, &Device::Cpu).unwrap();
+    let build = |opts: KernelOptions| {
+        Detector::random_builder(cfg.clone(), 4)
+            .kernel_options(opts)
+            .build()
+            .unwrap()
+    };
     let x = Tensor::randn(0f32, 1.0, (1, 3, 256, 352), &Device::Cpu).unwrap();
-    let run = || -> Vec<Vec<u32>> {
-        let c = det.model().backbone.forward(&x).unwrap();
+    let run = |det: &Detector| -> Vec<Vec<u32>> {
+        let c = det.install(|| det.model().backbone.forward(&x)).unwrap();
         c.iter()
             .map(|t| {
                 let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
@@ -495,19 +501,21 @@ fn backbone_knobs_and_threads_give_the_same_bits() {
             })
             .collect()
     };
-    let want = run();
-    let one = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build()
-        .unwrap();
+    let want = run(&build(KernelOptions::default()));
+    let opts = |chain, panel_bands| KernelOptions {
+        chain,
+        panel_bands,
+        ..Default::default()
+    };
+    let one = KernelOptions {
+        threads: Some(1),
+        ..Default::default()
+    };
     for (label, got) in [
-        ("chain off", with_chain(false, run)),
-        ("panel bands off", with_panel_bands(false, run)),
-        (
-            "both off",
-            with_chain(false, || with_panel_bands(false, run)),
-        ),
-        ("one thread", one.install(run)),
+        ("chain off", run(&build(opts(false, true)))),
+        ("panel bands off", run(&build(opts(true, false)))),
+        ("both off", run(&build(opts(false, false)))),
+        ("one thread", run(&build(one))),
     ] {
         for (l, (g, w)) in got.iter().zip(&want).enumerate() {
             let differ = g.iter().zip(w).filter(|(a, b)| a != b).count();

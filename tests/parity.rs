@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use candle_radet::detector::Detector;
-use candle_radet::model::RadetModel;
+use candle_radet::kernels::{KernelOptions, Winograd};
+use candle_radet::model::{HeadOutputs, RadetModel};
 use candle_radet::preprocess::load_image;
 use radet_convert::{convert, ConvertOptions};
 
@@ -24,9 +25,17 @@ fn reference() -> HashMap<String, Tensor> {
 
 /// Converts a fixture checkpoint into `dir` and loads it.
 fn converted(ckpt: &str, dir: &Path) -> Detector {
+    converted_with(ckpt, dir, KernelOptions::default())
+}
+
+/// [`converted`], built for `opts`.
+fn converted_with(ckpt: &str, dir: &Path, opts: KernelOptions) -> Detector {
     let out = dir.join(format!("{ckpt}.safetensors"));
     convert(&tiny(ckpt), &out, &ConvertOptions::default()).expect("convert");
-    Detector::load(&out, &Device::Cpu).expect("Detector::load")
+    Detector::builder(&out)
+        .kernel_options(opts)
+        .build()
+        .expect("Detector::builder")
 }
 
 /// Largest |a − b| over the largest |b|.
@@ -37,10 +46,10 @@ fn rel_err(got: &Tensor, want: &Tensor) -> f32 {
 /// Every intermediate tensor within 1e-4 of its largest magnitude; returns the worst ratio.
 fn check_features(model: &RadetModel, x: &Tensor, r: &HashMap<String, Tensor>) -> f32 {
     let (c, p) = model.features(x).unwrap();
-    let h = model.head.forward(&p).unwrap();
+    let h = model.install(|| model.head.forward(&p)).unwrap();
     // Where the head runs all levels at once, level by level too.
     let levels = model.head.runs_levels();
-    let h1 = candle_radet::kernels::with_levels(false, || model.head.forward(&p)).unwrap();
+    let h1 = model.install(|| level_by_level(model, &p));
     eprintln!("head levels at once: {levels}");
     let mut pairs: Vec<(String, &Tensor)> = Vec::new();
     for (i, t) in c.iter().enumerate() {
@@ -77,48 +86,75 @@ fn check_features(model: &RadetModel, x: &Tensor, r: &HashMap<String, Tensor>) -
     worst.0
 }
 
-/// The feature parity of the fixture checkpoint converted and loaded inside
-/// `on_path`, which picks the kernel path with the thread-local switches.
-fn check_features_on(tag: &str, on_path: impl FnOnce(&dyn Fn() -> Detector) -> Detector) {
+/// The head on each level alone ([`candle_radet::model::RadetHead::forward_level`]).
+fn level_by_level(model: &RadetModel, p: &[Tensor]) -> HeadOutputs {
+    let mut out = HeadOutputs {
+        cls: Vec::new(),
+        reg: Vec::new(),
+        iou: Vec::new(),
+    };
+    for (l, x) in p.iter().enumerate() {
+        let (c, r, i) = model.head.forward_level(x, l).unwrap();
+        out.cls.push(c);
+        out.reg.push(r);
+        out.iou.push(i);
+    }
+    out
+}
+
+/// The feature parity of the fixture checkpoint converted and loaded with
+/// the kernels `opts` select.
+fn check_features_on(tag: &str, opts: KernelOptions) {
     let dir = common::tmpdir(tag);
-    let det = on_path(&|| converted("checkpoint.pth", &dir));
+    let det = converted_with("checkpoint.pth", &dir, opts);
     let r = reference();
     check_features(det.model(), &r["input"], &r);
 }
 
 #[test]
 fn features_match_reference_on_reference_input() {
-    check_features_on("parity-features", |load| load());
+    check_features_on("parity-features", KernelOptions::default());
 }
 
 /// The same on the f32 AVX-512 microkernel where the default is AMX (on
 /// CPUs without AMX both tests take the same path).
 #[test]
 fn features_match_reference_without_amx() {
-    check_features_on("parity-features-f32", |load| {
-        candle_radet::kernels::with_amx(false, load)
-    });
+    let opts = KernelOptions {
+        amx: false,
+        ..Default::default()
+    };
+    check_features_on("parity-features-f32", opts);
 }
 
 /// The same on the `gemm`-crate lowering (with Winograd for the 3x3 convs),
 /// the default path of CPUs without AVX-512.
-#[cfg(target_arch = "x86_64")]
 #[test]
 fn features_match_reference_on_the_gemm_lowering() {
-    check_features_on("parity-features-gemm", |load| {
-        candle_radet::kernels::with_microkernel(false, load)
-    });
+    let opts = KernelOptions {
+        avx512: false,
+        ..Default::default()
+    };
+    check_features_on("parity-features-gemm", opts);
 }
 
 /// The `gemm`-crate lowering with Winograd F(2x2, 3x3) on every level (the
 /// default runs F(4x4, 3x3) on the large ones).
-#[cfg(target_arch = "x86_64")]
 #[test]
 fn features_match_reference_with_winograd_f2_only() {
-    use candle_radet::kernels::{with_microkernel, with_winograd_f4};
-    check_features_on("parity-features-gemm-f2", |load| {
-        with_microkernel(false, || with_winograd_f4(false, load))
-    });
+    let opts = KernelOptions {
+        avx512: false,
+        winograd: Winograd::F2,
+        ..Default::default()
+    };
+    check_features_on("parity-features-gemm-f2", opts);
+}
+
+/// candle's own ops everywhere (the fast kernels off): the reference path
+/// meets the same criterion.
+#[test]
+fn features_match_reference_on_candle_ops() {
+    check_features_on("parity-features-candle", KernelOptions::candle());
 }
 
 #[test]

@@ -13,7 +13,7 @@
 //! ```
 
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
@@ -23,6 +23,7 @@ use image::DynamicImage;
 
 use crate::config::{Config, Fusion, TestConfig};
 use crate::fusion::{fuse, Fused};
+use crate::kernels::KernelOptions;
 use crate::model::{HeadOutputs, RadetModel};
 use crate::postprocess::{candidates, Candidates, LevelOutput};
 use crate::preprocess::{preprocess, ImageMeta, Preprocessed};
@@ -68,18 +69,44 @@ impl Detector {
     /// # Ok::<(), candle_radet::Error>(())
     /// ```
     pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<Self> {
-        let path = path.as_ref();
-        let cfg = weights::check(path)?;
-        let tensors = candle_core::safetensors::load(path, &Device::Cpu)?;
-        let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
-        Self::new(cfg, vb, device)
+        Self::builder(path).device(device).build()
+    }
+
+    /// A [`DetectorBuilder`] for a file written by `radet-convert`, to set
+    /// the device, threads and [`KernelOptions`] before loading.
+    ///
+    /// ```no_run
+    /// use candle_radet::{detector::Detector, kernels::KernelOptions};
+    /// let det = Detector::builder("weights/default.safetensors")
+    ///     .threads(2)
+    ///     .kernel_options(KernelOptions { chain: false, ..Default::default() })
+    ///     .build()?;
+    /// # Ok::<(), candle_radet::Error>(())
+    /// ```
+    pub fn builder(path: impl AsRef<Path>) -> DetectorBuilder {
+        DetectorBuilder::new(Source::File(path.as_ref().to_path_buf()))
+    }
+
+    /// A [`DetectorBuilder`] for seeded random weights (see [`Detector::random`]).
+    pub fn random_builder(cfg: Config, seed: u64) -> DetectorBuilder {
+        DetectorBuilder::new(Source::Random(cfg, seed))
     }
 
     /// Builds from a configuration and any [`VarBuilder`] holding the official
     /// key names (`backbone.*`, `neck.*`, `bbox_head.*`).
     pub fn new(cfg: Config, vb: VarBuilder, device: &Device) -> Result<Self> {
+        Self::with_options(cfg, vb, device, &KernelOptions::default())
+    }
+
+    /// [`Detector::new`] with the network built for `opts`.
+    pub fn with_options(
+        cfg: Config,
+        vb: VarBuilder,
+        device: &Device,
+        opts: &KernelOptions,
+    ) -> Result<Self> {
         cfg.validate()?;
-        let model = RadetModel::new(&cfg, vb)?;
+        let model = RadetModel::with_options(&cfg, vb, opts)?;
         Ok(Self {
             cfg,
             model,
@@ -104,9 +131,7 @@ impl Detector {
     /// # Ok::<(), candle_radet::Error>(())
     /// ```
     pub fn random(cfg: Config, seed: u64, device: &Device) -> Result<Self> {
-        let vb =
-            VarBuilder::from_backend(Box::new(RandomWeights { seed }), DType::F32, device.clone());
-        Self::new(cfg, vb, device)
+        Self::random_builder(cfg, seed).device(device).build()
     }
 
     pub fn config(&self) -> &Config {
@@ -117,6 +142,15 @@ impl Detector {
     }
     pub fn device(&self) -> &Device {
         &self.device
+    }
+    /// The kernel options the network was built with.
+    pub fn kernel_options(&self) -> &KernelOptions {
+        self.model.options()
+    }
+    /// Runs `f` on the threads the network runs on (see
+    /// [`RadetModel::install`]): for direct calls of its stages.
+    pub fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        self.model.install(f)
     }
     pub fn test_config(&self) -> &TestConfig {
         &self.cfg.test
@@ -166,13 +200,22 @@ impl Detector {
     /// # Ok::<(), candle_radet::Error>(())
     /// ```
     pub fn forward(&self, x: &Tensor) -> Result<HeadOutputs> {
+        self.forward_checked(x, |x| self.model.forward(x))
+    }
+
+    /// `run(x)` after checking that `x` is `[N, 3, H, W]`.
+    fn forward_checked(
+        &self,
+        x: &Tensor,
+        run: impl FnOnce(&Tensor) -> candle_core::Result<HeadOutputs>,
+    ) -> Result<HeadOutputs> {
         let (_, c, _, _) = x.dims4()?;
         if c != 3 {
             return Err(Error::InvalidArgument(format!(
                 "input has {c} channels, expected 3 ([N, 3, H, W])"
             )));
         }
-        Ok(self.model.forward(x)?)
+        Ok(run(x)?)
     }
 
     /// Candidates (before fusion) of image `index` of a forward pass, in
@@ -298,10 +341,15 @@ impl Detector {
     /// # Ok::<(), candle_radet::Error>(())
     /// ```
     pub fn detect(&self, img: &DynamicImage) -> Result<Vec<Detection>> {
-        crate::kernels::on_worker(|| {
-            let p = self.preprocess(img)?;
-            self.detect_preprocessed(&p)
-        })
+        self.model.install(|| self.detect_here(img))
+    }
+
+    /// [`Self::detect`] on the calling thread's pool.
+    fn detect_here(&self, img: &DynamicImage) -> Result<Vec<Detection>> {
+        let p = self.preprocess(img)?;
+        let out = self.forward_checked(&p.tensor, |x| self.model.forward_here(x))?;
+        let c = self.candidates(&out, 0, &p.meta)?;
+        Ok(self.to_detections(&self.fuse(&c)))
     }
 
     /// Detects on an already prepared image (tensor `[1, 3, H, W]` + meta).
@@ -330,7 +378,7 @@ impl Detector {
     /// # Ok::<(), candle_radet::Error>(())
     /// ```
     pub fn detect_batch(&self, imgs: &[DynamicImage]) -> Result<Vec<Vec<Detection>>> {
-        let cores = rayon::current_num_threads();
+        let cores = self.model.threads();
         if self.per_core && self.device.is_cpu() && cores > 1 && imgs.len() > 1 {
             return self.detect_per_core(imgs, cores);
         }
@@ -386,7 +434,7 @@ impl Detector {
                     pool.install(|| loop {
                         let i = next.fetch_add(1, Ordering::Relaxed);
                         let Some(img) = imgs.get(i) else { break };
-                        let r = self.detect(img);
+                        let r = self.detect_here(img);
                         results.lock().unwrap_or_else(|e| e.into_inner())[i] = Some(r);
                     })
                 });
@@ -398,6 +446,85 @@ impl Detector {
             .into_iter()
             .map(|r| r.unwrap_or_else(|| Ok(Vec::new())))
             .collect()
+    }
+}
+
+/// Where a [`DetectorBuilder`] takes its weights from.
+#[derive(Clone, Debug)]
+enum Source {
+    File(PathBuf),
+    Random(Config, u64),
+}
+
+/// Sets how a [`Detector`] is built: device, threads and
+/// [`KernelOptions`], fixed for its lifetime. From [`Detector::builder`]
+/// (a converted file) or [`Detector::random_builder`].
+///
+/// ```
+/// use candle_radet::{detector::Detector, kernels::KernelOptions, Config};
+/// let cfg = Config::with_widths(18, 8, 32, vec!["a".into()]);
+/// let det = Detector::random_builder(cfg, 0)
+///     .threads(1)
+///     .kernel_options(KernelOptions::candle())
+///     .build()?;
+/// assert!(!det.kernel_options().fast);
+/// # Ok::<(), candle_radet::Error>(())
+/// ```
+#[derive(Clone, Debug)]
+pub struct DetectorBuilder {
+    source: Source,
+    device: Device,
+    options: KernelOptions,
+}
+
+impl DetectorBuilder {
+    fn new(source: Source) -> Self {
+        Self {
+            source,
+            device: Device::Cpu,
+            options: KernelOptions::default(),
+        }
+    }
+
+    /// The device to run on (default: the CPU).
+    pub fn device(mut self, device: &Device) -> Self {
+        self.device = device.clone();
+        self
+    }
+
+    /// Run on a pool of `n` threads of the detector's own (default: rayon's
+    /// global pool); the same as [`KernelOptions::threads`].
+    pub fn threads(mut self, n: usize) -> Self {
+        self.options.threads = Some(n.max(1));
+        self
+    }
+
+    /// The CPU kernels to use (default: [`KernelOptions::default`]). Set
+    /// [`Self::threads`] after this, or in `opts`.
+    pub fn kernel_options(mut self, opts: KernelOptions) -> Self {
+        self.options = opts;
+        self
+    }
+
+    /// Loads the weights and builds the network.
+    pub fn build(self) -> Result<Detector> {
+        let dev = &self.device;
+        match self.source {
+            Source::File(path) => {
+                let cfg = weights::check(&path)?;
+                let tensors = candle_core::safetensors::load(&path, &Device::Cpu)?;
+                let vb = VarBuilder::from_tensors(tensors, DType::F32, dev);
+                Detector::with_options(cfg, vb, dev, &self.options)
+            }
+            Source::Random(cfg, seed) => {
+                let vb = VarBuilder::from_backend(
+                    Box::new(RandomWeights { seed }),
+                    DType::F32,
+                    dev.clone(),
+                );
+                Detector::with_options(cfg, vb, dev, &self.options)
+            }
+        }
     }
 }
 

@@ -52,6 +52,6 @@ pub mod eval;
 
 pub use candle_nn::VarBuilder;
 pub use config::{Config, Fusion, FusionConfig, TestConfig};
-pub use detector::{Detection, Detector};
+pub use detector::{Detection, Detector, DetectorBuilder};
 pub use error::{Error, Result};
 pub use model::{HeadOutputs, RadetModel};

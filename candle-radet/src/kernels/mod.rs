@@ -3,122 +3,55 @@
 //! ReLU ([`FusedGroupNorm`]), the stem's padded max pool ([`max_pool2d`]) and
 //! the FPN's nearest upsampling ([`upsample_nearest`]).
 //!
-//! Which convolution runs, chosen per CPU when the weights are packed:
-//! AMX tiles (bf16x6, f32 accuracy) where the CPU and OS allow them, else
-//! the AVX-512 microkernel; on CPUs without AVX-512 (AMD Zen 3 and other
-//! AVX2 parts, and non-x86) the `gemm`-crate lowering with Winograd
-//! F(4×4, 3×3) or F(2×2, 3×3) for the 3x3 convs.
+//! Which convolution runs is chosen per CPU when the weights are packed,
+//! within what the [`KernelOptions`] allow: AMX tiles (bf16x6, f32
+//! accuracy) where the CPU and OS allow them, else the AVX-512
+//! microkernel; on CPUs without AVX-512 (AMD Zen 3 and other AVX2 parts,
+//! and non-x86) the `gemm`-crate lowering with Winograd F(4×4, 3×3) or
+//! F(2×2, 3×3) for the 3x3 convs. Each ISA-specific path is checked against
+//! the portable one before its first use ([`KernelOptions::self_check`]).
 //!
 //! The fast paths cover f32 tensors on the CPU; everything else falls back
 //! to candle's own ops, so other devices keep working.
+//!
+//! The modules, each using only those listed before it:
+//!
+//! - leaves: `options` ([`KernelOptions`]), `ptr` (the shared output
+//!   pointer), `scratch` (per-thread buffers), `epilogue` (bias, residual,
+//!   ReLU), `geom`, `sgemm` (the blocked GEMM on the `gemm` crate);
+//! - lowerings: `im2col` (1x1, shifted and im2col GEMMs), `winograd`
+//!   (F(2×2) and F(4×4), with AVX2 transforms), `igemm` (the AVX-512
+//!   microkernel and AMX, x86-64 only);
+//! - `check` (the first-use check of the ISA paths), `packed` (packing and
+//!   per-image dispatch), `conv` (the custom ops), `sum`
+//!   ([`PackedConvSum`]), `plan` (how a model's layers are scheduled);
+//! - `norm`, `pool`, `resize`: the other layers' kernels.
 
-/// `static NAME = on;` declares a [`Switch`] starting `on`, with its own
-/// thread-local override. Followed by `pub fn set_x; pub fn with_x;` (each
-/// with its doc comment), it also declares the hidden process-wide setter
-/// `set_x(on)` and the thread-local `with_x(on, f)` that tests use.
-macro_rules! switch {
-    ($(#[$m:meta])* static $name:ident = $on:expr;) => {
-        $(#[$m])*
-        static $name: $crate::kernels::Switch = {
-            thread_local! {
-                static LOCAL: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
-            }
-            $crate::kernels::Switch::new(&LOCAL, $on)
-        };
-    };
-    ($(#[$m:meta])* static $name:ident = $on:expr;
-     $(#[$sm:meta])* pub fn $set:ident;
-     $(#[$wm:meta])* pub fn $with:ident;) => {
-        switch! { $(#[$m])* static $name = $on; }
-        $(#[$sm])*
-        #[doc(hidden)]
-        pub fn $set(on: bool) {
-            $name.set(on);
-        }
-        $(#[$wm])*
-        #[doc(hidden)]
-        pub fn $with<R>(on: bool, f: impl FnOnce() -> R) -> R {
-            $name.with(on, f)
-        }
-    };
-}
+mod options;
 
-#[cfg(target_arch = "x86_64")]
-mod amx;
-mod conv;
+mod epilogue;
+mod geom;
+mod ptr;
+mod scratch;
+mod sgemm;
+
 #[cfg(target_arch = "x86_64")]
 mod igemm;
+mod im2col;
+mod winograd;
+
+mod check;
+mod conv;
+mod packed;
+mod sum;
+
+pub mod plan;
+
 mod norm;
 mod pool;
 mod resize;
-mod winograd;
-
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use candle_core::{backend::BackendStorage, bail, CpuStorage, DType, Layout, Result, Tensor};
-
-static FAST_PATH: AtomicBool = AtomicBool::new(true);
-
-/// Switches the fast CPU kernels on (the default) or off for the whole
-/// process. Off, [`PackedConv`] and [`FusedGroupNorm`] run candle's own ops
-/// everywhere: for A/B comparisons of speed and results.
-pub fn set_fast_path(on: bool) {
-    FAST_PATH.store(on, Ordering::Relaxed);
-}
-
-/// Whether the fast CPU kernels are enabled (see [`set_fast_path`]).
-pub fn fast_path() -> bool {
-    FAST_PATH.load(Ordering::Relaxed)
-}
-
-/// A process-wide on/off setting (default on) that one thread can override
-/// for the duration of a closure, so tests compare kernel paths side by
-/// side without racing on the global. `local` is the thread's override.
-pub(crate) struct Switch {
-    global: AtomicBool,
-    local: &'static std::thread::LocalKey<std::cell::Cell<Option<bool>>>,
-}
-
-impl Switch {
-    /// A switch that starts `on`; see the `switch!` macro.
-    pub(crate) const fn new(
-        local: &'static std::thread::LocalKey<std::cell::Cell<Option<bool>>>,
-        on: bool,
-    ) -> Self {
-        Self {
-            global: AtomicBool::new(on),
-            local,
-        }
-    }
-
-    pub(crate) fn set(&self, on: bool) {
-        self.global.store(on, Ordering::Relaxed);
-    }
-
-    /// This thread's override, else the process-wide setting.
-    pub(crate) fn get(&self) -> bool {
-        self.local
-            .with(|o| o.get())
-            .unwrap_or_else(|| self.global.load(Ordering::Relaxed))
-    }
-
-    /// Runs `f` with the setting `on` on this thread (restored afterwards,
-    /// also if `f` panics).
-    pub(crate) fn with<R>(&self, on: bool, f: impl FnOnce() -> R) -> R {
-        struct Restore(
-            &'static std::thread::LocalKey<std::cell::Cell<Option<bool>>>,
-            Option<bool>,
-        );
-        impl Drop for Restore {
-            fn drop(&mut self) {
-                let prev = self.1;
-                self.0.with(|o| o.set(prev));
-            }
-        }
-        let _restore = Restore(self.local, self.local.with(|o| o.replace(Some(on))));
-        f()
-    }
-}
 
 /// Runs `f` on a thread of rayon's global pool (directly if already on one).
 ///
@@ -153,7 +86,7 @@ fn has_avx2() -> bool {
 }
 
 /// Whether the fast kernels can take `t`: f32 on the CPU. (Whether they are
-/// switched on is [`fast_path`].)
+/// switched on is [`KernelOptions::fast`].)
 fn cpu_f32(t: &Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == DType::F32
 }
@@ -214,22 +147,27 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[doc(hidden)]
-pub use amx::{amx_supported, set_amx, set_amx_kc, set_amx_rows, with_amx};
-pub(crate) use conv::{chain_on, levels_on};
-#[doc(hidden)]
-pub use conv::{
-    set_band_pixels, set_chain, set_levels, set_panel_bands, set_winograd, set_winograd_f4,
-    with_chain, with_levels, with_panel_bands, with_winograd, with_winograd_f4,
-};
-pub use conv::{PackedConv, PackedConvSum};
-#[cfg(target_arch = "x86_64")]
-#[doc(hidden)]
-pub use igemm::{
-    set_avx512, set_band_max, set_kc, set_microkernel, set_profile, take_layer_times, with_avx512,
-    with_microkernel,
-};
 pub use norm::FusedGroupNorm;
+pub use options::{KernelOptions, KernelPath, LayerTimes, MicroTuning, Winograd};
+pub use packed::PackedConv;
 pub use pool::{max_pool2d, max_pool2d_candle};
 pub use resize::{upsample_nearest, upsample_nearest_candle};
+pub use sum::PackedConvSum;
+
+/// Whether this CPU can run the AMX kernel (whatever the options say).
+pub fn amx_supported() -> bool {
+    path_supported(KernelPath::Amx)
+}
+
+/// Whether this CPU (and OS) can run `path` (whatever the options say).
+pub fn path_supported(path: KernelPath) -> bool {
+    match path {
+        KernelPath::WinogradAvx2 => has_avx2(),
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Avx512 => igemm::has_avx512(),
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::Amx => igemm::has_avx512() && igemm::has_amx(),
+        #[cfg(not(target_arch = "x86_64"))]
+        KernelPath::Avx512 | KernelPath::Amx => false,
+    }
+}

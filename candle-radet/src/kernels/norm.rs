@@ -40,6 +40,17 @@ pub struct FusedGroupNorm {
 impl FusedGroupNorm {
     /// `gamma` and `beta` are `[C]`; `groups` must divide `C`.
     pub fn new(gamma: Tensor, beta: Tensor, groups: usize, eps: f64) -> Result<Self> {
+        Self::with_options(gamma, beta, groups, eps, &super::KernelOptions::default())
+    }
+
+    /// [`Self::new`], with the fused kernel only if `opts.fast`.
+    pub fn with_options(
+        gamma: Tensor,
+        beta: Tensor,
+        groups: usize,
+        eps: f64,
+        opts: &super::KernelOptions,
+    ) -> Result<Self> {
         let channels = gamma.dim(0)?;
         if gamma.rank() != 1 || beta.dims() != [channels] {
             bail!(
@@ -51,7 +62,7 @@ impl FusedGroupNorm {
         if groups == 0 || !channels.is_multiple_of(groups) {
             bail!("FusedGroupNorm: {groups} groups do not divide {channels} channels");
         }
-        let affine = if super::cpu_f32(&gamma) {
+        let affine = if opts.fast && super::cpu_f32(&gamma) {
             Some((gamma.to_vec1()?, beta.to_dtype(DType::F32)?.to_vec1()?))
         } else {
             None
@@ -75,7 +86,7 @@ impl FusedGroupNorm {
                 x.dims()
             );
         }
-        if self.affine.is_some() && super::fast_path() && super::cpu_f32(x) {
+        if self.affine.is_some() && super::cpu_f32(x) {
             let hw = x.dims()[2..].iter().product();
             let op = GnOp {
                 gn: self,
@@ -99,7 +110,7 @@ impl FusedGroupNorm {
         levels: &[(usize, usize)],
         relu: bool,
     ) -> Result<Tensor> {
-        if self.affine.is_some() && super::fast_path() && super::cpu_f32(x) {
+        if self.affine.is_some() && super::cpu_f32(x) {
             // (The op checks only the total length, not the rank.)
             super::check_levels(x, self.channels, levels, "FusedGroupNorm")?;
             let hws = levels.iter().map(|&(h, w)| h * w).collect();

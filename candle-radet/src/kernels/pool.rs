@@ -40,7 +40,7 @@ pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> R
     if h + 2 * padding < kernel || w + 2 * padding < kernel {
         bail!("max_pool2d: input {h}x{w} with padding {padding} is smaller than the {kernel}x{kernel} window");
     }
-    if super::fast_path() && super::cpu_f32(x) {
+    if super::cpu_f32(x) {
         x.contiguous()?.apply_op1_no_bwd(&MaxPool {
             k: kernel,
             s: stride,

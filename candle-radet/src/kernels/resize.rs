@@ -33,7 +33,7 @@ pub fn upsample_nearest(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
     if ih == 0 || iw == 0 {
         bail!("upsample_nearest: empty {ih}x{iw} input");
     }
-    if super::fast_path() && super::cpu_f32(x) {
+    if super::cpu_f32(x) {
         x.contiguous()?.apply_op1_no_bwd(&Nearest { h, w })
     } else {
         upsample_nearest_candle(x, h, w)

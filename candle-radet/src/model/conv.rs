@@ -8,7 +8,7 @@
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::kernels::PackedConv;
+use crate::kernels::{KernelOptions, PackedConv};
 
 /// BatchNorm epsilon of mmdet's ResNet (PyTorch default).
 pub const BN_EPS: f64 = 1e-5;
@@ -27,13 +27,33 @@ pub struct ConvLayer {
 }
 
 impl ConvLayer {
-    /// From explicit weights `[out, in, k, k]` and bias `[out]`.
+    /// From explicit weights `[out, in, k, k]` and bias `[out]`, for the
+    /// default [`KernelOptions`].
     pub fn new(
         weight: Tensor,
         bias: Option<Tensor>,
         stride: usize,
         padding: usize,
         relu: bool,
+    ) -> Result<Self> {
+        Self::with_options(
+            weight,
+            bias,
+            stride,
+            padding,
+            relu,
+            &KernelOptions::default(),
+        )
+    }
+
+    /// [`Self::new`], packed for the kernels `opts` selects.
+    pub fn with_options(
+        weight: Tensor,
+        bias: Option<Tensor>,
+        stride: usize,
+        padding: usize,
+        relu: bool,
+        opts: &KernelOptions,
     ) -> Result<Self> {
         let (out_c, _, kh, kw) = weight.dims4()?;
         if kh != kw {
@@ -47,7 +67,7 @@ impl ConvLayer {
                 );
             }
         }
-        let packed = PackedConv::new(&weight, bias.as_ref(), stride, padding)?;
+        let packed = PackedConv::with_options(&weight, bias.as_ref(), stride, padding, opts)?;
         Ok(Self {
             weight,
             bias,
@@ -69,6 +89,7 @@ impl ConvLayer {
         padding: usize,
         bias: bool,
         relu: bool,
+        opts: &KernelOptions,
     ) -> Result<Self> {
         let weight = vb.get((out_c, in_c, k, k), "weight")?;
         let bias = if bias {
@@ -76,7 +97,7 @@ impl ConvLayer {
         } else {
             None
         };
-        Self::new(weight, bias, stride, padding, relu)
+        Self::with_options(weight, bias, stride, padding, relu, opts)
     }
 
     /// A bias-free conv (`conv` holds `weight`) followed by a BatchNorm
@@ -93,6 +114,7 @@ impl ConvLayer {
         stride: usize,
         padding: usize,
         relu: bool,
+        opts: &KernelOptions,
     ) -> Result<Self> {
         let w = conv.get((out_c, in_c, k, k), "weight")?;
         let gamma = bn.get(out_c, "weight")?;
@@ -109,7 +131,7 @@ impl ConvLayer {
             .to_dtype(dt)?;
         let bias =
             (beta.to_dtype(DType::F64)? - (mean.to_dtype(DType::F64)? * g)?)?.to_dtype(dt)?;
-        Self::new(weight, Some(bias), stride, padding, relu)
+        Self::with_options(weight, Some(bias), stride, padding, relu, opts)
     }
 
     pub fn weight(&self) -> &Tensor {
@@ -146,29 +168,18 @@ impl ConvLayer {
         self.forward_impl(x, Some(residual))
     }
 
+    /// The layer as a step of a [`crate::kernels::plan`] schedule.
+    pub fn step(&self) -> crate::kernels::plan::Step<'_> {
+        crate::kernels::plan::Step {
+            conv: &self.packed,
+            relu: self.relu,
+        }
+    }
+
     /// [`Self::forward_with_residual`] written over `acc` where the fast
     /// path can (see [`PackedConv::forward_add`]; nobody else may hold `acc`).
     pub(crate) fn forward_add(&self, x: &Tensor, acc: Tensor) -> Result<Tensor> {
         self.packed.forward_add(x, acc, self.relu)
-    }
-
-    /// [`Self::forward_add`], then `next` (if any) on its result, band by
-    /// band where the fast path can ([`PackedConv::forward_add_then`]).
-    pub(crate) fn forward_add_then(
-        &self,
-        x: &Tensor,
-        acc: Tensor,
-        next: Option<&ConvLayer>,
-    ) -> Result<(Tensor, Option<Tensor>)> {
-        match next {
-            Some(n) => {
-                let (t, y) = self
-                    .packed
-                    .forward_add_then(x, acc, self.relu, &n.packed, n.relu)?;
-                Ok((t, Some(y)))
-            }
-            None => Ok((self.forward_add(x, acc)?, None)),
-        }
     }
 
     fn forward_impl(&self, x: &Tensor, residual: Option<&Tensor>) -> Result<Tensor> {
@@ -219,7 +230,8 @@ mod tests {
         m.insert("b.running_mean".to_string(), mean.clone());
         m.insert("b.running_var".to_string(), var.clone());
         let vb = VarBuilder::from_tensors(m, DType::F32, &dev);
-        let conv = ConvLayer::load_bn(vb.pp("c"), vb.pp("b"), 3, 4, 3, 2, 1, false)?;
+        let opts = KernelOptions::default();
+        let conv = ConvLayer::load_bn(vb.pp("c"), vb.pp("b"), 3, 4, 3, 2, 1, false, &opts)?;
         let got = conv.forward(&x)?;
         let y = x.conv2d(&w, 1, 2, 1, 1)?;
         let r = |t: &Tensor| t.reshape((1, 4, 1, 1));

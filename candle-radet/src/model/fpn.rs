@@ -9,17 +9,25 @@ use candle_nn::VarBuilder;
 use super::conv::ConvLayer;
 use crate::config::FpnConfig;
 pub use crate::kernels::upsample_nearest;
+use crate::kernels::{upsample_nearest_candle, KernelOptions};
 
 #[derive(Clone, Debug)]
 pub struct Fpn {
     lateral_convs: Vec<ConvLayer>,
     /// One per input level (3x3, stride 1), then the extra levels (3x3, stride 2).
     fpn_convs: Vec<ConvLayer>,
+    /// Whether the upsampling runs on the fast kernel.
+    fast: bool,
 }
 
 impl Fpn {
-    /// Builds from `vb` = the `neck` prefix.
+    /// Builds from `vb` = the `neck` prefix, for the default [`KernelOptions`].
     pub fn new(cfg: &FpnConfig, vb: VarBuilder) -> Result<Self> {
+        Self::with_options(cfg, vb, &KernelOptions::default())
+    }
+
+    /// [`Self::new`], with the convs packed for the kernels `opts` selects.
+    pub fn with_options(cfg: &FpnConfig, vb: VarBuilder, opts: &KernelOptions) -> Result<Self> {
         let n_in = cfg.in_channels.len();
         if cfg.num_outs < n_in {
             candle_core::bail!("FPN: {} outputs for {n_in} inputs", cfg.num_outs);
@@ -29,17 +37,18 @@ impl Fpn {
         let mut fpn_convs = Vec::with_capacity(cfg.num_outs);
         for (i, &in_c) in cfg.in_channels.iter().enumerate() {
             let l = vb.pp("lateral_convs").pp(i.to_string()).pp("conv");
-            lateral_convs.push(ConvLayer::load(l, in_c, c, 1, 1, 0, true, false)?);
+            lateral_convs.push(ConvLayer::load(l, in_c, c, 1, 1, 0, true, false, opts)?);
             let f = vb.pp("fpn_convs").pp(i.to_string()).pp("conv");
-            fpn_convs.push(ConvLayer::load(f, c, c, 3, 1, 1, true, false)?);
+            fpn_convs.push(ConvLayer::load(f, c, c, 3, 1, 1, true, false, opts)?);
         }
         for i in n_in..cfg.num_outs {
             let f = vb.pp("fpn_convs").pp(i.to_string()).pp("conv");
-            fpn_convs.push(ConvLayer::load(f, c, c, 3, 2, 1, true, false)?);
+            fpn_convs.push(ConvLayer::load(f, c, c, 3, 2, 1, true, false, opts)?);
         }
         Ok(Self {
             lateral_convs,
             fpn_convs,
+            fast: opts.fast,
         })
     }
 
@@ -69,7 +78,12 @@ impl Fpn {
                 conv.forward_with_residual(x, coarser)?
             } else {
                 // The upsampled map is ours alone: the sum is written over it.
-                conv.forward_add(x, upsample_nearest(coarser, h, w)?)?
+                let up = if self.fast {
+                    upsample_nearest(coarser, h, w)?
+                } else {
+                    upsample_nearest_candle(coarser, h, w)?
+                };
+                conv.forward_add(x, up)?
             };
             lat.push(sum);
         }

@@ -8,8 +8,9 @@
 //! The towers' weights are shared by all levels, so where the fast path
 //! runs them as Winograd (CPUs without AVX-512), [`RadetHead::forward`] runs
 //! each tower layer, and `atss_cls`, on all levels at once
-//! ([`RadetHead::towers_levels`]): one set of GEMMs over every level's
-//! tiles instead of five, of which the small levels' were mostly overhead.
+//! ([`RadetHead::towers_levels`], scheduled by [`crate::kernels::plan`]):
+//! one set of GEMMs over every level's tiles instead of five, of which the
+//! small levels' were mostly overhead.
 //!
 //! `atss_reg` and `atss_centerness` read the same tower output, and the fast
 //! convolution's cost at 4 and 1 output channels is mostly packing that
@@ -21,7 +22,8 @@ use candle_nn::{GroupNorm, VarBuilder};
 
 use super::conv::ConvLayer;
 use crate::config::HeadConfig;
-use crate::kernels::{split_levels, FusedGroupNorm};
+use crate::kernels::plan::{self, Stacked, TowerLayer};
+use crate::kernels::{FusedGroupNorm, KernelOptions};
 
 /// GroupNorm epsilon (mmcv default).
 pub const GN_EPS: f64 = 1e-5;
@@ -36,14 +38,18 @@ pub struct ConvGnRelu {
 }
 
 impl ConvGnRelu {
-    fn new(vb: VarBuilder, in_c: usize, out_c: usize, groups: usize) -> Result<Self> {
-        let conv = ConvLayer::load(vb.pp("conv"), in_c, out_c, 3, 1, 1, false, false)?;
+    fn new(
+        vb: VarBuilder,
+        (in_c, out_c, groups): (usize, usize, usize),
+        opts: &KernelOptions,
+    ) -> Result<Self> {
+        let conv = ConvLayer::load(vb.pp("conv"), in_c, out_c, 3, 1, 1, false, false, opts)?;
         let gn = candle_nn::group_norm(groups, out_c, GN_EPS, vb.pp("gn"))?;
         let (gamma, beta) = (
             vb.pp("gn").get(out_c, "weight")?,
             vb.pp("gn").get(out_c, "bias")?,
         );
-        let fused = FusedGroupNorm::new(gamma, beta, groups, GN_EPS)?;
+        let fused = FusedGroupNorm::with_options(gamma, beta, groups, GN_EPS, opts)?;
         Ok(Self { conv, gn, fused })
     }
 
@@ -54,11 +60,12 @@ impl ConvGnRelu {
         &self.gn
     }
 
-    /// [`Module::forward`] of several levels stored one after another (see
-    /// `PackedConv::forward_levels`): `x` is `[B, Σ Ci·h·w]`.
-    fn forward_levels(&self, x: &Tensor, levels: &[(usize, usize)]) -> Result<Tensor> {
-        let y = self.conv.packed().forward_levels(x, levels, false)?;
-        self.fused.forward_levels(&y, levels, true)
+    /// The layer as the scheduler sees it.
+    fn layer(&self) -> TowerLayer<'_> {
+        TowerLayer {
+            conv: self.conv.packed(),
+            norm: &self.fused,
+        }
     }
 }
 
@@ -92,8 +99,19 @@ pub struct RadetHead {
 }
 
 impl RadetHead {
-    /// Builds from `vb` = the `bbox_head` prefix, with one scale per level.
+    /// Builds from `vb` = the `bbox_head` prefix, with one scale per level,
+    /// for the default [`KernelOptions`].
     pub fn new(cfg: &HeadConfig, num_levels: usize, vb: VarBuilder) -> Result<Self> {
+        Self::with_options(cfg, num_levels, vb, &KernelOptions::default())
+    }
+
+    /// [`Self::new`], with the convs packed for the kernels `opts` selects.
+    pub fn with_options(
+        cfg: &HeadConfig,
+        num_levels: usize,
+        vb: VarBuilder,
+        opts: &KernelOptions,
+    ) -> Result<Self> {
         let mut cls_convs = Vec::with_capacity(cfg.stacked_convs);
         let mut reg_convs = Vec::with_capacity(cfg.stacked_convs);
         for i in 0..cfg.stacked_convs {
@@ -104,30 +122,23 @@ impl RadetHead {
             };
             let f = cfg.feat_channels;
             let g = cfg.gn_groups;
-            cls_convs.push(ConvGnRelu::new(
-                vb.pp("cls_convs").pp(i.to_string()),
-                in_c,
-                f,
-                g,
-            )?);
-            reg_convs.push(ConvGnRelu::new(
-                vb.pp("reg_convs").pp(i.to_string()),
-                in_c,
-                f,
-                g,
-            )?);
+            let layer =
+                |tower: &str| ConvGnRelu::new(vb.pp(tower).pp(i.to_string()), (in_c, f, g), opts);
+            cls_convs.push(layer("cls_convs")?);
+            reg_convs.push(layer("reg_convs")?);
         }
         let f = if cfg.stacked_convs == 0 {
             cfg.in_channels
         } else {
             cfg.feat_channels
         };
-        let pred =
-            |name: &str, out: usize| ConvLayer::load(vb.pp(name), f, out, 3, 1, 1, true, false);
+        let pred = |name: &str, out: usize| {
+            ConvLayer::load(vb.pp(name), f, out, 3, 1, 1, true, false, opts)
+        };
         let atss_cls = pred("atss_cls", cfg.num_classes)?;
         let atss_reg = pred("atss_reg", 4)?;
         let atss_centerness = pred("atss_centerness", 1)?;
-        let atss_reg_iou = Self::fuse_reg_iou(&atss_reg, &atss_centerness)?;
+        let atss_reg_iou = Self::fuse_reg_iou(&atss_reg, &atss_centerness, opts)?;
         let scales = (0..num_levels)
             .map(|l| {
                 vb.pp("scales")
@@ -149,7 +160,7 @@ impl RadetHead {
     }
 
     /// One conv whose output channels are `reg`'s followed by `iou`'s.
-    fn fuse_reg_iou(reg: &ConvLayer, iou: &ConvLayer) -> Result<ConvLayer> {
+    fn fuse_reg_iou(reg: &ConvLayer, iou: &ConvLayer, opts: &KernelOptions) -> Result<ConvLayer> {
         if (reg.kernel(), reg.stride(), reg.padding(), reg.relu())
             != (iou.kernel(), iou.stride(), iou.padding(), iou.relu())
             || reg.channels().1 != iou.channels().1
@@ -162,7 +173,7 @@ impl RadetHead {
             (None, None) => None,
             _ => candle_core::bail!("head: only one of atss_reg and atss_centerness has a bias"),
         };
-        ConvLayer::new(weight, bias, reg.stride(), reg.padding(), false)
+        ConvLayer::with_options(weight, bias, reg.stride(), reg.padding(), false, opts)
     }
 
     /// The regression prediction conv (4 TBLR channels, before scale and ReLU).
@@ -199,34 +210,26 @@ impl RadetHead {
         Ok((reg, self.atss_centerness.forward(r)?))
     }
 
-    /// The two towers' outputs `(cls tower, reg tower)` for one level's input.
+    /// The two towers' layers, as the scheduler sees them.
+    fn tower_layers(&self) -> [Vec<TowerLayer<'_>>; 2] {
+        [&self.cls_convs, &self.reg_convs].map(|t| t.iter().map(ConvGnRelu::layer).collect())
+    }
+
+    /// The two towers' outputs `(cls tower, reg tower)` for one level's
+    /// input, the towers side by side.
     pub fn towers(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        // The two towers are independent: run them side by side (rayon work
-        // stealing keeps both cores busy, each mostly on its own tower, with
-        // no fork-join barrier per layer between them).
-        let tower = |convs: &[ConvGnRelu], x: &Tensor| -> Result<Tensor> {
-            let mut y = x.clone();
-            for m in convs {
-                y = m.forward(&y)?;
-            }
-            Ok(y)
-        };
-        let (c, r) = rayon::join(|| tower(&self.cls_convs, x), || tower(&self.reg_convs, x));
-        Ok((c?, r?))
+        let [c, r] = self.tower_layers();
+        let [c, r] = plan::run_towers(x, [&c, &r])?;
+        Ok((c, r))
     }
 
     /// Whether [`Self::forward`] runs each tower layer on all levels at
     /// once ([`Self::towers_levels`]): where the fast path runs the towers'
     /// convs as Winograd (CPUs without AVX-512), unless
-    /// [`crate::kernels::set_levels`] turned it off.
+    /// [`KernelOptions::levels`] is off ([`plan::levels_at_once`]).
     pub fn runs_levels(&self) -> bool {
-        crate::kernels::levels_on()
-            && !self.cls_convs.is_empty()
-            && self
-                .cls_convs
-                .iter()
-                .chain(&self.reg_convs)
-                .all(|m| m.conv.packed().runs_levels())
+        let [c, r] = self.tower_layers();
+        plan::levels_at_once(&[&c, &r])
     }
 
     /// The two towers' outputs `(cls, reg)` for every level of `feats`
@@ -236,45 +239,15 @@ impl RadetHead {
     /// the weights each. The same values as [`Self::towers`] per level, up
     /// to rounding (the tile size is chosen for all levels together).
     pub fn towers_levels(&self, feats: &[Tensor]) -> Result<(Vec<Tensor>, Vec<Tensor>)> {
-        let s = self.towers_stacked(feats)?;
-        Ok((
-            split_levels(&s.cls, s.channels, &s.levels)?,
-            split_levels(&s.reg, s.channels, &s.levels)?,
-        ))
+        let [c, r] = self.towers_stacked(feats)?;
+        Ok((c.split()?, r.split()?))
     }
 
     /// [`Self::towers_levels`] before the split.
-    fn towers_stacked(&self, feats: &[Tensor]) -> Result<Stacked> {
-        let Some(first) = feats.first() else {
-            candle_core::bail!("head: no levels");
-        };
-        let (b, ci) = (first.dim(0)?, first.dim(1)?);
-        let mut levels = Vec::with_capacity(feats.len());
-        let mut flat = Vec::with_capacity(feats.len());
-        for f in feats {
-            let (fb, c, h, w) = f.dims4()?;
-            if (fb, c) != (b, ci) {
-                candle_core::bail!("head: levels of {fb} images x {c} channels and {b} x {ci}");
-            }
-            levels.push((h, w));
-            flat.push(f.reshape((b, c * h * w))?);
-        }
-        let x = Tensor::cat(&flat, 1)?;
-        let tower = |convs: &[ConvGnRelu]| -> Result<Tensor> {
-            let mut y = x.clone();
-            for m in convs {
-                y = m.forward_levels(&y, &levels)?;
-            }
-            Ok(y)
-        };
-        let (cls, reg) = rayon::join(|| tower(&self.cls_convs), || tower(&self.reg_convs));
-        let channels = self.cls_convs.last().map_or(ci, |m| m.conv.channels().0);
-        Ok(Stacked {
-            cls: cls?,
-            reg: reg?,
-            channels,
-            levels,
-        })
+    fn towers_stacked(&self, feats: &[Tensor]) -> Result<[Stacked; 2]> {
+        let x = Stacked::new(feats)?;
+        let [c, r] = self.tower_layers();
+        plan::run_towers_levels(&x, [&c, &r])
     }
 
     /// Per-level scale of the regression output.
@@ -317,21 +290,14 @@ impl RadetHead {
         if feats.len() > 1 && self.runs_levels() {
             // `atss_cls` on all levels at once too; the 5-channel reg + IoU
             // conv is not Winograd, so it runs per level.
-            let Stacked {
-                cls: c,
-                reg: r,
-                channels,
-                levels,
-            } = self.towers_stacked(feats)?;
+            let [c, r] = self.towers_stacked(feats)?;
             let (cls, rest) = rayon::join(
                 || {
                     let cl = &self.atss_cls;
-                    let y = cl.packed().forward_levels(&c, &levels, cl.relu())?;
-                    split_levels(&y, cl.channels().0, &levels)
+                    c.conv(cl.packed(), cl.relu())?.split()
                 },
                 || -> Result<Vec<(Tensor, Tensor)>> {
-                    let rs = split_levels(&r, channels, &levels)?;
-                    (rs.iter().zip(&self.scales))
+                    (r.split()?.iter().zip(&self.scales))
                         .map(|(r, &s)| self.reg_iou(r, s))
                         .collect()
                 },
@@ -346,15 +312,6 @@ impl RadetHead {
         }
         Ok(out)
     }
-}
-
-/// Both towers' outputs on all levels, `[N, Σ F·H_l·W_l]` each (level
-/// after level), their channels `F` and the levels' sizes `(H_l, W_l)`.
-struct Stacked {
-    cls: Tensor,
-    reg: Tensor,
-    channels: usize,
-    levels: Vec<(usize, usize)>,
 }
 
 #[cfg(test)]
@@ -373,6 +330,12 @@ mod tests {
 
     /// A head with random weights at odd sizes (19 -> 35 channels, 7 groups).
     fn random_head(dev: &Device) -> Result<(RadetHead, Vec<f32>)> {
+        let (mut heads, scales) = random_heads(dev, &[KernelOptions::default()])?;
+        Ok((heads.remove(0), scales))
+    }
+
+    /// [`random_head`] packed for each of `opts`, with the same weights.
+    fn random_heads(dev: &Device, opts: &[KernelOptions]) -> Result<(Vec<RadetHead>, Vec<f32>)> {
         let (ci, f, nc, levels) = (19, 35, 3, 2);
         let cfg = HeadConfig {
             num_classes: nc,
@@ -412,7 +375,11 @@ mod tests {
             put(format!("scales.{l}.scale"), Tensor::new(s, dev)?);
         }
         let vb = VarBuilder::from_tensors(m, DType::F32, dev);
-        Ok((RadetHead::new(&cfg, levels, vb)?, scales))
+        let heads = opts
+            .iter()
+            .map(|o| RadetHead::with_options(&cfg, levels, vb.clone(), o))
+            .collect::<Result<_>>()?;
+        Ok((heads, scales))
     }
 
     #[test]
@@ -463,14 +430,20 @@ mod tests {
     #[test]
     fn levels_at_once_match_each_level_alone() -> Result<()> {
         let dev = Device::Cpu;
-        let (head, _) = random_head(&dev)?;
+        let no_levels = KernelOptions {
+            levels: false,
+            ..Default::default()
+        };
+        let (heads, _) = random_heads(&dev, &[KernelOptions::default(), no_levels])?;
+        let (head, per_level) = (&heads[0], &heads[1]);
+        assert!(!per_level.runs_levels());
         for b in [1, 2] {
             let feats = [
                 Tensor::randn(0f32, 1.0, (b, 19, 13, 17), &dev)?,
                 Tensor::randn(0f32, 1.0, (b, 19, 1, 9), &dev)?,
             ];
             let got = head.forward(&feats)?;
-            let want = crate::kernels::with_levels(false, || head.forward(&feats))?;
+            let want = per_level.forward(&feats)?;
             let (tc, tr) = head.towers_levels(&feats)?;
             for (l, x) in feats.iter().enumerate() {
                 let (c, r) = head.towers(x)?;
@@ -499,6 +472,7 @@ mod tests {
     #[test]
     fn fusing_mismatched_convs_is_an_error() -> Result<()> {
         let dev = Device::Cpu;
+        let o = KernelOptions::default();
         let w = |o: usize| Tensor::randn(0f32, 1.0, (o, 8, 3, 3), &dev);
         let reg = ConvLayer::new(
             w(4)?,
@@ -515,10 +489,10 @@ mod tests {
             1,
             false,
         )?;
-        assert!(RadetHead::fuse_reg_iou(&reg, &no_bias).is_err());
-        assert!(RadetHead::fuse_reg_iou(&reg, &strided).is_err());
+        assert!(RadetHead::fuse_reg_iou(&reg, &no_bias, &o).is_err());
+        assert!(RadetHead::fuse_reg_iou(&reg, &strided, &o).is_err());
         let ok = ConvLayer::new(w(1)?, Some(Tensor::ones(1, DType::F32, &dev)?), 1, 1, false)?;
-        let fused = RadetHead::fuse_reg_iou(&reg, &ok)?;
+        let fused = RadetHead::fuse_reg_iou(&reg, &ok, &o)?;
         assert_eq!(fused.channels(), (5, 8));
         Ok(())
     }

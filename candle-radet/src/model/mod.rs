@@ -22,6 +22,8 @@ pub mod fpn;
 pub mod head;
 pub mod resnet;
 
+use std::sync::Arc;
+
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
@@ -31,32 +33,77 @@ pub use head::{HeadOutputs, RadetHead};
 pub use resnet::ResNet;
 
 use crate::config::Config;
+use crate::kernels::KernelOptions;
 
 /// Backbone, neck and head, exposed separately so each stage can be run
-/// (and timed) on its own.
+/// (and timed) on its own, with the [`KernelOptions`] they were built with.
 #[derive(Clone, Debug)]
 pub struct RadetModel {
     pub backbone: ResNet,
     pub neck: Fpn,
     pub head: RadetHead,
+    options: KernelOptions,
+    /// The model's own thread pool ([`KernelOptions::threads`]).
+    pool: Option<Arc<rayon::ThreadPool>>,
 }
 
 impl RadetModel {
+    /// The network for the default [`KernelOptions`].
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
-        let backbone = ResNet::new(&cfg.backbone, vb.pp("backbone"))?;
-        let neck = Fpn::new(&cfg.neck, vb.pp("neck"))?;
-        let head = RadetHead::new(&cfg.head, cfg.neck.num_outs, vb.pp("bbox_head"))?;
+        Self::with_options(cfg, vb, &KernelOptions::default())
+    }
+
+    /// The network with every layer packed for the kernels `opts` selects
+    /// on this CPU. They hold for every run, on whatever thread it happens
+    /// (they are stored in the layers); with `opts.threads`, the model runs
+    /// on its own rayon pool of that many threads.
+    pub fn with_options(cfg: &Config, vb: VarBuilder, opts: &KernelOptions) -> Result<Self> {
+        let pool = match opts.threads {
+            Some(n) => Some(Arc::new(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(n.max(1))
+                    .thread_name(|i| format!("radet-{i}"))
+                    .build()
+                    .map_err(|e| candle_core::Error::Msg(format!("thread pool: {e}")))?,
+            )),
+            None => None,
+        };
+        let backbone = ResNet::with_options(&cfg.backbone, vb.pp("backbone"), opts)?;
+        let neck = Fpn::with_options(&cfg.neck, vb.pp("neck"), opts)?;
+        let head = RadetHead::with_options(&cfg.head, cfg.neck.num_outs, vb.pp("bbox_head"), opts)?;
         Ok(Self {
             backbone,
             neck,
             head,
+            options: opts.clone(),
+            pool,
         })
     }
 
-    /// All intermediate features: C2..C5 and P3..P7 (run on a rayon pool
-    /// thread, see [`crate::kernels::on_worker`]).
+    /// The options the layers were built with.
+    pub fn options(&self) -> &KernelOptions {
+        &self.options
+    }
+
+    /// Runs `f` where the model's layers should run: on the model's own
+    /// pool if it has one, else on a thread of rayon's global pool
+    /// ([`crate::kernels::on_worker`]). Wrap direct calls of the stages
+    /// (`backbone.forward`, ...) in it; the entry points below do.
+    pub fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        match &self.pool {
+            Some(p) => p.install(f),
+            None => crate::kernels::on_worker(f),
+        }
+    }
+
+    /// The threads the model's layers run on.
+    pub fn threads(&self) -> usize {
+        self.install(rayon::current_num_threads)
+    }
+
+    /// All intermediate features: C2..C5 and P3..P7.
     pub fn features(&self, x: &Tensor) -> Result<(Vec<Tensor>, Vec<Tensor>)> {
-        crate::kernels::on_worker(|| {
+        self.install(|| {
             let c = self.backbone.forward(x)?;
             let p = self.neck.forward(&c[1..])?;
             Ok((c, p))
@@ -65,9 +112,14 @@ impl RadetModel {
 
     /// `[N, 3, H, W]` normalised, padded input → per-level head outputs.
     pub fn forward(&self, x: &Tensor) -> Result<HeadOutputs> {
-        crate::kernels::on_worker(|| {
-            let (_, p) = self.features(x)?;
-            self.head.forward(&p)
-        })
+        self.install(|| self.forward_here(x))
+    }
+
+    /// [`Self::forward`] on the calling thread's pool (for callers that
+    /// chose the threads themselves, as one image per core does).
+    pub(crate) fn forward_here(&self, x: &Tensor) -> Result<HeadOutputs> {
+        let c = self.backbone.forward(x)?;
+        let p = self.neck.forward(&c[1..])?;
+        self.head.forward(&p)
     }
 }

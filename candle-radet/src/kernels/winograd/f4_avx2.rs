@@ -12,8 +12,9 @@
 
 use std::arch::x86_64::*;
 
-use super::super::conv::{Epilogue, Scratch, SMALL};
 use super::{Grid, LANES};
+use crate::kernels::epilogue::Epilogue;
+use crate::kernels::scratch::{Scratch, SMALL};
 
 /// The 8-float vector at `s[i..i + 8]`. Unchecked: the bounds checks cost
 /// 20-25% of the transforms' time.

@@ -3,7 +3,7 @@
 //! and sums them into a whole-network estimate (convolutions only).
 //!
 //! ```text
-//! cargo run --release --example conv_bench -- --iters 5
+//! cargo bench --bench conv_bench -- --iters 5
 //! ```
 //!
 //! The machines are shared: absolute numbers are noisy, the ratio measured in
@@ -16,13 +16,8 @@ use candle_core::{Device, Tensor};
 use std::collections::HashMap;
 
 use candle_core::DType;
-use candle_radet::kernels::{
-    max_pool2d, set_band_max, set_band_pixels, set_fast_path, set_kc, set_microkernel,
-    with_microkernel, with_winograd_f4, FusedGroupNorm, PackedConv,
-};
+use candle_radet::kernels::{max_pool2d, FusedGroupNorm, KernelOptions, PackedConv, Winograd};
 use candle_radet::{Config, RadetModel, VarBuilder};
-
-const DEFAULT_BAND: usize = 1024;
 use clap::Parser;
 
 #[derive(Parser, Debug)]
@@ -95,6 +90,32 @@ struct Args {
     /// Number of classes of the head (width of atss_cls).
     #[arg(long, default_value_t = 21)]
     classes: usize,
+
+    /// (Passed by `cargo bench`.)
+    #[arg(long, hide = true)]
+    bench: bool,
+}
+
+impl Args {
+    /// The kernel options the flags select.
+    fn options(&self) -> KernelOptions {
+        let d = KernelOptions::default();
+        KernelOptions {
+            amx: !self.no_amx,
+            avx512: !self.no_avx512,
+            winograd: match (self.no_winograd, self.winograd_f2) {
+                (true, _) => Winograd::Off,
+                (false, true) => Winograd::F2,
+                (false, false) => Winograd::F4,
+            },
+            micro: candle_radet::kernels::MicroTuning {
+                kc: self.kc.unwrap_or(d.micro.kc),
+                band_max: self.band_max.unwrap_or(d.micro.band_max),
+                ..d.micro
+            },
+            ..d
+        }
+    }
 }
 
 /// One convolution shape of the network and how often it occurs.
@@ -351,19 +372,10 @@ fn main() -> Result<()> {
         .and_then(|(a, b)| Some((a.parse::<usize>().ok()?, b.parse::<usize>().ok()?)))
         .context("--size must be WxH, e.g. 640x480")?;
     let iters = args.iters.max(1);
-    candle_radet::kernels::set_amx(!args.no_amx);
-    candle_radet::kernels::set_avx512(!args.no_avx512);
-    candle_radet::kernels::set_winograd(!args.no_winograd);
-    candle_radet::kernels::set_winograd_f4(!args.winograd_f2);
-    if let Some(kc) = args.kc {
-        set_kc(kc);
-    }
-    if let Some(b) = args.band_max {
-        set_band_max(b);
-    }
+    let opts = args.options();
     let dev = Device::Cpu;
     if args.network {
-        return network(h, w, iters, args.classes, args.no_candle, args.gemm);
+        return network(h, w, iters, args.classes, args.no_candle, args.gemm, &opts);
     }
     let shapes = r50_shapes(h, w, args.classes);
     println!(
@@ -420,32 +432,44 @@ fn main() -> Result<()> {
         let x = Tensor::randn(0f32, 1.0, (1, s.ci, s.h, s.w), &dev)?;
         let wt = Tensor::randn(0f32, 0.05, (s.co, s.ci, s.k, s.k), &dev)?;
         let b = Tensor::randn(0f32, 0.1, s.co, &dev)?;
-        let conv = PackedConv::new(&wt, Some(&b), s.stride, s.k / 2)?;
+        // The variants are packed only when asked for.
+        let pack =
+            |o: &KernelOptions| PackedConv::with_options(&wt, Some(&b), s.stride, s.k / 2, o);
+        let conv = pack(&opts)?;
         let mut fs: Vec<Box<dyn FnMut() -> Result<()>>> = vec![Box::new(|| {
             conv.forward(&x, true, None)?;
             Ok(())
         })];
-        if let Some(band) = args.band {
-            let (conv, x) = (&conv, &x);
+        if let Some(band_pixels) = args.band {
+            let (c, x) = (
+                pack(&KernelOptions {
+                    band_pixels,
+                    ..opts.clone()
+                })?,
+                &x,
+            );
             fs.push(Box::new(move || {
-                set_band_pixels(band);
-                let r = conv.forward(x, true, None);
-                set_band_pixels(DEFAULT_BAND);
-                r?;
+                c.forward(x, true, None)?;
                 Ok(())
             }));
         }
-        // The variants are packed only when asked for.
-        let pack = || PackedConv::new(&wt, Some(&b), s.stride, s.k / 2);
         if args.f2 {
-            let (c, x) = (with_winograd_f4(false, pack)?, &x);
+            let f2 = KernelOptions {
+                winograd: Winograd::F2,
+                ..opts.clone()
+            };
+            let (c, x) = (pack(&f2)?, &x);
             fs.push(Box::new(move || {
                 c.forward(x, true, None)?;
                 Ok(())
             }));
         }
         if args.gemm {
-            let (c, x) = (with_microkernel(false, pack)?, &x);
+            let gemm = KernelOptions {
+                avx512: false,
+                ..opts.clone()
+            };
+            let (c, x) = (pack(&gemm)?, &x);
             fs.push(Box::new(move || {
                 c.forward(x, true, None)?;
                 Ok(())
@@ -697,24 +721,29 @@ fn network(
     classes: usize,
     no_candle: bool,
     gemm: bool,
+    opts: &KernelOptions,
 ) -> Result<()> {
     let dev = Device::Cpu;
     let names: Vec<String> = (1..=classes).map(|i| format!("class_{i}")).collect();
     let cfg = Config::with_widths(50, 64, 256, names);
     let vb = VarBuilder::from_tensors(random_r50(classes, &dev)?, DType::F32, &dev);
-    let model = RadetModel::new(&cfg, vb.clone()).context("building the random R50 model")?;
-    // The same weights packed for the `gemm`-crate lowering.
-    set_microkernel(false);
-    let model_gemm = RadetModel::new(&cfg, vb);
-    set_microkernel(true);
-    let model_gemm = model_gemm.context("building the gemm-lowered model")?;
+    let model = RadetModel::with_options(&cfg, vb.clone(), opts)
+        .context("building the random R50 model")?;
+    // The same weights packed for the `gemm`-crate lowering, and for
+    // candle's own ops.
+    let gemm_opts = KernelOptions {
+        avx512: false,
+        ..opts.clone()
+    };
+    let model_gemm = RadetModel::with_options(&cfg, vb.clone(), &gemm_opts)
+        .context("building the gemm-lowered model")?;
+    let model_candle = RadetModel::with_options(&cfg, vb, &KernelOptions::candle())
+        .context("building the candle model")?;
     let x = Tensor::randn(0f32, 1.0, (1, 3, h, w), &dev)?;
     // Results agree (a quick check that both paths compute the same).
     let ours = model.forward(&x)?;
     if !no_candle {
-        set_fast_path(false);
-        let theirs = model.forward(&x)?;
-        set_fast_path(true);
+        let theirs = model_candle.forward(&x)?;
         let d = (&ours.cls[0] - &theirs.cls[0])?
             .abs()?
             .flatten_all()?
@@ -731,20 +760,18 @@ fn network(
         );
     }
     let calib = calibrate(iters.min(3))?;
-    // (name, model, fast path)
-    let mut variants = vec![("fast", &model, true)];
+    let mut variants = vec![("fast", &model)];
     if gemm {
-        variants.push(("gemm", &model_gemm, true));
+        variants.push(("gemm", &model_gemm));
     }
     if !no_candle {
-        variants.push(("candle", &model, false));
+        variants.push(("candle", &model_candle));
     }
     let mut cpu = vec![0.0; variants.len()];
     // [variant][stage] -> times
     let mut t = vec![vec![Vec::new(); 4]; variants.len()];
     for _ in 0..iters {
-        for (vi, &(_, model, fast)) in variants.iter().enumerate() {
-            set_fast_path(fast);
+        for (vi, &(_, model)) in variants.iter().enumerate() {
             let c0 = cpu_seconds();
             let s0 = Instant::now();
             let c = model.backbone.forward(&x)?;
@@ -760,7 +787,6 @@ fn network(
             }
         }
     }
-    set_fast_path(true);
     let med = |v: &[f64]| {
         let mut v = v.to_vec();
         v.sort_by(|a, b| a.total_cmp(b));
@@ -769,7 +795,7 @@ fn network(
     let gflop = [50.05, 9.75, 61.16, 120.96];
     println!("R50 at {w}x{h}, {iters} interleaved runs (median / min, ms); shared machine: noisy");
     print!("{:<10} {:>8}", "stage", "GFLOP");
-    for (name, _, _) in &variants {
+    for (name, _) in &variants {
         print!(" | {:>20} {:>8}", format!("{name} med/min"), "GFLOP/s");
     }
     println!();
@@ -789,7 +815,7 @@ fn network(
         }
         println!();
     }
-    for (vi, &(name, _, _)) in variants.iter().enumerate() {
+    for (vi, &(name, _)) in variants.iter().enumerate() {
         let eff = 120.96 / cpu[vi] / calib;
         println!(
             "{}: {:.2} CPU-s per forward = {:.0}% of the calibration sgemm's GFLOP per CPU-second",

@@ -13,10 +13,10 @@
 //! with two (`bf16x3`) the parity test's head outputs drifted to 1.05e-4.
 //! Six products still run about twice as fast as the f32 microkernel.
 //!
-//! The layout follows [`super::igemm`]: the output `[Co × N]` is
+//! The layout follows [`super::avx512`]: the output `[Co × N]` is
 //! `W[Co × K] · B[K × N]`, the weights are split and packed at load time, and
 //! each work item packs its band of the im2col matrix `B` (through
-//! [`super::igemm::pack_b`], then split into bf16 parts in the VNNI layout
+//! [`super::avx512::pack_b`], then split into bf16 parts in the VNNI layout
 //! AMX wants). The tile kernel keeps a 32-channel × 32-pixel block of the
 //! output in four accumulator tiles; partial sums between `K` blocks stay in
 //! tile layout in scratch, and only the last block writes the output,
@@ -32,14 +32,24 @@
 //! Linux only: the process asks the kernel for the tile state once
 //! (`arch_prctl`); elsewhere, or if refused, convolutions use the f32
 //! microkernel.
+//!
+//! Not run on the project's current (AMD Zen 3) machines, which have no
+//! AMX: it is checked against the portable path on a small convolution
+//! before its first use (`kernels::check`) and falls back to it if they
+//! disagree.
 
 use std::arch::asm;
 use std::arch::x86_64::*;
 use std::cell::Cell;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::OnceLock;
 
-use super::igemm::{for_each_item, low_lanes, pack_b, plan, segments, split, Epi, Part, NR};
+use super::avx512::{low_lanes, pack_b};
+use super::plan::{for_each_item, plan, segments, split, Part, NR};
+use crate::kernels::epilogue::Epilogue;
+use crate::kernels::geom::Geom;
+use crate::kernels::options::MicroTuning;
+use crate::kernels::ptr::SendPtr;
+use crate::kernels::scratch::with_scratch;
 
 /// Output channels per accumulator tile row block, and pixels per column block.
 const T: usize = 16;
@@ -52,47 +62,10 @@ const PLANES: usize = 3;
 /// u16 elements of one (block, K group): its [`PLANES`] tiles.
 const GROUP: usize = PLANES * TILE;
 
-/// Fewest output channels a convolution needs to run on AMX.
-pub(crate) const MIN_CO: usize = 32;
-
-switch! {
-    static ENABLED = true;
-    /// Testing and benchmarking knob: convolutions packed while this is off
-    /// use the f32 AVX-512 microkernel even where AMX is available. Read
-    /// when a convolution is created. `RADET_NO_AMX=1` in the environment
-    /// turns AMX off for the whole process.
-    pub fn set_amx;
-    /// Runs `f` with AMX switched on or off for the convolutions it creates
-    /// on this thread only (tests compare both paths side by side without
-    /// racing on the process-wide [`set_amx`]). Turning it on cannot add AMX
-    /// to a CPU without it: see [`amx_supported`].
-    pub fn with_amx;
-}
-
-/// Largest `K` per packed block (a multiple of [`KG`]); see [`set_amx_kc`].
-static KC_MAX: AtomicUsize = AtomicUsize::new(256);
-
-/// Tuning knob for benchmarks: the largest number of `K` rows packed per
-/// block (rounded up to a multiple of 32; default 256). Speed only.
-#[doc(hidden)]
-pub fn set_amx_kc(kc: usize) {
-    KC_MAX.store(kc.div_ceil(KG).max(1) * KG, Ordering::Relaxed);
-}
-
-/// Whether this CPU and OS can run the AMX kernel and `RADET_NO_AMX` does
-/// not forbid it (whatever [`set_amx`] says).
-#[doc(hidden)]
-pub fn amx_supported() -> bool {
+/// Whether this CPU and OS can run the AMX kernel (detected once).
+pub(crate) fn supported() -> bool {
     static AVAIL: OnceLock<bool> = OnceLock::new();
-    *AVAIL.get_or_init(|| {
-        std::env::var_os("RADET_NO_AMX").is_none_or(|v| v.is_empty() || v == "0") && detect()
-    })
-}
-
-/// Whether new convolutions use AMX: [`amx_supported`], and neither
-/// [`with_amx`] nor [`set_amx`] turned it off.
-pub(crate) fn available() -> bool {
-    ENABLED.get() && amx_supported()
+    *AVAIL.get_or_init(detect)
 }
 
 /// CPUID says AMX-TILE and AMX-BF16, and Linux lets this process use the
@@ -109,20 +82,17 @@ fn detect() -> bool {
     }
     #[cfg(target_os = "linux")]
     {
-        const SYS_ARCH_PRCTL: i64 = 158;
-        const ARCH_REQ_XCOMP_PERM: i64 = 0x1023;
-        const XFEATURE_XTILEDATA: i64 = 18;
-        let ret: i64;
-        // SAFETY: a plain syscall; it only changes this process's
-        // permitted XSAVE features.
-        unsafe {
-            asm!("syscall",
-                inlateout("rax") SYS_ARCH_PRCTL => ret,
-                in("rdi") ARCH_REQ_XCOMP_PERM,
-                in("rsi") XFEATURE_XTILEDATA,
-                lateout("rcx") _, lateout("r11") _,
-                options(nostack));
-        }
+        const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+        const XFEATURE_XTILEDATA: libc::c_long = 18;
+        // SAFETY: `arch_prctl(ARCH_REQ_XCOMP_PERM, ...)` takes two integers
+        // and only changes which XSAVE features this process may use.
+        let ret = unsafe {
+            libc::syscall(
+                libc::SYS_arch_prctl,
+                ARCH_REQ_XCOMP_PERM,
+                XFEATURE_XTILEDATA,
+            )
+        };
         ret == 0
     }
     #[cfg(not(target_os = "linux"))]
@@ -159,7 +129,7 @@ fn configure_tiles() {
         cfg.colsb[t] = 64;
         cfg.rows[t] = 16;
     }
-    // SAFETY: `available()` checked AMX and the OS permission; the
+    // SAFETY: `supported()` checked AMX and the OS permission; the
     // configuration is a valid palette-1 layout.
     unsafe { asm!("ldtilecfg [{}]", in(reg) &cfg as *const TileCfg, options(nostack)) };
 }
@@ -297,11 +267,17 @@ impl AmxA {
     }
 }
 
-/// `out = epi(Σᵢ convᵢ(xᵢ))` on AMX, as [`super::igemm::conv_parts`].
+/// `out = epi(Σᵢ convᵢ(xᵢ))` on AMX, as [`super::conv_parts`].
 ///
 /// # Safety
-/// `available()` must be true; as [`super::igemm::conv_parts`].
-pub(crate) unsafe fn conv_parts(parts: &[Part], a: &AmxA, out: *mut f32, epi: Epi) {
+/// [`supported`] must be true; as [`super::conv_parts`].
+pub(crate) unsafe fn conv_parts(
+    parts: &[Part],
+    a: &AmxA,
+    tune: &MicroTuning,
+    out: *mut f32,
+    epi: Epilogue,
+) {
     let Some(g) = parts.first().map(|p| p.g) else {
         return;
     };
@@ -317,19 +293,21 @@ pub(crate) unsafe fn conv_parts(parts: &[Part], a: &AmxA, out: *mut f32, epi: Ep
     debug_assert_eq!(a.groups * KG, ks.iter().sum::<usize>());
     let threads = rayon::current_num_threads().max(1);
     let (tiles, pairs) = (n.div_ceil(2 * T), g.co.div_ceil(2 * T));
-    let kc = KC_MAX.load(Ordering::Relaxed);
+    let kc = amx_kc(tune);
     if let Some(rp) = &a.rows {
-        if parts.len() == 1
-            && g.stride == 1
-            && g.kh == rp.kh
-            && g.wo % T == 0
-            && ROWS.load(Ordering::Relaxed)
-        {
-            return conv_rows(&parts[0], rp, out, epi, threads);
+        if parts.len() == 1 && g.stride == 1 && g.kh == rp.kh && g.wo % T == 0 && tune.amx_rows {
+            return conv_rows(&parts[0], rp, kc, tune.band_max, out, epi, threads);
         }
     }
-    let (n_bands, n_chunks) = plan(tiles, pairs, &ks, threads, (2 * T, 2 * T, kc));
-    let dst = super::conv::SendPtr(out);
+    let (n_bands, n_chunks) = plan(
+        tiles,
+        pairs,
+        &ks,
+        threads,
+        (2 * T, 2 * T, kc),
+        tune.band_max,
+    );
+    let dst = SendPtr(out);
     for_each_item(
         (tiles, pairs),
         (n_bands, n_chunks),
@@ -338,18 +316,14 @@ pub(crate) unsafe fn conv_parts(parts: &[Part], a: &AmxA, out: *mut f32, epi: Ep
             let px = (t0 * 2 * T, (t1 * 2 * T).min(n));
             // SAFETY: this item writes output rows of channel pairs `cs` at
             // columns px only; items are disjoint.
-            unsafe { run_item(parts, dst.get(), epi, px, cs, Weights::Im2col(a)) };
+            unsafe { run_item(parts, dst.get(), epi, px, cs, kc, Weights::Im2col(a)) };
         },
     );
 }
 
-static ROWS: AtomicBool = AtomicBool::new(true);
-
-/// Benchmarking knob: with this off, stride-1 convs skip the row-shift
-/// packing ([`RowPack`]) and pack the full im2col. Speed only.
-#[doc(hidden)]
-pub fn set_amx_rows(on: bool) {
-    ROWS.store(on, Ordering::Relaxed);
+/// [`MicroTuning::amx_kc`] rounded up to whole K groups.
+fn amx_kc(tune: &MicroTuning) -> usize {
+    tune.amx_kc.div_ceil(KG).max(1) * KG
 }
 
 /// [`conv_parts`] of one stride-1 conv with a [`RowPack`] and an output
@@ -357,23 +331,30 @@ pub fn set_amx_rows(on: bool) {
 ///
 /// # Safety
 /// As [`conv_parts`].
-unsafe fn conv_rows(p: &Part, rp: &RowPack, out: *mut f32, epi: Epi, threads: usize) {
+unsafe fn conv_rows(
+    p: &Part,
+    rp: &RowPack,
+    kc: usize,
+    band_max: usize,
+    out: *mut f32,
+    epi: Epilogue,
+    threads: usize,
+) {
     let g = p.g;
     let pairs = g.co.div_ceil(2 * T);
-    let kc = KC_MAX.load(Ordering::Relaxed);
     let ks = [rp.kh * rp.gpr * KG];
-    let (n_bands, n_chunks) = plan(g.ho, pairs, &ks, threads, (g.wo, 2 * T, kc));
+    let (n_bands, n_chunks) = plan(g.ho, pairs, &ks, threads, (g.wo, 2 * T, kc), band_max);
     // The `1 × kw` conv whose output rows `oy .. oy + kh − 1` are the tap
     // rows of output row `oy`.
     let part = Part {
-        g: super::igemm::Geom {
+        g: Geom {
             kh: 1,
             ho: g.ho + rp.kh - 1,
             ..g
         },
         x: p.x,
     };
-    let dst = super::conv::SendPtr(out);
+    let dst = SendPtr(out);
     for_each_item(
         (g.ho, pairs),
         (n_bands, n_chunks),
@@ -389,6 +370,7 @@ unsafe fn conv_rows(p: &Part, rp: &RowPack, out: *mut f32, epi: Epi, threads: us
                     epi,
                     px,
                     cs,
+                    kc,
                     Weights::Rows(rp),
                 )
             };
@@ -415,9 +397,10 @@ enum Weights<'a> {
 unsafe fn run_item(
     parts: &[Part],
     out: *mut f32,
-    epi: Epi,
+    epi: Epilogue,
     (p0, p1): (usize, usize),
     (c0, c1): (usize, usize),
+    kc: usize,
     weights: Weights,
 ) {
     configure_tiles();
@@ -431,7 +414,7 @@ unsafe fn run_item(
     // The real output's rows (the `1 × kw` conv has `kh − 1` more).
     let n = (g0.ho + 1 - reps) * g0.wo;
     let (q0, q1) = (p0, p1 + (reps - 1) * g0.wo);
-    let cap = KC_MAX.load(Ordering::Relaxed) / KG;
+    let cap = kc / KG;
     // K blocks in groups: (part, first group, groups, group offset of the
     // part in the weights).
     let mut k_blocks = Vec::new();
@@ -466,7 +449,7 @@ unsafe fn run_item(
     } else {
         0
     };
-    super::conv::with_scratch(1, stage_len + panel_len + c_len + acc_len + 48, |buf| {
+    with_scratch(1, stage_len + panel_len + c_len + acc_len + 48, |buf| {
         let off = buf.as_ptr().align_offset(64).min(16);
         let (stage, rest) = buf[off..].split_at_mut(stage_len);
         let (panel, rest) = rest.split_at_mut(panel_len);

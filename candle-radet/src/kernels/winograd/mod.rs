@@ -29,14 +29,18 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
-use super::conv::{sgemm, with_scratch, Epilogue, Scratch, SendPtr, SMALL};
+use super::epilogue::Epilogue;
+use super::options::KernelPath;
+use super::ptr::SendPtr;
+use super::scratch::{with_scratch, Scratch, SMALL};
+use super::sgemm::sgemm;
 
 #[cfg(target_arch = "x86_64")]
 mod f4_avx2;
 
 /// The output tile size.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum Tile {
+pub(crate) enum Tile {
     /// F(2×2, 3×3): 4×4 input tiles, 16 GEMMs.
     F2,
     /// F(4×4, 3×3): 6×6 input tiles, 36 GEMMs with 4/9 of F(2×2)'s
@@ -49,7 +53,7 @@ pub(super) enum Tile {
 
 impl Tile {
     /// Outputs per tile side.
-    pub(super) fn m(self) -> usize {
+    pub(crate) fn m(self) -> usize {
         match self {
             Tile::F2 => 2,
             Tile::F4 => 4,
@@ -195,29 +199,45 @@ const F4_MIN_CO: usize = 16;
 /// One conv's transformed weights, made on first use for each tile size (the
 /// head's convs run on five pyramid levels, large and small).
 #[derive(Debug, Clone)]
-pub(super) struct Transformed {
-    /// Whether F(4×4, 3×3) may be used ([`super::set_winograd_f4`] at pack time).
+pub(crate) struct Transformed {
+    /// Whether F(4×4, 3×3) may be used ([`super::Winograd::F4`]).
     f4: bool,
+    /// Whether the transforms run as AVX2 code (the CPU has it, and the
+    /// options and the self-check allow it).
+    avx2: bool,
+    /// Test hook: the AVX2 transforms' output is corrupted
+    /// ([`super::KernelOptions::corrupt`]).
+    corrupt: bool,
     /// `U` for [`Tile::F2`] and [`Tile::F4`].
     u: [OnceLock<Vec<f32>>; 2],
 }
 
 impl Transformed {
-    pub(super) fn new(f4: bool) -> Self {
+    /// `avx2`: the AVX2 transforms, where the CPU has AVX2; `corrupt`: the
+    /// test hook that corrupts their output.
+    pub(crate) fn new(f4: bool, avx2: bool, corrupt: Option<KernelPath>) -> Self {
+        let avx2 = avx2 && super::has_avx2();
         Self {
             f4,
+            avx2,
+            corrupt: avx2 && corrupt == Some(KernelPath::WinogradAvx2),
             u: Default::default(),
         }
     }
 
+    /// Whether the transforms run as AVX2 code.
+    pub(crate) fn avx2(&self) -> bool {
+        self.avx2
+    }
+
     /// The tile size for an `h × w` image with `co` output channels.
-    pub(super) fn tile(&self, co: usize, h: usize, w: usize) -> Tile {
+    pub(crate) fn tile(&self, co: usize, h: usize, w: usize) -> Tile {
         self.tile_levels(co, &[Level { x: 0, out: 0, h, w }])
     }
 
     /// The tile size for `levels` run as one convolution: what
     /// [`Self::tile`] picks for one image of their total 4×4 tile count.
-    pub(super) fn tile_levels(&self, co: usize, levels: &[Level]) -> Tile {
+    pub(crate) fn tile_levels(&self, co: usize, levels: &[Level]) -> Tile {
         let tiles: usize = levels
             .iter()
             .map(|l| l.h.div_ceil(4) * l.w.div_ceil(4))
@@ -273,11 +293,11 @@ fn weights<T: Transform<M, A>, const M: usize, const A: usize>(
 /// level of the head): its input `[Ci, h, w]` starts at element `x` of the
 /// input, its output `[Co, h, w]` at element `out` of the output.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) struct Level {
-    pub(super) x: usize,
-    pub(super) out: usize,
-    pub(super) h: usize,
-    pub(super) w: usize,
+pub(crate) struct Level {
+    pub(crate) x: usize,
+    pub(crate) out: usize,
+    pub(crate) h: usize,
+    pub(crate) w: usize,
 }
 
 /// `out[Co × H·W] = epi(conv3x3(x))` (stride 1, padding 1) for one image
@@ -288,7 +308,7 @@ pub(super) struct Level {
 ///
 /// # Safety
 /// `out` must hold `co · h · w` elements and not alias `x` or the residual.
-pub(super) unsafe fn conv_image(
+pub(crate) unsafe fn conv_image(
     tr: &Transformed,
     oihw: impl FnOnce() -> Vec<f32>,
     x: &[f32],
@@ -313,7 +333,7 @@ pub(super) unsafe fn conv_image(
 /// (written whole, possibly uninitialised before); the outputs must not
 /// overlap each other, `x` or the residual.
 #[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn conv_levels(
+pub(crate) unsafe fn conv_levels(
     tr: &Transformed,
     oihw: impl FnOnce() -> Vec<f32>,
     x: &[f32],
@@ -327,12 +347,17 @@ pub(super) unsafe fn conv_levels(
     debug_assert!(levels.iter().all(|l| l.x + ci * l.h * l.w <= x.len()));
     let tile = tr.tile_levels(co, levels);
     let u = tr.u(tile, oihw, co, ci);
-    let avx2 = super::has_avx2();
+    let avx2 = tr.avx2;
     // SAFETY: the caller's promise; `avx2` only where the CPU has it.
     unsafe {
         match tile {
             Tile::F2 => conv::<F2, 2, 4>(avx2, u, x, ci, levels, co, out, epi),
             Tile::F4 => conv::<F4, 4, 6>(avx2, u, x, ci, levels, co, out, epi),
+        }
+        if tr.corrupt && co > 0 {
+            if let Some(l) = levels.iter().find(|l| l.h * l.w > 0) {
+                *out.add(l.out) += 1.0;
+            }
         }
     }
 }

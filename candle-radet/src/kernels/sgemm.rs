@@ -1,0 +1,80 @@
+//! The blocked single-threaded GEMM on the `gemm` crate's kernels that the
+//! im2col and Winograd lowerings run their products on.
+
+/// `dst[m×n] (+)= a[m×k] · b[k×n]`, row-major `dst` (row stride `ldd`) and `b`
+/// (row stride `ldb`), `a` with strides `(a_rs, a_cs)`, on the calling
+/// thread (callers split the work).
+///
+/// The sum over `k` runs in blocks of at most [`GEMM_KC`], each one call of
+/// the `gemm` crate, so the rounding does not depend on `m` and `n`: the
+/// crate runs products of at most 64×64 in K blocks of 512, and larger ones
+/// with K split evenly into blocks no longer than a size it derives from
+/// the L1 cache and never sets below 512, so a K of at most 512 is one block
+/// on either path. So a narrow band or channel slice
+/// of a conv gives the same bits as the same columns of the whole product,
+/// which is what one image gets on the batch path (one image per core,
+/// unbanded). The blocks are the crate's own even split where its block is
+/// 512 (a 32 KB, 8-way L1 data cache, as on Zen 3), so there a large
+/// product keeps the bits it had as one call.
+///
+/// # Safety
+/// The pointers must cover the described matrices.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn sgemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    ldd: usize,
+    accumulate: bool,
+    a: *const f32,
+    a_rs: usize,
+    a_cs: usize,
+    b: *const f32,
+    ldb: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        // An empty sum: the GEMM engine might not touch `dst`.
+        if !accumulate {
+            for i in 0..m {
+                std::ptr::write_bytes(dst.add(i * ldd), 0, n);
+            }
+        }
+        return;
+    }
+    let kc = k.div_ceil(k.div_ceil(GEMM_KC));
+    let mut k0 = 0;
+    while k0 < k {
+        let kb = kc.min(k - k0);
+        // Blocks after the first add to the sum so far.
+        let acc = accumulate || k0 > 0;
+        gemm::gemm(
+            m,
+            n,
+            kb,
+            dst,
+            1,
+            ldd as isize,
+            acc,
+            a.add(k0 * a_cs),
+            a_cs as isize,
+            a_rs as isize,
+            b.add(k0 * ldb),
+            1,
+            ldb as isize,
+            if acc { 1.0 } else { 0.0 },
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+        k0 += kb;
+    }
+}
+
+/// The longest sum [`sgemm`] hands to the `gemm` crate in one call.
+const GEMM_KC: usize = 512;
