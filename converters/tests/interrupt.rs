@@ -8,7 +8,10 @@ fn fixtures() -> PathBuf {
     if let Ok(p) = std::env::var("RADET_FIXTURES") {
         return PathBuf::from(p);
     }
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/fixtures"))
+    PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../tests/fixtures"
+    ))
 }
 
 /// Killing the converter mid-write leaves no output and an intact input.
