@@ -18,12 +18,12 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
+use super::cpu::{contiguous_f32, cpu_f32};
 use super::epilogue::Epilogue;
 use super::im2col::{band, band_count, GemmConv};
 use super::packed::PackedConv;
 use super::ptr::{per_image_output, SendPtr};
 use super::winograd::Level;
-use super::{contiguous_f32, cpu_f32};
 
 impl PackedConv {
     /// `relu(conv(x) + bias + residual)` for `x` of shape `[B, Ci, H, W]`.
@@ -179,7 +179,7 @@ impl PackedConv {
             };
             return x.contiguous()?.apply_op1_no_bwd(&op);
         }
-        super::map_levels(x, self.c_in, levels, "PackedConv", |xl| {
+        super::levels::map_levels(x, self.c_in, levels, "PackedConv", |xl| {
             self.forward(xl, relu, None)
         })
     }

@@ -34,8 +34,13 @@ impl Epilogue<'_> {
         }
     }
 
-    /// In place on columns `col0..col0+nb` of channels `chans` of `dst`.
-    pub(crate) fn apply(
+    /// In place on columns `col0..col0+nb` of channels `chans` of `dst`
+    /// (`[Co × n]`).
+    ///
+    /// # Safety
+    /// `dst` must hold those elements, initialised, and the caller must own
+    /// them (nobody else reads or writes them meanwhile).
+    pub(crate) unsafe fn apply(
         &self,
         dst: SendPtr,
         col0: usize,
@@ -46,17 +51,18 @@ impl Epilogue<'_> {
             return;
         }
         #[cfg(target_arch = "x86_64")]
-        if super::has_avx2() {
-            // SAFETY: the CPU has AVX2.
+        if super::cpu::has_avx2() {
+            // SAFETY: the CPU has AVX2; the caller's promise for `dst`.
             return unsafe { self.apply_avx2(dst, col0, nb, chans) };
         }
-        self.apply_on(dst, col0, nb, chans)
+        // SAFETY: the caller's promise.
+        unsafe { self.apply_on(dst, col0, nb, chans) }
     }
 
     /// [`Self::apply_on`] compiled for AVX2 (8 lanes instead of SSE's 4).
     ///
     /// # Safety
-    /// The CPU must have AVX2.
+    /// The CPU must have AVX2; as [`Self::apply`].
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn apply_avx2(
@@ -66,11 +72,16 @@ impl Epilogue<'_> {
         nb: usize,
         chans: std::ops::Range<usize>,
     ) {
-        self.apply_on(dst, col0, nb, chans)
+        // SAFETY: the caller's promise.
+        unsafe { self.apply_on(dst, col0, nb, chans) }
     }
 
+    /// [`Self::apply`] without the dispatch.
+    ///
+    /// # Safety
+    /// As [`Self::apply`].
     #[inline(always)]
-    fn apply_on(&self, dst: SendPtr, col0: usize, nb: usize, chans: std::ops::Range<usize>) {
+    unsafe fn apply_on(&self, dst: SendPtr, col0: usize, nb: usize, chans: std::ops::Range<usize>) {
         for c in chans {
             // SAFETY: the caller owns these columns of row `c`.
             let seg =
@@ -80,9 +91,13 @@ impl Epilogue<'_> {
     }
 
     /// From the band's wide output of channels `chans` (`[chans × rows × wp]`)
-    /// to output rows `y0..y1` of `dst`, keeping the first `wo` columns of
-    /// each row.
-    pub(crate) fn compact(
+    /// to output rows `y0..y1` of `dst` (`[Co × n]`, rows `wo` wide),
+    /// keeping the first `wo` columns of each row.
+    ///
+    /// # Safety
+    /// `dst` must hold those rows of channels `chans`, and the caller must
+    /// own them.
+    pub(crate) unsafe fn compact(
         &self,
         wide: &[f32],
         wp: usize,

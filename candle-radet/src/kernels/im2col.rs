@@ -161,12 +161,15 @@ impl GemmConv {
         let bands = band_count(ho, wo, threads, self.band_pixels());
         let img = Image { x, h, w, ho, wo };
         let dst = out;
+        // SAFETY (both calls): the caller's promise for `out`; the bands
+        // are disjoint rows of it.
         let run = |xp: Option<&[f32]>| match bands {
-            None => self.run_band(&img, xp, dst, (0, ho), epi, true, accumulate),
+            None => unsafe { self.run_band(&img, xp, dst, (0, ho), epi, true, accumulate) },
             Some(bands) => {
                 (0..bands).into_par_iter().for_each(|b| {
                     let (y0, y1) = band(b, bands, ho);
-                    self.run_band(&img, xp, dst, (y0, y1), epi, false, accumulate)
+                    // SAFETY: as above; band `b` owns rows y0..y1.
+                    unsafe { self.run_band(&img, xp, dst, (y0, y1), epi, false, accumulate) }
                 });
             }
         };
@@ -190,8 +193,12 @@ impl GemmConv {
     /// the output channels on its own (one fork-join per layer instead of
     /// one per GEMM call, which matters for the small layers).
     /// `accumulate`: add to the band's values in `dst` (see [`Self::run_image`]).
+    ///
+    /// # Safety
+    /// As [`Self::run_image`], for the band's rows of `dst` (which the
+    /// caller owns).
     #[allow(clippy::too_many_arguments)]
-    fn run_band(
+    unsafe fn run_band(
         &self,
         img: &Image,
         xp: Option<&[f32]>,
@@ -232,6 +239,7 @@ impl GemmConv {
         match self.algo {
             Lowering::Pointwise if self.stride == 1 => {
                 let xb = SendPtr(img.x.as_ptr() as *mut f32);
+                // SAFETY: see above; `x` is only read.
                 for_slices(&|c0, c1| unsafe {
                     self.pointwise(xb, (col0, nb), c0..c1, dst, epi, accumulate)
                 });
@@ -242,6 +250,7 @@ impl GemmConv {
                     self.im2col(img, panel, y0, y1, parallel);
                     let pb = SendPtr(panel.as_mut_ptr());
                     for_slices(&|c0, c1| {
+                        // SAFETY: see above; the panel holds `k × nb` values.
                         unsafe {
                             sgemm(
                                 c1 - c0,
@@ -257,7 +266,9 @@ impl GemmConv {
                                 nb,
                             )
                         };
-                        epi.apply(dst, col0, nb, c0..c1);
+                        // SAFETY: the GEMM just wrote these rows and columns,
+                        // which only this slice touches.
+                        unsafe { epi.apply(dst, col0, nb, c0..c1) };
                     });
                 });
             }
@@ -299,7 +310,9 @@ impl GemmConv {
                                 (c1 - c0) * nw,
                             )
                         };
-                        epi.compact(w, wp, dst, (y0, y1, wo), c0..c1);
+                        // SAFETY: the band's rows of channels c0..c1 are this
+                        // slice's alone.
+                        unsafe { epi.compact(w, wp, dst, (y0, y1, wo), c0..c1) };
                     });
                 });
             }
@@ -360,7 +373,8 @@ impl GemmConv {
                 n,
             )
         };
-        epi.apply(dst, col0, nb, chans);
+        // SAFETY: the caller owns these rows and columns, just written.
+        unsafe { epi.apply(dst, col0, nb, chans) };
     }
 
     /// The operand panel of output rows `y0..y1`: `panel[(c·kh + ky)·kw + kx][j]`
@@ -369,7 +383,7 @@ impl GemmConv {
     fn im2col(&self, img: &Image, panel: &mut [f32], y0: usize, y1: usize, parallel: bool) {
         let k = (self.kh, self.kw, self.stride, self.padding);
         let nb = (y1 - y0) * img.wo;
-        let avx2 = super::has_avx2();
+        let avx2 = super::cpu::has_avx2();
         let fill = |r: usize, dst: &mut [f32]| {
             #[cfg(target_arch = "x86_64")]
             if avx2 {

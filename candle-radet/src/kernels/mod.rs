@@ -16,7 +16,8 @@
 //!
 //! The modules, each using only those listed before it:
 //!
-//! - leaves: `options` ([`KernelOptions`]), `ptr` (the shared output
+//! - leaves: `options` ([`KernelOptions`]), `cpu` (AVX2 detection, f32
+//!   inputs), `levels` (stacked pyramid levels), `ptr` (the shared output
 //!   pointer), `scratch` (per-thread buffers), `epilogue` (bias, residual,
 //!   ReLU), `geom`, `sgemm` (the blocked GEMM on the `gemm` crate);
 //! - lowerings: `im2col` (1x1, shifted and im2col GEMMs), `winograd`
@@ -27,6 +28,8 @@
 //!   ([`PackedConvSum`]), `plan` (how a model's layers are scheduled);
 //! - `norm`, `pool`, `resize`: the other layers' kernels.
 
+mod cpu;
+mod levels;
 mod options;
 
 mod epilogue;
@@ -51,8 +54,6 @@ mod norm;
 mod pool;
 mod resize;
 
-use candle_core::{backend::BackendStorage, bail, CpuStorage, DType, Layout, Result, Tensor};
-
 /// Runs `f` on a thread of rayon's global pool (directly if already on one).
 ///
 /// Every convolution splits its work over the pool. Called from a thread
@@ -60,9 +61,10 @@ use candle_core::{backend::BackendStorage, bail, CpuStorage, DType, Layout, Resu
 /// injected into the pool and the caller sleeps until it is done, and the
 /// pool's threads fall asleep between sections; from a pool thread the
 /// sections are forked in place. On the R50 at 640x480 that is 10–20%
-/// (0.55–0.60 s against 0.59–0.74 s in four alternating rounds). The
-/// detector's entry points use this; call it around other direct uses of
-/// the model.
+/// (0.55–0.60 s against 0.59–0.74 s in four alternating rounds). A model
+/// without its own pool runs its entry points through this
+/// ([`crate::RadetModel::install`]); use that around direct calls of its
+/// stages.
 ///
 /// ```
 /// let on_pool = candle_radet::kernels::on_worker(|| rayon::current_thread_index().is_some());
@@ -73,77 +75,6 @@ pub fn on_worker<R: Send>(f: impl FnOnce() -> R + Send) -> R {
         f()
     } else {
         rayon::scope(|_| f())
-    }
-}
-
-/// Whether elementwise loops may be compiled for AVX2 (8 lanes instead of
-/// SSE's 4; the crate itself is built for baseline x86-64).
-fn has_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return std::arch::is_x86_feature_detected!("avx2");
-    #[cfg(not(target_arch = "x86_64"))]
-    false
-}
-
-/// Whether the fast kernels can take `t`: f32 on the CPU. (Whether they are
-/// switched on is [`KernelOptions::fast`].)
-fn cpu_f32(t: &Tensor) -> bool {
-    t.device().is_cpu() && t.dtype() == DType::F32
-}
-
-/// One `[B, C, h, w]` per level of `x` (`[B, Σ C·h·w]`, level after
-/// level, as [`PackedConv::forward_levels`] reads and writes them): views of
-/// `x` for one image.
-pub(crate) fn split_levels(x: &Tensor, c: usize, levels: &[(usize, usize)]) -> Result<Vec<Tensor>> {
-    let b = x.dim(0)?;
-    let mut off = 0;
-    levels
-        .iter()
-        .map(|&(h, w)| {
-            let l = x.narrow(1, off, c * h * w)?.reshape((b, c, h, w));
-            off += c * h * w;
-            l
-        })
-        .collect()
-}
-
-/// The levels ops' per-level path: `f` on each level of `x`, the results
-/// stacked the same way. Checks first that `x` is `[B, Σ c·h·w]`.
-fn map_levels(
-    x: &Tensor,
-    c: usize,
-    levels: &[(usize, usize)],
-    what: &str,
-    f: impl Fn(&Tensor) -> Result<Tensor>,
-) -> Result<Tensor> {
-    check_levels(x, c, levels, what)?;
-    let outs: Vec<Tensor> = split_levels(x, c, levels)?
-        .iter()
-        .map(|l| f(l)?.flatten_from(1))
-        .collect::<Result<_>>()?;
-    Tensor::cat(&outs, 1)
-}
-
-/// That `x` is `[B, Σ c·h·w]` for `levels`.
-fn check_levels(x: &Tensor, c: usize, levels: &[(usize, usize)], what: &str) -> Result<()> {
-    let (_, len) = x.dims2()?;
-    let per: usize = levels.iter().map(|&(h, w)| c * h * w).sum();
-    if len != per {
-        bail!("{what}: levels input has {len} values per image, {levels:?} with {c} channels need {per}");
-    }
-    Ok(())
-}
-
-/// The f32 elements of a custom op's contiguous CPU input; `what` names it
-/// in the error ("max_pool2d: input").
-fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let data = match s {
-        CpuStorage::F32(v) => v.as_slice(),
-        _ => bail!("{what} must be f32, got {:?}", s.dtype()),
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => bail!("{what} must be contiguous"),
     }
 }
 
@@ -162,7 +93,7 @@ pub fn amx_supported() -> bool {
 /// Whether this CPU (and OS) can run `path` (whatever the options say).
 pub fn path_supported(path: KernelPath) -> bool {
     match path {
-        KernelPath::WinogradAvx2 => has_avx2(),
+        KernelPath::WinogradAvx2 => cpu::has_avx2(),
         #[cfg(target_arch = "x86_64")]
         KernelPath::Avx512 => igemm::has_avx512(),
         #[cfg(target_arch = "x86_64")]

@@ -40,7 +40,13 @@ pub struct FusedGroupNorm {
 impl FusedGroupNorm {
     /// `gamma` and `beta` are `[C]`; `groups` must divide `C`.
     pub fn new(gamma: Tensor, beta: Tensor, groups: usize, eps: f64) -> Result<Self> {
-        Self::with_options(gamma, beta, groups, eps, &super::KernelOptions::default())
+        Self::with_options(
+            gamma,
+            beta,
+            groups,
+            eps,
+            &super::options::KernelOptions::default(),
+        )
     }
 
     /// [`Self::new`], with the fused kernel only if `opts.fast`.
@@ -49,7 +55,7 @@ impl FusedGroupNorm {
         beta: Tensor,
         groups: usize,
         eps: f64,
-        opts: &super::KernelOptions,
+        opts: &super::options::KernelOptions,
     ) -> Result<Self> {
         let channels = gamma.dim(0)?;
         if gamma.rank() != 1 || beta.dims() != [channels] {
@@ -62,7 +68,7 @@ impl FusedGroupNorm {
         if groups == 0 || !channels.is_multiple_of(groups) {
             bail!("FusedGroupNorm: {groups} groups do not divide {channels} channels");
         }
-        let affine = if opts.fast && super::cpu_f32(&gamma) {
+        let affine = if opts.fast && super::cpu::cpu_f32(&gamma) {
             Some((gamma.to_vec1()?, beta.to_dtype(DType::F32)?.to_vec1()?))
         } else {
             None
@@ -86,7 +92,7 @@ impl FusedGroupNorm {
                 x.dims()
             );
         }
-        if self.affine.is_some() && super::cpu_f32(x) {
+        if self.affine.is_some() && super::cpu::cpu_f32(x) {
             let hw = x.dims()[2..].iter().product();
             let op = GnOp {
                 gn: self,
@@ -110,9 +116,9 @@ impl FusedGroupNorm {
         levels: &[(usize, usize)],
         relu: bool,
     ) -> Result<Tensor> {
-        if self.affine.is_some() && super::cpu_f32(x) {
+        if self.affine.is_some() && super::cpu::cpu_f32(x) {
             // (The op checks only the total length, not the rank.)
-            super::check_levels(x, self.channels, levels, "FusedGroupNorm")?;
+            super::levels::check_levels(x, self.channels, levels, "FusedGroupNorm")?;
             let hws = levels.iter().map(|&(h, w)| h * w).collect();
             let op = GnOp {
                 gn: self,
@@ -121,7 +127,7 @@ impl FusedGroupNorm {
             };
             return x.contiguous()?.apply_op1_no_bwd(&op);
         }
-        super::map_levels(x, self.channels, levels, "FusedGroupNorm", |xl| {
+        super::levels::map_levels(x, self.channels, levels, "FusedGroupNorm", |xl| {
             self.forward_candle(xl, relu)
         })
     }
@@ -154,7 +160,7 @@ impl CustomOp1 for GnOp<'_> {
         let Some((gamma, beta)) = &self.gn.affine else {
             bail!("FusedGroupNorm: parameters are not on the CPU");
         };
-        let x = super::contiguous_f32(s, l, "FusedGroupNorm: input")?;
+        let x = super::cpu::contiguous_f32(s, l, "FusedGroupNorm: input")?;
         let (c, g) = (self.gn.channels, self.gn.groups);
         let cg = c / g;
         let per: usize = self.hws.iter().map(|hw| c * hw).sum();
@@ -186,7 +192,7 @@ impl CustomOp1 for GnOp<'_> {
             }
         }
         let (eps, relu) = (self.gn.eps, self.relu);
-        let avx2 = super::has_avx2();
+        let avx2 = super::cpu::has_avx2();
         #[cfg(not(target_arch = "x86_64"))]
         let _ = avx2;
         jobs.into_par_iter().for_each(|(gi, hw, xs, o)| {

@@ -113,7 +113,7 @@ impl PackedConv {
                 );
             }
         }
-        let packed = if opts.fast && super::cpu_f32(weight) {
+        let packed = if opts.fast && super::cpu::cpu_f32(weight) {
             let oihw: Vec<f32> = weight.flatten_all()?.to_vec1()?;
             let shape = (c_out, c_in, kh, kw);
             let lowered = Self::lower(oihw, shape, stride, padding, opts);
@@ -174,7 +174,7 @@ impl PackedConv {
         let winograd = (kh, kw, stride, padding) == (3, 3, 1, 1) && c_in >= 8 && c_out >= 8;
         if winograd && opts.winograd != Winograd::Off {
             let avx2 = opts.winograd_avx2
-                && super::has_avx2()
+                && super::cpu::has_avx2()
                 && check::passes(KernelPath::WinogradAvx2, opts);
             let f4 = opts.winograd == Winograd::F4;
             return Lowered::Winograd(Transformed::new(f4, avx2, opts.corrupt));

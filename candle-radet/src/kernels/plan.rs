@@ -7,7 +7,9 @@
 
 use candle_core::{bail, Result, Tensor};
 
-use super::{FusedGroupNorm, PackedConv, PackedConvSum};
+use super::norm::FusedGroupNorm;
+use super::packed::PackedConv;
+use super::sum::PackedConvSum;
 
 /// A conv and whether ReLU follows it.
 #[derive(Clone, Copy, Debug)]
@@ -195,7 +197,7 @@ impl Stacked {
 
     /// One `[B, C, h, w]` per level: views of the stacked data.
     pub fn split(&self) -> Result<Vec<Tensor>> {
-        super::split_levels(&self.x, self.channels, &self.levels)
+        super::levels::split_levels(&self.x, self.channels, &self.levels)
     }
 }
 

@@ -40,7 +40,7 @@ pub fn max_pool2d(x: &Tensor, kernel: usize, stride: usize, padding: usize) -> R
     if h + 2 * padding < kernel || w + 2 * padding < kernel {
         bail!("max_pool2d: input {h}x{w} with padding {padding} is smaller than the {kernel}x{kernel} window");
     }
-    if super::cpu_f32(x) {
+    if super::cpu::cpu_f32(x) {
         x.contiguous()?.apply_op1_no_bwd(&MaxPool {
             k: kernel,
             s: stride,
@@ -85,7 +85,7 @@ impl CustomOp1 for MaxPool {
     }
 
     fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = super::contiguous_f32(st, l, "max_pool2d: input")?;
+        let x = super::cpu::contiguous_f32(st, l, "max_pool2d: input")?;
         let (b, c, h, w) = l.shape().dims4()?;
         let (k, s, p) = (self.k, self.s, self.p);
         let ho = (h + 2 * p - k) / s + 1;

@@ -33,7 +33,7 @@ pub fn upsample_nearest(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
     if ih == 0 || iw == 0 {
         bail!("upsample_nearest: empty {ih}x{iw} input");
     }
-    if super::cpu_f32(x) {
+    if super::cpu::cpu_f32(x) {
         x.contiguous()?.apply_op1_no_bwd(&Nearest { h, w })
     } else {
         upsample_nearest_candle(x, h, w)
@@ -69,7 +69,7 @@ impl CustomOp1 for Nearest {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = super::contiguous_f32(s, l, "upsample_nearest: input")?;
+        let x = super::cpu::contiguous_f32(s, l, "upsample_nearest: input")?;
         let (n, c, ih, iw) = l.shape().dims4()?;
         let (h, w) = (self.h, self.w);
         let (ys, xs) = (nearest_index(h, ih), nearest_index(w, iw));

@@ -33,46 +33,50 @@ pub(crate) unsafe fn sgemm(
     b: *const f32,
     ldb: usize,
 ) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        // An empty sum: the GEMM engine might not touch `dst`.
-        if !accumulate {
-            for i in 0..m {
-                std::ptr::write_bytes(dst.add(i * ldd), 0, n);
-            }
+    // SAFETY: the caller upholds this function's `# Safety` contract,
+    // which is what every pointer access and intrinsic below relies on.
+    unsafe {
+        if m == 0 || n == 0 {
+            return;
         }
-        return;
-    }
-    let kc = k.div_ceil(k.div_ceil(GEMM_KC));
-    let mut k0 = 0;
-    while k0 < k {
-        let kb = kc.min(k - k0);
-        // Blocks after the first add to the sum so far.
-        let acc = accumulate || k0 > 0;
-        gemm::gemm(
-            m,
-            n,
-            kb,
-            dst,
-            1,
-            ldd as isize,
-            acc,
-            a.add(k0 * a_cs),
-            a_cs as isize,
-            a_rs as isize,
-            b.add(k0 * ldb),
-            1,
-            ldb as isize,
-            if acc { 1.0 } else { 0.0 },
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-        k0 += kb;
+        if k == 0 {
+            // An empty sum: the GEMM engine might not touch `dst`.
+            if !accumulate {
+                for i in 0..m {
+                    std::ptr::write_bytes(dst.add(i * ldd), 0, n);
+                }
+            }
+            return;
+        }
+        let kc = k.div_ceil(k.div_ceil(GEMM_KC));
+        let mut k0 = 0;
+        while k0 < k {
+            let kb = kc.min(k - k0);
+            // Blocks after the first add to the sum so far.
+            let acc = accumulate || k0 > 0;
+            gemm::gemm(
+                m,
+                n,
+                kb,
+                dst,
+                1,
+                ldd as isize,
+                acc,
+                a.add(k0 * a_cs),
+                a_cs as isize,
+                a_rs as isize,
+                b.add(k0 * ldb),
+                1,
+                ldb as isize,
+                if acc { 1.0 } else { 0.0 },
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+            k0 += kb;
+        }
     }
 }
 

@@ -5,7 +5,7 @@ use candle_core::{bail, Result, Tensor};
 #[cfg(target_arch = "x86_64")]
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape};
 
-use super::cpu_f32;
+use super::cpu::cpu_f32;
 #[cfg(target_arch = "x86_64")]
 use super::epilogue::Epilogue;
 use super::packed::PackedConv;
@@ -203,8 +203,8 @@ impl CustomOp2 for SumOp<'_> {
             bail!("PackedConvSum: weights were not packed for the microkernel");
         };
         let (x1, x2) = (
-            super::contiguous_f32(s1, l1, "PackedConvSum: input")?,
-            super::contiguous_f32(s2, l2, "PackedConvSum: input")?,
+            super::cpu::contiguous_f32(s1, l1, "PackedConvSum: input")?,
+            super::cpu::contiguous_f32(s2, l2, "PackedConvSum: input")?,
         );
         let (b, _, h1, w1) = l1.shape().dims4()?;
         let (_, _, h2, w2) = l2.shape().dims4()?;

@@ -278,47 +278,52 @@ pub(crate) unsafe fn conv_parts(
     out: *mut f32,
     epi: Epilogue,
 ) {
-    let Some(g) = parts.first().map(|p| p.g) else {
-        return;
-    };
-    let n = g.ho * g.wo;
-    if n == 0 || g.co == 0 {
-        return;
-    }
-    // K of each part, padded to whole groups (the packing's unit).
-    let ks: Vec<usize> = parts
-        .iter()
-        .map(|p| (p.g.ci * p.g.kh * p.g.kw).div_ceil(KG) * KG)
-        .collect();
-    debug_assert_eq!(a.groups * KG, ks.iter().sum::<usize>());
-    let threads = rayon::current_num_threads().max(1);
-    let (tiles, pairs) = (n.div_ceil(2 * T), g.co.div_ceil(2 * T));
-    let kc = amx_kc(tune);
-    if let Some(rp) = &a.rows {
-        if parts.len() == 1 && g.stride == 1 && g.kh == rp.kh && g.wo % T == 0 && tune.amx_rows {
-            return conv_rows(&parts[0], rp, kc, tune.band_max, out, epi, threads);
+    // SAFETY: the caller upholds this function's `# Safety` contract,
+    // which is what every pointer access and intrinsic below relies on.
+    unsafe {
+        let Some(g) = parts.first().map(|p| p.g) else {
+            return;
+        };
+        let n = g.ho * g.wo;
+        if n == 0 || g.co == 0 {
+            return;
         }
+        // K of each part, padded to whole groups (the packing's unit).
+        let ks: Vec<usize> = parts
+            .iter()
+            .map(|p| (p.g.ci * p.g.kh * p.g.kw).div_ceil(KG) * KG)
+            .collect();
+        debug_assert_eq!(a.groups * KG, ks.iter().sum::<usize>());
+        let threads = rayon::current_num_threads().max(1);
+        let (tiles, pairs) = (n.div_ceil(2 * T), g.co.div_ceil(2 * T));
+        let kc = amx_kc(tune);
+        if let Some(rp) = &a.rows {
+            if parts.len() == 1 && g.stride == 1 && g.kh == rp.kh && g.wo % T == 0 && tune.amx_rows
+            {
+                return conv_rows(&parts[0], rp, kc, tune.band_max, out, epi, threads);
+            }
+        }
+        let (n_bands, n_chunks) = plan(
+            tiles,
+            pairs,
+            &ks,
+            threads,
+            (2 * T, 2 * T, kc),
+            tune.band_max,
+        );
+        let dst = SendPtr(out);
+        for_each_item(
+            (tiles, pairs),
+            (n_bands, n_chunks),
+            threads,
+            |(t0, t1), cs| {
+                let px = (t0 * 2 * T, (t1 * 2 * T).min(n));
+                // SAFETY: this item writes output rows of channel pairs `cs` at
+                // columns px only; items are disjoint.
+                run_item(parts, dst.get(), epi, px, cs, kc, Weights::Im2col(a));
+            },
+        );
     }
-    let (n_bands, n_chunks) = plan(
-        tiles,
-        pairs,
-        &ks,
-        threads,
-        (2 * T, 2 * T, kc),
-        tune.band_max,
-    );
-    let dst = SendPtr(out);
-    for_each_item(
-        (tiles, pairs),
-        (n_bands, n_chunks),
-        threads,
-        |(t0, t1), cs| {
-            let px = (t0 * 2 * T, (t1 * 2 * T).min(n));
-            // SAFETY: this item writes output rows of channel pairs `cs` at
-            // columns px only; items are disjoint.
-            unsafe { run_item(parts, dst.get(), epi, px, cs, kc, Weights::Im2col(a)) };
-        },
-    );
 }
 
 /// [`MicroTuning::amx_kc`] rounded up to whole K groups.
@@ -403,110 +408,114 @@ unsafe fn run_item(
     kc: usize,
     weights: Weights,
 ) {
-    configure_tiles();
-    let g0 = parts[0].g;
-    // Tap rows read (`reps`), K groups per tap row, pixel tiles per row.
-    let (a, reps, gpr) = match weights {
-        Weights::Im2col(a) => (a, 1, 0),
-        Weights::Rows(rp) => (&rp.a, rp.kh, rp.gpr),
-    };
-    let tpr = g0.wo / T;
-    // The real output's rows (the `1 × kw` conv has `kh − 1` more).
-    let n = (g0.ho + 1 - reps) * g0.wo;
-    let (q0, q1) = (p0, p1 + (reps - 1) * g0.wo);
-    let cap = kc / KG;
-    // K blocks in groups: (part, first group, groups, group offset of the
-    // part in the weights).
-    let mut k_blocks = Vec::new();
-    let mut g_off = 0;
-    for (pi, p) in parts.iter().enumerate() {
-        let groups = (p.g.ci * p.g.kh * p.g.kw).div_ceil(KG);
-        let nb = groups.div_ceil(cap);
-        for kb in 0..nb {
-            let (s, e) = split(groups, nb, kb);
-            k_blocks.push((pi, s, e - s, g_off));
-        }
-        g_off += groups;
-    }
-    let gmax = k_blocks.iter().map(|b| b.2).max().unwrap_or(0);
-    // Packed pixels (`q0..q1`) and output pixel tiles of 16, in pairs; the
-    // panel holds every tile the shifted reads reach (zeros past `q1`).
-    let npx = q1 - q0;
-    let tiles48 = npx.div_ceil(NR);
-    let n16 = (p1 - p0).div_ceil(2 * T) * 2;
-    let n16p = npx.div_ceil(T).max(n16 + (reps - 1) * tpr);
-    let segs: Vec<_> = parts.iter().map(|p| segments(&p.g, (q0, q1))).collect();
-    // Scratch (f32 units): the f32 im2col stage of one group, the bf16 B
-    // panel (two u16 per f32), the 32×32 accumulator block; 64-byte aligned.
-    let stage_len = tiles48 * KG * NR;
-    // u16 in f32 units.
-    let panel_len = (n16p * gmax * GROUP).div_ceil(2 * 16) * 16;
-    // Partial sums between K blocks stay in tile layout, one [32][32] block
-    // per (channel pair, pixel pair); only the last K block writes `out`.
-    let c_len = 4 * T * T;
-    let acc_len = if k_blocks.len() * reps > 1 {
-        (c1 - c0) * (n16 / 2) * c_len
-    } else {
-        0
-    };
-    with_scratch(1, stage_len + panel_len + c_len + acc_len + 48, |buf| {
-        let off = buf.as_ptr().align_offset(64).min(16);
-        let (stage, rest) = buf[off..].split_at_mut(stage_len);
-        let (panel, rest) = rest.split_at_mut(panel_len);
-        let (cbuf, rest) = rest.split_at_mut(c_len);
-        let acc = rest.as_mut_ptr();
-        let panel = panel.as_mut_ptr() as *mut u16;
-        for (bi, &(pi, gs, gn, g_off)) in k_blocks.iter().enumerate() {
-            let p = &parts[pi];
-            let k = p.g.ci * p.g.kh * p.g.kw;
-            for gl in 0..gn {
-                let k0 = (gs + gl) * KG;
-                let k1 = (k0 + KG).min(k);
-                pack_b(
-                    &p.g,
-                    p.x,
-                    &segs[pi],
-                    npx,
-                    (k0, k1),
-                    &mut stage[..tiles48 * (k1 - k0) * NR],
-                );
-                split_panel(stage.as_ptr(), tiles48, k1 - k0, n16p, panel, gl, gn);
+    // SAFETY: the caller upholds this function's `# Safety` contract,
+    // which is what every pointer access and intrinsic below relies on.
+    unsafe {
+        configure_tiles();
+        let g0 = parts[0].g;
+        // Tap rows read (`reps`), K groups per tap row, pixel tiles per row.
+        let (a, reps, gpr) = match weights {
+            Weights::Im2col(a) => (a, 1, 0),
+            Weights::Rows(rp) => (&rp.a, rp.kh, rp.gpr),
+        };
+        let tpr = g0.wo / T;
+        // The real output's rows (the `1 × kw` conv has `kh − 1` more).
+        let n = (g0.ho + 1 - reps) * g0.wo;
+        let (q0, q1) = (p0, p1 + (reps - 1) * g0.wo);
+        let cap = kc / KG;
+        // K blocks in groups: (part, first group, groups, group offset of the
+        // part in the weights).
+        let mut k_blocks = Vec::new();
+        let mut g_off = 0;
+        for (pi, p) in parts.iter().enumerate() {
+            let groups = (p.g.ci * p.g.kh * p.g.kw).div_ceil(KG);
+            let nb = groups.div_ceil(cap);
+            for kb in 0..nb {
+                let (s, e) = split(groups, nb, kb);
+                k_blocks.push((pi, s, e - s, g_off));
             }
-            for ky in 0..reps {
-                let first = bi == 0 && ky == 0;
-                let last = bi + 1 == k_blocks.len() && ky + 1 == reps;
-                for cp in c0..c1 {
-                    let a0 = a.tile(cp, g_off + ky * gpr + gs);
-                    let ch = 2 * T * cp;
-                    let rows = (2 * T).min(g0.co - ch);
-                    for j in 0..n16 / 2 {
-                        let pb = panel.add((2 * j + ky * tpr) * gn * GROUP);
-                        let partial = acc.add(((cp - c0) * (n16 / 2) + j) * c_len);
-                        let dst = if last { cbuf.as_mut_ptr() } else { partial };
-                        let b = (pb as *const u16, pb.add(gn * GROUP) as *const u16);
-                        tile_block(a0, b, gn, (!first).then_some(partial), dst);
-                        if !last {
-                            continue;
+            g_off += groups;
+        }
+        let gmax = k_blocks.iter().map(|b| b.2).max().unwrap_or(0);
+        // Packed pixels (`q0..q1`) and output pixel tiles of 16, in pairs; the
+        // panel holds every tile the shifted reads reach (zeros past `q1`).
+        let npx = q1 - q0;
+        let tiles48 = npx.div_ceil(NR);
+        let n16 = (p1 - p0).div_ceil(2 * T) * 2;
+        let n16p = npx.div_ceil(T).max(n16 + (reps - 1) * tpr);
+        let segs: Vec<_> = parts.iter().map(|p| segments(&p.g, (q0, q1))).collect();
+        // Scratch (f32 units): the f32 im2col stage of one group, the bf16 B
+        // panel (two u16 per f32), the 32×32 accumulator block; 64-byte aligned.
+        let stage_len = tiles48 * KG * NR;
+        // u16 in f32 units.
+        let panel_len = (n16p * gmax * GROUP).div_ceil(2 * 16) * 16;
+        // Partial sums between K blocks stay in tile layout, one [32][32] block
+        // per (channel pair, pixel pair); only the last K block writes `out`.
+        let c_len = 4 * T * T;
+        let acc_len = if k_blocks.len() * reps > 1 {
+            (c1 - c0) * (n16 / 2) * c_len
+        } else {
+            0
+        };
+        with_scratch(1, stage_len + panel_len + c_len + acc_len + 48, |buf| {
+            let off = buf.as_ptr().align_offset(64).min(16);
+            let (stage, rest) = buf[off..].split_at_mut(stage_len);
+            let (panel, rest) = rest.split_at_mut(panel_len);
+            let (cbuf, rest) = rest.split_at_mut(c_len);
+            let acc = rest.as_mut_ptr();
+            let panel = panel.as_mut_ptr() as *mut u16;
+            for (bi, &(pi, gs, gn, g_off)) in k_blocks.iter().enumerate() {
+                let p = &parts[pi];
+                let k = p.g.ci * p.g.kh * p.g.kw;
+                for gl in 0..gn {
+                    let k0 = (gs + gl) * KG;
+                    let k1 = (k0 + KG).min(k);
+                    pack_b(
+                        &p.g,
+                        p.x,
+                        &segs[pi],
+                        npx,
+                        (k0, k1),
+                        &mut stage[..tiles48 * (k1 - k0) * NR],
+                    );
+                    split_panel(stage.as_ptr(), tiles48, k1 - k0, n16p, panel, gl, gn);
+                }
+                for ky in 0..reps {
+                    let first = bi == 0 && ky == 0;
+                    let last = bi + 1 == k_blocks.len() && ky + 1 == reps;
+                    for cp in c0..c1 {
+                        let a0 = a.tile(cp, g_off + ky * gpr + gs);
+                        let ch = 2 * T * cp;
+                        let rows = (2 * T).min(g0.co - ch);
+                        for j in 0..n16 / 2 {
+                            let pb = panel.add((2 * j + ky * tpr) * gn * GROUP);
+                            let partial = acc.add(((cp - c0) * (n16 / 2) + j) * c_len);
+                            let dst = if last { cbuf.as_mut_ptr() } else { partial };
+                            let b = (pb as *const u16, pb.add(gn * GROUP) as *const u16);
+                            tile_block(a0, b, gn, (!first).then_some(partial), dst);
+                            if !last {
+                                continue;
+                            }
+                            let pt = p0 + 2 * T * j;
+                            let cols = (2 * T).min(p1 - pt);
+                            store_block(
+                                cbuf.as_ptr(),
+                                out.add(ch * n + pt),
+                                n,
+                                rows,
+                                cols,
+                                (
+                                    epi.bias.map(|v| v[ch..].as_ptr()),
+                                    epi.residual.map(|r| r[ch * n + pt..].as_ptr()),
+                                    epi.relu,
+                                ),
+                            );
                         }
-                        let pt = p0 + 2 * T * j;
-                        let cols = (2 * T).min(p1 - pt);
-                        store_block(
-                            cbuf.as_ptr(),
-                            out.add(ch * n + pt),
-                            n,
-                            rows,
-                            cols,
-                            (
-                                epi.bias.map(|v| v[ch..].as_ptr()),
-                                epi.residual.map(|r| r[ch * n + pt..].as_ptr()),
-                                epi.relu,
-                            ),
-                        );
                     }
                 }
             }
-        }
-    });
+        });
+    }
 }
 
 /// Splits one packed group of the im2col stage (`[tile48][rows][48]` f32,
@@ -523,42 +532,46 @@ unsafe fn split_panel(
     gl: usize,
     gn: usize,
 ) {
-    let zero = _mm512_setzero_si512();
-    let one = _mm512_set1_epi32(1);
-    let bias = _mm512_set1_epi32(0x7fff);
-    let mask = _mm512_set1_epi32(0xffff_0000u32 as i32);
-    // Round to nearest even bf16 (in the high half; the low half zero).
-    let round = |v: __m512i| {
-        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(v), one);
-        _mm512_and_si512(_mm512_add_epi32(_mm512_add_epi32(v, bias), lsb), mask)
-    };
-    let sub = |a: __m512i, b: __m512i| {
-        _mm512_castps_si512(_mm512_sub_ps(
-            _mm512_castsi512_ps(a),
-            _mm512_castsi512_ps(b),
-        ))
-    };
-    for j in 0..n16 {
-        let d = panel.add((j * gn + gl) * GROUP);
-        let (t, lane) = (j / 3, (j % 3) * 16);
-        for r in 0..T {
-            let (mut x, mut y) = if t >= tiles48 || 2 * r >= rows {
-                (zero, zero)
-            } else {
-                let src = stage.add((t * rows + 2 * r) * NR + lane);
-                let x = _mm512_castps_si512(_mm512_loadu_ps(src));
-                let y = if 2 * r + 1 < rows {
-                    _mm512_castps_si512(_mm512_loadu_ps(src.add(NR)))
+    // SAFETY: the caller upholds this function's `# Safety` contract,
+    // which is what every pointer access and intrinsic below relies on.
+    unsafe {
+        let zero = _mm512_setzero_si512();
+        let one = _mm512_set1_epi32(1);
+        let bias = _mm512_set1_epi32(0x7fff);
+        let mask = _mm512_set1_epi32(0xffff_0000u32 as i32);
+        // Round to nearest even bf16 (in the high half; the low half zero).
+        let round = |v: __m512i| {
+            let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(v), one);
+            _mm512_and_si512(_mm512_add_epi32(_mm512_add_epi32(v, bias), lsb), mask)
+        };
+        let sub = |a: __m512i, b: __m512i| {
+            _mm512_castps_si512(_mm512_sub_ps(
+                _mm512_castsi512_ps(a),
+                _mm512_castsi512_ps(b),
+            ))
+        };
+        for j in 0..n16 {
+            let d = panel.add((j * gn + gl) * GROUP);
+            let (t, lane) = (j / 3, (j % 3) * 16);
+            for r in 0..T {
+                let (mut x, mut y) = if t >= tiles48 || 2 * r >= rows {
+                    (zero, zero)
                 } else {
-                    zero
+                    let src = stage.add((t * rows + 2 * r) * NR + lane);
+                    let x = _mm512_castps_si512(_mm512_loadu_ps(src));
+                    let y = if 2 * r + 1 < rows {
+                        _mm512_castps_si512(_mm512_loadu_ps(src.add(NR)))
+                    } else {
+                        zero
+                    };
+                    (x, y)
                 };
-                (x, y)
-            };
-            for pl in 0..PLANES {
-                let (rx, ry) = (round(x), round(y));
-                let v = _mm512_or_si512(ry, _mm512_srli_epi32::<16>(rx));
-                _mm512_store_si512(d.add(pl * TILE + r * KG) as *mut __m512i, v);
-                (x, y) = (sub(x, rx), sub(y, ry));
+                for pl in 0..PLANES {
+                    let (rx, ry) = (round(x), round(y));
+                    let v = _mm512_or_si512(ry, _mm512_srli_epi32::<16>(rx));
+                    _mm512_store_si512(d.add(pl * TILE + r * KG) as *mut __m512i, v);
+                    (x, y) = (sub(x, rx), sub(y, ry));
+                }
             }
         }
     }
@@ -579,103 +592,107 @@ unsafe fn tile_block(
     init: Option<*const f32>,
     c: *mut f32,
 ) {
-    let s = 64usize;
-    // The accumulator tiles' places in a `[32][32]` block, rows 128 B apart.
-    let quarters = |c: *const f32| [0, T, 2 * T * T, 2 * T * T + T].map(|o| c.wrapping_add(o));
-    let row_bytes = 2 * T * 4;
-    match init {
-        Some(i) => {
-            let [c0, c1, c2, c3] = quarters(i);
-            asm!(
-                "tileloadd tmm0, [{c0} + {s}]",
-                "tileloadd tmm1, [{c1} + {s}]",
-                "tileloadd tmm2, [{c2} + {s}]",
-                "tileloadd tmm3, [{c3} + {s}]",
-                c0 = in(reg) c0,
-                c1 = in(reg) c1,
-                c2 = in(reg) c2,
-                c3 = in(reg) c3,
-                s = in(reg) row_bytes,
-                options(nostack, readonly)
-            )
+    // SAFETY: the caller upholds this function's `# Safety` contract,
+    // which is what every pointer access and intrinsic below relies on.
+    unsafe {
+        let s = 64usize;
+        // The accumulator tiles' places in a `[32][32]` block, rows 128 B apart.
+        let quarters = |c: *const f32| [0, T, 2 * T * T, 2 * T * T + T].map(|o| c.wrapping_add(o));
+        let row_bytes = 2 * T * 4;
+        match init {
+            Some(i) => {
+                let [c0, c1, c2, c3] = quarters(i);
+                asm!(
+                    "tileloadd tmm0, [{c0} + {s}]",
+                    "tileloadd tmm1, [{c1} + {s}]",
+                    "tileloadd tmm2, [{c2} + {s}]",
+                    "tileloadd tmm3, [{c3} + {s}]",
+                    c0 = in(reg) c0,
+                    c1 = in(reg) c1,
+                    c2 = in(reg) c2,
+                    c3 = in(reg) c3,
+                    s = in(reg) row_bytes,
+                    options(nostack, readonly)
+                )
+            }
+            None => asm!(
+                "tilezero tmm0",
+                "tilezero tmm1",
+                "tilezero tmm2",
+                "tilezero tmm3",
+                options(nostack)
+            ),
         }
-        None => asm!(
-            "tilezero tmm0",
-            "tilezero tmm1",
-            "tilezero tmm2",
-            "tilezero tmm3",
-            options(nostack)
-        ),
-    }
-    for g in 0..gn {
-        let (o, oa) = (g * GROUP, g * 2 * GROUP);
-        // Parts at +0, +1024, +2048 bytes; p, q (tmm4, 5) are the weight
-        // tiles of the two channel blocks, x, y (tmm6, 7) the pixel tiles.
-        // Products in the order (a0,b2), (a0,b0), (a0,b1), (a1,b1), (a1,b0),
-        // (a2,b0): 14 tile loads for 24 products. Tile registers are not
-        // renamed, so each reload is placed right after the last product
-        // that reads the old tile, while the other two tiles keep the unit
-        // busy (about 20% faster than loading at the step boundaries).
+        for g in 0..gn {
+            let (o, oa) = (g * GROUP, g * 2 * GROUP);
+            // Parts at +0, +1024, +2048 bytes; p, q (tmm4, 5) are the weight
+            // tiles of the two channel blocks, x, y (tmm6, 7) the pixel tiles.
+            // Products in the order (a0,b2), (a0,b0), (a0,b1), (a1,b1), (a1,b0),
+            // (a2,b0): 14 tile loads for 24 products. Tile registers are not
+            // renamed, so each reload is placed right after the last product
+            // that reads the old tile, while the other two tiles keep the unit
+            // busy (about 20% faster than loading at the step boundaries).
+            asm!(
+                "tileloadd tmm4, [{a0} + {s}]",
+                "tileloadd tmm6, [{b0} + {s} + 2048]",
+                "tileloadd tmm5, [{a1} + {s}]",
+                "tileloadd tmm7, [{b1} + {s} + 2048]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tileloadd tmm6, [{b0} + {s}]",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                "tileloadd tmm7, [{b1} + {s}]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tileloadd tmm6, [{b0} + {s} + 1024]",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                "tileloadd tmm7, [{b1} + {s} + 1024]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tileloadd tmm4, [{a0} + {s} + 1024]",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                "tileloadd tmm5, [{a1} + {s} + 1024]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tileloadd tmm6, [{b0} + {s}]",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                "tileloadd tmm7, [{b1} + {s}]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tileloadd tmm4, [{a0} + {s} + 2048]",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                "tileloadd tmm5, [{a1} + {s} + 2048]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                a0 = in(reg) a.add(oa),
+                a1 = in(reg) a.add(oa + GROUP),
+                b0 = in(reg) b0.add(o),
+                b1 = in(reg) b1.add(o),
+                s = in(reg) s,
+                options(nostack, readonly)
+            );
+        }
+        let [c0, c1, c2, c3] = quarters(c);
         asm!(
-            "tileloadd tmm4, [{a0} + {s}]",
-            "tileloadd tmm6, [{b0} + {s} + 2048]",
-            "tileloadd tmm5, [{a1} + {s}]",
-            "tileloadd tmm7, [{b1} + {s} + 2048]",
-            "tdpbf16ps tmm0, tmm4, tmm6",
-            "tdpbf16ps tmm2, tmm5, tmm6",
-            "tileloadd tmm6, [{b0} + {s}]",
-            "tdpbf16ps tmm1, tmm4, tmm7",
-            "tdpbf16ps tmm3, tmm5, tmm7",
-            "tileloadd tmm7, [{b1} + {s}]",
-            "tdpbf16ps tmm0, tmm4, tmm6",
-            "tdpbf16ps tmm2, tmm5, tmm6",
-            "tileloadd tmm6, [{b0} + {s} + 1024]",
-            "tdpbf16ps tmm1, tmm4, tmm7",
-            "tdpbf16ps tmm3, tmm5, tmm7",
-            "tileloadd tmm7, [{b1} + {s} + 1024]",
-            "tdpbf16ps tmm0, tmm4, tmm6",
-            "tdpbf16ps tmm1, tmm4, tmm7",
-            "tileloadd tmm4, [{a0} + {s} + 1024]",
-            "tdpbf16ps tmm2, tmm5, tmm6",
-            "tdpbf16ps tmm3, tmm5, tmm7",
-            "tileloadd tmm5, [{a1} + {s} + 1024]",
-            "tdpbf16ps tmm0, tmm4, tmm6",
-            "tdpbf16ps tmm1, tmm4, tmm7",
-            "tdpbf16ps tmm2, tmm5, tmm6",
-            "tileloadd tmm6, [{b0} + {s}]",
-            "tdpbf16ps tmm3, tmm5, tmm7",
-            "tileloadd tmm7, [{b1} + {s}]",
-            "tdpbf16ps tmm0, tmm4, tmm6",
-            "tdpbf16ps tmm2, tmm5, tmm6",
-            "tdpbf16ps tmm1, tmm4, tmm7",
-            "tileloadd tmm4, [{a0} + {s} + 2048]",
-            "tdpbf16ps tmm3, tmm5, tmm7",
-            "tileloadd tmm5, [{a1} + {s} + 2048]",
-            "tdpbf16ps tmm0, tmm4, tmm6",
-            "tdpbf16ps tmm1, tmm4, tmm7",
-            "tdpbf16ps tmm2, tmm5, tmm6",
-            "tdpbf16ps tmm3, tmm5, tmm7",
-            a0 = in(reg) a.add(oa),
-            a1 = in(reg) a.add(oa + GROUP),
-            b0 = in(reg) b0.add(o),
-            b1 = in(reg) b1.add(o),
-            s = in(reg) s,
-            options(nostack, readonly)
+            "tilestored [{c0} + {s}], tmm0",
+            "tilestored [{c1} + {s}], tmm1",
+            "tilestored [{c2} + {s}], tmm2",
+            "tilestored [{c3} + {s}], tmm3",
+            c0 = in(reg) c0,
+            c1 = in(reg) c1,
+            c2 = in(reg) c2,
+            c3 = in(reg) c3,
+            s = in(reg) row_bytes,
+            options(nostack)
         );
     }
-    let [c0, c1, c2, c3] = quarters(c);
-    asm!(
-        "tilestored [{c0} + {s}], tmm0",
-        "tilestored [{c1} + {s}], tmm1",
-        "tilestored [{c2} + {s}], tmm2",
-        "tilestored [{c3} + {s}], tmm3",
-        c0 = in(reg) c0,
-        c1 = in(reg) c1,
-        c2 = in(reg) c2,
-        c3 = in(reg) c3,
-        s = in(reg) row_bytes,
-        options(nostack)
-    );
 }
 
 /// Epilogue pointers of one block: bias, residual (the output's layout), ReLU.
@@ -695,25 +712,29 @@ unsafe fn store_block(
     cols: usize,
     (bias, res, relu): BlockEpi,
 ) {
-    let masks = [0, 1].map(|j| low_lanes(cols.saturating_sub(16 * j)));
-    let zero = _mm512_setzero_ps();
-    for i in 0..rows {
-        let o = out.add(i * ldc);
-        for (j, &m) in masks.iter().enumerate() {
-            if m == 0 {
-                continue;
+    // SAFETY: the caller upholds this function's `# Safety` contract,
+    // which is what every pointer access and intrinsic below relies on.
+    unsafe {
+        let masks = [0, 1].map(|j| low_lanes(cols.saturating_sub(16 * j)));
+        let zero = _mm512_setzero_ps();
+        for i in 0..rows {
+            let o = out.add(i * ldc);
+            for (j, &m) in masks.iter().enumerate() {
+                if m == 0 {
+                    continue;
+                }
+                let mut v = _mm512_load_ps(c.add(i * 2 * T + 16 * j));
+                if let Some(b) = bias {
+                    v = _mm512_add_ps(v, _mm512_set1_ps(*b.add(i)));
+                }
+                if let Some(r) = res {
+                    v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, r.add(i * ldc + 16 * j)));
+                }
+                if relu {
+                    v = _mm512_max_ps(v, zero);
+                }
+                _mm512_mask_storeu_ps(o.add(16 * j), m, v);
             }
-            let mut v = _mm512_load_ps(c.add(i * 2 * T + 16 * j));
-            if let Some(b) = bias {
-                v = _mm512_add_ps(v, _mm512_set1_ps(*b.add(i)));
-            }
-            if let Some(r) = res {
-                v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, r.add(i * ldc + 16 * j)));
-            }
-            if relu {
-                v = _mm512_max_ps(v, zero);
-            }
-            _mm512_mask_storeu_ps(o.add(16 * j), m, v);
         }
     }
 }

@@ -121,67 +121,72 @@ unsafe fn run_item(
     (p0, p1): (usize, usize),
     (b0, b1): (usize, usize),
 ) {
-    let g0 = parts[0].g;
-    let n = g0.ho * g0.wo;
-    let n_item = p1 - p0;
-    // The passes of the K loop, in order: (part, rows of its K, first
-    // weight row).
-    let mut passes = Vec::new();
-    let mut k_off = 0;
-    for (pi, p) in parts.iter().enumerate() {
-        let k = p.g.ci * p.g.kh * p.g.kw;
-        let nb = k.div_ceil(kc_cap);
-        for kb in 0..nb {
-            let (k0, k1) = (kb * k / nb, (kb + 1) * k / nb);
-            passes.push((pi, (k0, k1), k_off + k0));
+    // SAFETY: the caller upholds this function's `# Safety` contract,
+    // which is what every pointer access and intrinsic below relies on.
+    unsafe {
+        let g0 = parts[0].g;
+        let n = g0.ho * g0.wo;
+        let n_item = p1 - p0;
+        // The passes of the K loop, in order: (part, rows of its K, first
+        // weight row).
+        let mut passes = Vec::new();
+        let mut k_off = 0;
+        for (pi, p) in parts.iter().enumerate() {
+            let k = p.g.ci * p.g.kh * p.g.kw;
+            let nb = k.div_ceil(kc_cap);
+            for kb in 0..nb {
+                let (k0, k1) = (kb * k / nb, (kb + 1) * k / nb);
+                passes.push((pi, (k0, k1), k_off + k0));
+            }
+            k_off += k;
         }
-        k_off += k;
-    }
-    let kc_max = passes.iter().map(|p| p.1 .1 - p.1 .0).max().unwrap_or(0);
-    let tiles = n_item.div_ceil(NR);
-    let segs: Vec<Segments> = parts.iter().map(|p| segments(&p.g, (p0, p1))).collect();
-    // 64-byte aligned micro-panels: 16 spare floats for the alignment.
-    let len = tiles * kc_max * NR;
-    with_scratch(1, len + 16, |buf| {
-        let off = buf.as_ptr().align_offset(64).min(16);
-        let bp = &mut buf[off..off + len];
-        for (pass_i, &(pi, (k0, k1), w0)) in passes.iter().enumerate() {
-            let kc = k1 - k0;
-            let dst = &mut bp[..tiles * kc * NR];
-            pack_b(&parts[pi].g, parts[pi].x, &segs[pi], n_item, (k0, k1), dst);
-            let (first, last) = (pass_i == 0, pass_i + 1 == passes.len());
-            let tile = |t: usize, blk: usize| {
-                let pt = p0 + t * NR;
-                let c0 = blk * MR;
-                let tile_epi = last.then(|| TileEpi {
-                    bias: epi.bias.map(|v| v[c0..].as_ptr()),
-                    residual: epi.residual.map(|r| r[c0 * n + pt..].as_ptr()),
-                    relu: epi.relu,
-                });
-                let ap = a.panel(blk, w0);
-                let (c, rows, cols) = (out.add(c0 * n + pt), MR.min(g0.co - c0), NR.min(p1 - pt));
-                let bt = bp.as_ptr().add(t * kc * NR);
-                micro(kc, ap, bt, c, n, rows, cols, !first, tile_epi)
-            };
-            // Keep the smaller operand in L1 and stream the larger from L2:
-            // a B micro-panel across the weight blocks (the usual case), or,
-            // for few pixels and many channels, a weight micro-panel across
-            // the tiles.
-            if (b1 - b0) * MR <= tiles * NR {
-                for t in 0..tiles {
-                    for blk in b0..b1 {
-                        tile(t, blk);
-                    }
-                }
-            } else {
-                for blk in b0..b1 {
+        let kc_max = passes.iter().map(|p| p.1 .1 - p.1 .0).max().unwrap_or(0);
+        let tiles = n_item.div_ceil(NR);
+        let segs: Vec<Segments> = parts.iter().map(|p| segments(&p.g, (p0, p1))).collect();
+        // 64-byte aligned micro-panels: 16 spare floats for the alignment.
+        let len = tiles * kc_max * NR;
+        with_scratch(1, len + 16, |buf| {
+            let off = buf.as_ptr().align_offset(64).min(16);
+            let bp = &mut buf[off..off + len];
+            for (pass_i, &(pi, (k0, k1), w0)) in passes.iter().enumerate() {
+                let kc = k1 - k0;
+                let dst = &mut bp[..tiles * kc * NR];
+                pack_b(&parts[pi].g, parts[pi].x, &segs[pi], n_item, (k0, k1), dst);
+                let (first, last) = (pass_i == 0, pass_i + 1 == passes.len());
+                let tile = |t: usize, blk: usize| {
+                    let pt = p0 + t * NR;
+                    let c0 = blk * MR;
+                    let tile_epi = last.then(|| TileEpi {
+                        bias: epi.bias.map(|v| v[c0..].as_ptr()),
+                        residual: epi.residual.map(|r| r[c0 * n + pt..].as_ptr()),
+                        relu: epi.relu,
+                    });
+                    let ap = a.panel(blk, w0);
+                    let (c, rows, cols) =
+                        (out.add(c0 * n + pt), MR.min(g0.co - c0), NR.min(p1 - pt));
+                    let bt = bp.as_ptr().add(t * kc * NR);
+                    micro(kc, ap, bt, c, n, rows, cols, !first, tile_epi)
+                };
+                // Keep the smaller operand in L1 and stream the larger from L2:
+                // a B micro-panel across the weight blocks (the usual case), or,
+                // for few pixels and many channels, a weight micro-panel across
+                // the tiles.
+                if (b1 - b0) * MR <= tiles * NR {
                     for t in 0..tiles {
-                        tile(t, blk);
+                        for blk in b0..b1 {
+                            tile(t, blk);
+                        }
+                    }
+                } else {
+                    for blk in b0..b1 {
+                        for t in 0..tiles {
+                            tile(t, blk);
+                        }
                     }
                 }
             }
-        }
-    });
+        });
+    }
 }
 
 /// The low `n` lanes as a mask (all 16 for `n ≥ 16`).
@@ -208,67 +213,76 @@ pub(crate) unsafe fn pack_b(
     (k0, k1): (usize, usize),
     dst: &mut [f32],
 ) {
-    let kc = k1 - k0;
-    let plane = g.h * g.w;
-    let taps = g.kh * g.kw;
-    let (segs, srcs) = (&sgs.segs[..], &sgs.srcs[..]);
-    let nseg = segs.len();
-    debug_assert_eq!(srcs.len(), nseg * taps);
-    debug_assert!(dst.len() >= n_pix.div_ceil(NR) * kc * NR);
-    let tail = n_pix % NR;
-    let last = n_pix / NR;
-    let s = g.stride;
-    let step = _mm512_mullo_epi32(
-        _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
-        _mm512_set1_epi32(s as i32),
-    );
-    let zero = _mm512_setzero_ps();
-    let (mut c, mut tap) = (k0 / taps, k0 % taps);
-    let d0 = dst.as_mut_ptr();
-    // The channels `PREFETCH` ahead are fetched (the span of their planes
-    // this band reads) before their loads: each channel is a new stream the
-    // hardware prefetcher has not seen, and its first loads otherwise wait
-    // on L3 or DRAM.
-    let prefetch = |ch: usize| prefetch_plane(x, plane, sgs.span, ch);
-    for ch in c + 1..=c + PREFETCH {
-        prefetch(ch);
-    }
-    for kk in 0..kc {
-        if tap == 0 && kk > 0 {
-            prefetch(c + PREFETCH);
+    // SAFETY: the caller upholds this function's `# Safety` contract,
+    // which is what every pointer access and intrinsic below relies on.
+    unsafe {
+        let kc = k1 - k0;
+        let plane = g.h * g.w;
+        let taps = g.kh * g.kw;
+        let (segs, srcs) = (&sgs.segs[..], &sgs.srcs[..]);
+        let nseg = segs.len();
+        debug_assert_eq!(srcs.len(), nseg * taps);
+        debug_assert!(dst.len() >= n_pix.div_ceil(NR) * kc * NR);
+        let tail = n_pix % NR;
+        let last = n_pix / NR;
+        let s = g.stride;
+        let step = _mm512_mullo_epi32(
+            _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+            _mm512_set1_epi32(s as i32),
+        );
+        let zero = _mm512_setzero_ps();
+        let (mut c, mut tap) = (k0 / taps, k0 % taps);
+        let d0 = dst.as_mut_ptr();
+        // The channels `PREFETCH` ahead are fetched (the span of their planes
+        // this band reads) before their loads: each channel is a new stream the
+        // hardware prefetcher has not seen, and its first loads otherwise wait
+        // on L3 or DRAM.
+        let prefetch = |ch: usize| prefetch_plane(x, plane, sgs.span, ch);
+        for ch in c + 1..=c + PREFETCH {
+            prefetch(ch);
         }
-        let plane_ptr = x.as_ptr().add(c * plane);
-        let ops = &srcs[tap * nseg..(tap + 1) * nseg];
-        for (sg, op) in segs.iter().zip(ops) {
-            let d = d0.add((sg.tile as usize * kc + kk) * NR + sg.lane as usize);
-            let len = sg.len as usize;
-            // Lane 0's address may lie outside the plane; it is only formed
-            // (wrapping), and masked-off lanes are never read.
-            let base = plane_ptr.wrapping_offset(op.off as isize);
-            for j in 0..len.div_ceil(16) {
-                let keep = (op.keep >> (16 * j)) as __mmask16;
-                let v = if keep == 0 {
-                    zero
-                } else if s == 1 {
-                    _mm512_maskz_loadu_ps(keep, base.wrapping_add(16 * j))
-                } else {
-                    _mm512_mask_i32gather_ps::<4>(zero, keep, step, base.wrapping_add(16 * j * s))
-                };
-                _mm512_mask_storeu_ps(d.add(16 * j), low_lanes(len - 16 * j), v);
+        for kk in 0..kc {
+            if tap == 0 && kk > 0 {
+                prefetch(c + PREFETCH);
             }
-        }
-        if tail != 0 {
-            // Lanes past the last pixel: zero (masked stores, not a memset call).
-            let d = d0.add((last * kc + kk) * NR);
-            for j in 0..NV {
-                let m = !low_lanes(tail.saturating_sub(16 * j));
-                _mm512_mask_storeu_ps(d.add(16 * j), m, zero);
+            let plane_ptr = x.as_ptr().add(c * plane);
+            let ops = &srcs[tap * nseg..(tap + 1) * nseg];
+            for (sg, op) in segs.iter().zip(ops) {
+                let d = d0.add((sg.tile as usize * kc + kk) * NR + sg.lane as usize);
+                let len = sg.len as usize;
+                // Lane 0's address may lie outside the plane; it is only formed
+                // (wrapping), and masked-off lanes are never read.
+                let base = plane_ptr.wrapping_offset(op.off as isize);
+                for j in 0..len.div_ceil(16) {
+                    let keep = (op.keep >> (16 * j)) as __mmask16;
+                    let v = if keep == 0 {
+                        zero
+                    } else if s == 1 {
+                        _mm512_maskz_loadu_ps(keep, base.wrapping_add(16 * j))
+                    } else {
+                        _mm512_mask_i32gather_ps::<4>(
+                            zero,
+                            keep,
+                            step,
+                            base.wrapping_add(16 * j * s),
+                        )
+                    };
+                    _mm512_mask_storeu_ps(d.add(16 * j), low_lanes(len - 16 * j), v);
+                }
             }
-        }
-        tap += 1;
-        if tap == taps {
-            tap = 0;
-            c += 1;
+            if tail != 0 {
+                // Lanes past the last pixel: zero (masked stores, not a memset call).
+                let d = d0.add((last * kc + kk) * NR);
+                for j in 0..NV {
+                    let m = !low_lanes(tail.saturating_sub(16 * j));
+                    _mm512_mask_storeu_ps(d.add(16 * j), m, zero);
+                }
+            }
+            tap += 1;
+            if tap == taps {
+                tap = 0;
+                c += 1;
+            }
         }
     }
 }
@@ -320,62 +334,67 @@ unsafe fn micro(
     accumulate: bool,
     epi: Option<TileEpi>,
 ) {
-    // The tile's rows are loaded at the end (accumulation, residual): start
-    // fetching them now so the loads do not stall after the FMA loop.
-    if accumulate || epi.is_some_and(|e| e.residual.is_some()) {
-        for i in 0..rows {
-            for p in [c.add(i * ldc)].into_iter().chain(
-                epi.and_then(|e| e.residual)
-                    .map(|r| r.add(i * ldc) as *mut f32),
-            ) {
-                let p = p as *const i8;
-                _mm_prefetch(p, _MM_HINT_T0);
-                _mm_prefetch(p.add(64), _MM_HINT_T0);
-                _mm_prefetch(p.add(128), _MM_HINT_T0);
-                _mm_prefetch(p.add(4 * NR - 4), _MM_HINT_T0);
+    // SAFETY: the caller upholds this function's `# Safety` contract,
+    // which is what every pointer access and intrinsic below relies on.
+    unsafe {
+        // The tile's rows are loaded at the end (accumulation, residual): start
+        // fetching them now so the loads do not stall after the FMA loop.
+        if accumulate || epi.is_some_and(|e| e.residual.is_some()) {
+            for i in 0..rows {
+                for p in [c.add(i * ldc)].into_iter().chain(
+                    epi.and_then(|e| e.residual)
+                        .map(|r| r.add(i * ldc) as *mut f32),
+                ) {
+                    let p = p as *const i8;
+                    _mm_prefetch(p, _MM_HINT_T0);
+                    _mm_prefetch(p.add(64), _MM_HINT_T0);
+                    _mm_prefetch(p.add(128), _MM_HINT_T0);
+                    _mm_prefetch(p.add(4 * NR - 4), _MM_HINT_T0);
+                }
             }
         }
-    }
-    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
-    let (mut ap, mut bp) = (a, b);
-    for _ in 0..kc {
-        let bv = [
-            _mm512_loadu_ps(bp),
-            _mm512_loadu_ps(bp.add(16)),
-            _mm512_loadu_ps(bp.add(32)),
-        ];
-        for (i, row) in acc.iter_mut().enumerate() {
-            let av = _mm512_set1_ps(*ap.add(i));
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = _mm512_fmadd_ps(av, bv[j], *v);
+        let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+        let (mut ap, mut bp) = (a, b);
+        for _ in 0..kc {
+            let bv = [
+                _mm512_loadu_ps(bp),
+                _mm512_loadu_ps(bp.add(16)),
+                _mm512_loadu_ps(bp.add(32)),
+            ];
+            for (i, row) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*ap.add(i));
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v = _mm512_fmadd_ps(av, bv[j], *v);
+                }
             }
+            ap = ap.add(MR);
+            bp = bp.add(NR);
         }
-        ap = ap.add(MR);
-        bp = bp.add(NR);
-    }
-    let masks: [__mmask16; NV] = std::array::from_fn(|j| low_lanes(cols.saturating_sub(16 * j)));
-    let zero = _mm512_setzero_ps();
-    for (i, row) in acc.iter().enumerate().take(rows) {
-        let crow = c.add(i * ldc);
-        for (j, &v0) in row.iter().enumerate() {
-            let m = masks[j];
-            let p = crow.add(16 * j);
-            let mut v = v0;
-            if accumulate {
-                v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, p));
+        let masks: [__mmask16; NV] =
+            std::array::from_fn(|j| low_lanes(cols.saturating_sub(16 * j)));
+        let zero = _mm512_setzero_ps();
+        for (i, row) in acc.iter().enumerate().take(rows) {
+            let crow = c.add(i * ldc);
+            for (j, &v0) in row.iter().enumerate() {
+                let m = masks[j];
+                let p = crow.add(16 * j);
+                let mut v = v0;
+                if accumulate {
+                    v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, p));
+                }
+                if let Some(e) = epi {
+                    if let Some(bias) = e.bias {
+                        v = _mm512_add_ps(v, _mm512_set1_ps(*bias.add(i)));
+                    }
+                    if let Some(r) = e.residual {
+                        v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, r.add(i * ldc + 16 * j)));
+                    }
+                    if e.relu {
+                        v = _mm512_max_ps(v, zero);
+                    }
+                }
+                _mm512_mask_storeu_ps(p, m, v);
             }
-            if let Some(e) = epi {
-                if let Some(bias) = e.bias {
-                    v = _mm512_add_ps(v, _mm512_set1_ps(*bias.add(i)));
-                }
-                if let Some(r) = e.residual {
-                    v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, r.add(i * ldc + 16 * j)));
-                }
-                if e.relu {
-                    v = _mm512_max_ps(v, zero);
-                }
-            }
-            _mm512_mask_storeu_ps(p, m, v);
         }
     }
 }

@@ -216,7 +216,7 @@ impl Transformed {
     /// `avx2`: the AVX2 transforms, where the CPU has AVX2; `corrupt`: the
     /// test hook that corrupts their output.
     pub(crate) fn new(f4: bool, avx2: bool, corrupt: Option<KernelPath>) -> Self {
-        let avx2 = avx2 && super::has_avx2();
+        let avx2 = avx2 && super::cpu::has_avx2();
         Self {
             f4,
             avx2,
@@ -778,7 +778,7 @@ mod tests {
         let mut runs: Vec<Vec<usize>> = (0..sizes.len()).map(|l| vec![l]).collect();
         runs.push((0..sizes.len()).collect());
         // The AVX transforms where the CPU has them, and the portable ones.
-        let isas = if super::super::has_avx2() {
+        let isas = if super::super::cpu::has_avx2() {
             vec![true, false]
         } else {
             vec![false]
@@ -856,7 +856,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn f4_avx2_transforms_match_the_portable_ones_exactly() {
-        if !super::super::has_avx2() {
+        if !super::super::cpu::has_avx2() {
             return;
         }
         for (h, w) in [
