@@ -89,7 +89,7 @@ impl Detector {
 
     /// A [`DetectorBuilder`] for seeded random weights (see [`Detector::random`]).
     pub fn random_builder(cfg: Config, seed: u64) -> DetectorBuilder {
-        DetectorBuilder::new(Source::Random(cfg, seed))
+        DetectorBuilder::new(Source::Random(Box::new(cfg), seed))
     }
 
     /// Builds from a configuration and any [`VarBuilder`] holding the official
@@ -453,7 +453,7 @@ impl Detector {
 #[derive(Clone, Debug)]
 enum Source {
     File(PathBuf),
-    Random(Config, u64),
+    Random(Box<Config>, u64),
 }
 
 /// Sets how a [`Detector`] is built: device, threads and
@@ -522,7 +522,7 @@ impl DetectorBuilder {
                     DType::F32,
                     dev.clone(),
                 );
-                Detector::with_options(cfg, vb, dev, &self.options)
+                Detector::with_options(*cfg, vb, dev, &self.options)
             }
         }
     }

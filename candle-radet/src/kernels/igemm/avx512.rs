@@ -106,8 +106,6 @@ pub(crate) unsafe fn conv_parts(
     );
 }
 
-/// Runs `item(tile range, block range)` for every non-empty item of the cut
-
 /// Output pixels `p0..p1` of output-channel blocks `b0..b1`.
 ///
 /// # Safety
