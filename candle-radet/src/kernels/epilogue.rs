@@ -14,6 +14,7 @@ pub(crate) struct Epilogue<'a> {
 }
 
 impl Epilogue<'_> {
+    #[inline]
     pub(crate) fn is_noop(&self) -> bool {
         self.bias.is_none() && self.residual.is_none() && !self.relu
     }

@@ -1,6 +1,7 @@
 //! Convolution geometry shared by the lowerings.
 
 /// Outputs `o < n_out` whose input `o·s + k − pad` lies in `[0, n_in)`.
+#[inline]
 pub(crate) fn valid_range(
     n_out: usize,
     n_in: usize,

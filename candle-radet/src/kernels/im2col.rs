@@ -513,6 +513,7 @@ pub(crate) fn band_count(ho: usize, wo: usize, threads: usize, target: usize) ->
 
 /// Output rows `y0..y1` of band `i` of `bands` over `ho` rows (their sizes
 /// differ by at most one row).
+#[inline]
 pub(crate) fn band(i: usize, bands: usize, ho: usize) -> (usize, usize) {
     (i * ho / bands, (i + 1) * ho / bands)
 }

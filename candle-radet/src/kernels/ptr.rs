@@ -10,6 +10,7 @@ unsafe impl Sync for SendPtr {}
 
 impl SendPtr {
     /// Through a method, so closures capture the `Send` wrapper, not the field.
+    #[inline]
     pub(crate) fn get(self) -> *mut f32 {
         self.0
     }

@@ -22,6 +22,7 @@ const SCRATCH_DEPTH: usize = 4;
 
 /// Runs `f` on `len` elements of scratch buffer `slot` (stale contents):
 /// [`Scratch::take`] for a closure.
+#[inline]
 pub(crate) fn with_scratch<R>(slot: usize, len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     f(&mut Scratch::take(slot, len))
 }
@@ -47,6 +48,7 @@ pub(crate) struct Scratch {
 impl Scratch {
     /// The next buffer of `slot`'s stack (a new one if it is empty), grown
     /// to at least `len` elements.
+    #[inline]
     pub(crate) fn take(slot: usize, len: usize) -> Self {
         let mut buf = SCRATCH
             .with(|s| s[slot].borrow_mut().pop())
@@ -60,12 +62,14 @@ impl Scratch {
 
 impl std::ops::Deref for Scratch {
     type Target = [f32];
+    #[inline]
     fn deref(&self) -> &[f32] {
         &self.buf[..self.len]
     }
 }
 
 impl std::ops::DerefMut for Scratch {
+    #[inline]
     fn deref_mut(&mut self) -> &mut [f32] {
         &mut self.buf[..self.len]
     }
