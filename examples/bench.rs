@@ -334,63 +334,70 @@ fn main() -> Result<()> {
         off.detect(&img)?;
     }
     let n_runs = args.warmup + args.iters.max(1);
-    for it in 0..n_runs {
-        // With `--ab`, timed runs alternate on, off, on, ...
-        let det = match &det_off {
-            Some(off) if it >= args.warmup && (it - args.warmup) % 2 == 1 => off,
-            _ => &det,
-        };
-        // On the detector's threads, as `detect` runs.
-        det.install(|| -> Result<()> {
-            let mut t = [0f64; 6];
-            let start = Instant::now();
-            let mut lap = Instant::now();
-            let mut mark = |i: usize, lap: &mut Instant| {
-                t[i] = lap.elapsed().as_secs_f64() * 1e3;
-                *lap = Instant::now();
+    // All runs from one pool thread, as before: a driver thread that stays
+    // the same keeps its scratch buffers warm (a new `install` per run can
+    // land on the other thread; both then grow full-size buffers).
+    let main_det = &det;
+    main_det.install(|| -> Result<()> {
+        for it in 0..n_runs {
+            // With `--ab`, timed runs alternate on, off, on, ...
+            let det = match &det_off {
+                Some(off) if it >= args.warmup && (it - args.warmup) % 2 == 1 => off,
+                _ => &det,
             };
-            let owned;
-            let decoded = match &args.image {
-                Some(p) => {
-                    owned = preprocess::load_image(p)?;
-                    &owned
+            // On the detector's threads, as `detect` runs.
+            det.install(|| -> Result<()> {
+                let mut t = [0f64; 6];
+                let start = Instant::now();
+                let mut lap = Instant::now();
+                let mut mark = |i: usize, lap: &mut Instant| {
+                    t[i] = lap.elapsed().as_secs_f64() * 1e3;
+                    *lap = Instant::now();
+                };
+                let owned;
+                let decoded = match &args.image {
+                    Some(p) => {
+                        owned = preprocess::load_image(p)?;
+                        &owned
+                    }
+                    None => &img,
+                };
+                mark(0, &mut lap);
+                let pre = det.preprocess(decoded)?;
+                mark(1, &mut lap);
+                let c = det.model().backbone.forward(&pre.tensor)?;
+                mark(2, &mut lap);
+                let p = det.model().neck.forward(&c[1..])?;
+                mark(3, &mut lap);
+                let out = det.model().head.forward(&p)?;
+                mark(4, &mut lap);
+                let cands = det.candidates(&out, 0, &pre.meta)?;
+                let dets = det.to_detections(&det.fuse(&cands));
+                mark(5, &mut lap);
+                let total = start.elapsed().as_secs_f64() * 1e3;
+                n_cands = cands.boxes.len();
+                n_dets = dets.len();
+                if it >= args.warmup {
+                    stage_times.push(t);
+                    totals.push(total);
                 }
-                None => &img,
-            };
-            mark(0, &mut lap);
-            let pre = det.preprocess(decoded)?;
-            mark(1, &mut lap);
-            let c = det.model().backbone.forward(&pre.tensor)?;
-            mark(2, &mut lap);
-            let p = det.model().neck.forward(&c[1..])?;
-            mark(3, &mut lap);
-            let out = det.model().head.forward(&p)?;
-            mark(4, &mut lap);
-            let cands = det.candidates(&out, 0, &pre.meta)?;
-            let dets = det.to_detections(&det.fuse(&cands));
-            mark(5, &mut lap);
-            let total = start.elapsed().as_secs_f64() * 1e3;
-            n_cands = cands.boxes.len();
-            n_dets = dets.len();
-            if it >= args.warmup {
-                stage_times.push(t);
-                totals.push(total);
-            }
-            if args.layers {
-                let rec = times.take();
-                if it >= args.warmup && !rec.is_empty() {
-                    if layer_ns.is_empty() {
-                        layer_ns = rec.into_iter().map(|(d, ns)| (d, vec![ns])).collect();
-                    } else {
-                        for (slot, (_, ns)) in layer_ns.iter_mut().zip(rec) {
-                            slot.1.push(ns);
+                if args.layers {
+                    let rec = times.take();
+                    if it >= args.warmup && !rec.is_empty() {
+                        if layer_ns.is_empty() {
+                            layer_ns = rec.into_iter().map(|(d, ns)| (d, vec![ns])).collect();
+                        } else {
+                            for (slot, (_, ns)) in layer_ns.iter_mut().zip(rec) {
+                                slot.1.push(ns);
+                            }
                         }
                     }
                 }
-            }
-            Ok(())
-        })?;
-    }
+                Ok(())
+            })?;
+        }
+        Ok(())
+    })?;
     if !layer_ns.is_empty() {
         println!("{:<4} {:<44} {:>9}", "#", "conv (in-network)", "median ms");
         let mut sum = 0.0;
