@@ -37,7 +37,11 @@ pub mod boxes;
 pub mod fusion;
 pub mod postprocess;
 
+// Every unsafe operation in an `unsafe fn` needs its own `unsafe` block
+// (and SAFETY comment) in the kernels and the model.
+#[deny(unsafe_op_in_unsafe_fn)]
 pub mod kernels;
+#[deny(unsafe_op_in_unsafe_fn)]
 pub mod model;
 
 pub mod detector;
@@ -54,6 +58,6 @@ pub mod synth;
 
 pub use candle_nn::VarBuilder;
 pub use config::{Config, Fusion, FusionConfig, TestConfig};
-pub use detector::{Detection, Detector};
+pub use detector::{Detection, Detector, DetectorBuilder};
 pub use error::{Error, Result};
 pub use model::{HeadOutputs, RadetModel};
