@@ -1,5 +1,6 @@
 //! Train RADet on a BOP training split (the official training step; see
-//! `candle_radet::train`).
+//! `candle_radet::train`), fed by the official augmentation
+//! (`train::data::BopTrainSet` + `train::data::Loader`).
 //!
 //! ```text
 //! cargo run --release --example train -- --data DIR --split train_pbr --preset small \
@@ -7,28 +8,30 @@
 //! cargo run --release --example train -- --data DIR --split train_pbr --preset r50 \
 //!     --init weights/lmo.safetensors --dataset lmo --sampling mask --iters 1000 --batch 2 \
 //!     [--val-data DIR --val-split test --eval-every 200] [--size 640x480] [--lr 4e-4] \
-//!     [--seed 0] [--threads N] --out runs/lmo-r50 [--resume]
+//!     [--seed 0] [--threads N] [--backgrounds DIR --background-p 0.3] [--no-colour] \
+//!     [--no-flip] [--skip-bad] --out runs/lmo-r50 [--resume]
 //! ```
 //!
 //! Writes `RUN/last.safetensors` (weights, AdamW moments, iteration; for
-//! `--resume`), `RUN/model.safetensors` (loads with `Detector::load`),
-//! `RUN/log.jsonl` (one line per iteration) and `RUN/curves.png`.
+//! `--resume`), `RUN/model.safetensors` (loads with `Detector::load`, with
+//! the class names and BOP object ids of the run), `RUN/log.jsonl` (one line
+//! per iteration) and `RUN/curves.png`.
 //!
-//! The samples here are the split's images with their amodal boxes and
-//! visible masks, resized like the official pipeline, without its random
-//! augmentation (background swap, colour, flip).
+//! Batches are a function of `(data, batch, seed, iteration)` alone, so a
+//! resumed run sees the same samples as an uninterrupted one.
 
-use std::io::Write;
+use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
-use candle_radet::bop::BopDataset;
+use candle_radet::train::augment::AugmentConfig;
+use candle_radet::train::data::{BopTrainSet, Classes, Loader, LoaderOptions, TrainDataConfig};
 use candle_radet::train::net::{NetOptions, TrainNet};
-use candle_radet::train::prep::resize_keep_ratio;
 use candle_radet::train::trainer::{Sampling, StepStats, Trainer, TrainerConfig};
 use candle_radet::train::{batch_indices, sample_seed, SampleSource, TrainSample};
-use candle_radet::{presets, Config};
+use candle_radet::Config;
 use clap::{Parser, ValueEnum};
 use rayon::prelude::*;
 
@@ -56,7 +59,7 @@ struct Args {
     /// Split directory name (`train_pbr`, `train_real`, …).
     #[arg(long)]
     split: String,
-    /// Validation dataset root.
+    /// Validation dataset root (read without random augmentation).
     #[arg(long)]
     val_data: Option<PathBuf>,
     /// Validation split.
@@ -67,12 +70,13 @@ struct Args {
     /// Initial weights (a converted or trained `.safetensors`).
     #[arg(long)]
     init: Option<PathBuf>,
-    /// BOP dataset preset for the classes (`lmo`, `tless`, …).
+    /// BOP dataset preset for the classes (`lmo`, `tless`, …). Default
+    /// (neither this nor --classes): the dataset's `objects.json`.
     #[arg(long, conflicts_with = "classes")]
     dataset: Option<String>,
-    /// Classes as BOP object ids (`1,5,6`) or names (ids 1..n).
-    #[arg(long, value_delimiter = ',')]
-    classes: Option<Vec<String>>,
+    /// Classes as BOP object ids, optionally named: `1,5,6` or `1:ape,5:can`.
+    #[arg(long)]
+    classes: Option<String>,
     #[arg(long, value_enum, default_value = "mask")]
     sampling: SamplingArg,
     #[arg(long)]
@@ -87,12 +91,32 @@ struct Args {
     lr: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Worker threads (default: all cores).
+    /// Worker threads for the network and for the data loader each
+    /// (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
     /// Validation loss every N iterations (0: never).
     #[arg(long, default_value_t = 0)]
     eval_every: u64,
+    /// Folder of background images for the random background (default: off).
+    #[arg(long)]
+    backgrounds: Option<PathBuf>,
+    /// Probability of the random background (with --backgrounds; needs masks).
+    #[arg(long, default_value_t = 0.3)]
+    background_p: f64,
+    /// Switch off the CosyPose colour augmentation (default: on, p 0.8).
+    #[arg(long)]
+    no_colour: bool,
+    /// Switch off the horizontal flip (default: on, p 0.5).
+    #[arg(long)]
+    no_flip: bool,
+    /// Skip unusable scenes, images and samples (counted, printed at the
+    /// end) instead of stopping (default: stop at the first).
+    #[arg(long)]
+    skip_bad: bool,
+    /// Write RUN/last.safetensors and curves.png every N iterations.
+    #[arg(long, default_value_t = 50)]
+    checkpoint_every: u64,
     /// Run directory.
     #[arg(long)]
     out: PathBuf,
@@ -101,129 +125,8 @@ struct Args {
     resume: bool,
 }
 
-/// One image's usable instances: (instance index, label, amodal xyxy box).
-type Instances = Vec<(usize, usize, [f32; 4])>;
-
 /// A loss series of the curves and its colour.
 type Series = (fn(&StepStats) -> f32, [u8; 3]);
-
-/// A BOP split's images with their boxes and visible masks.
-struct BopSource {
-    ds: BopDataset,
-    /// (scene, image, [(instance, label, xyxy)]).
-    items: Vec<(u32, u32, Instances)>,
-    size: (u32, u32),
-    cats: Vec<(u32, String)>,
-    masks: bool,
-}
-
-impl BopSource {
-    fn open(
-        root: &Path,
-        split: &str,
-        cats: &[(u32, String)],
-        size: (u32, u32),
-        masks: bool,
-    ) -> Result<Self> {
-        let ds = BopDataset::open(root, split)
-            .with_context(|| format!("opening {}/{split}", root.display()))?;
-        let mut items = Vec::new();
-        for &sc in ds.scene_ids() {
-            let scene = ds.load_scene(sc)?;
-            for (&im, insts) in &scene.gt {
-                let mut v = Vec::new();
-                for (k, g) in insts.iter().enumerate() {
-                    let Some(label) = cats.iter().position(|(id, _)| *id == g.obj_id) else {
-                        continue;
-                    };
-                    let Some(b) = g.bbox_obj else { continue };
-                    // The official configs keep objects at least 10% visible.
-                    if g.visib_fract.unwrap_or(1.0) < 0.1 || b[2] <= 0.0 || b[3] <= 0.0 {
-                        continue;
-                    }
-                    v.push((
-                        k,
-                        label,
-                        [
-                            b[0] as f32,
-                            b[1] as f32,
-                            (b[0] + b[2]) as f32,
-                            (b[1] + b[3]) as f32,
-                        ],
-                    ));
-                }
-                if !v.is_empty() {
-                    items.push((sc, im, v));
-                }
-            }
-        }
-        if items.is_empty() {
-            bail!(
-                "{}/{split}: no image with an object of the chosen classes",
-                root.display()
-            );
-        }
-        Ok(Self {
-            ds,
-            items,
-            size,
-            cats: cats.to_vec(),
-            masks,
-        })
-    }
-}
-
-impl SampleSource for BopSource {
-    fn len(&self) -> usize {
-        self.items.len()
-    }
-    fn sample(&self, index: usize, _seed: u64) -> candle_radet::Result<TrainSample> {
-        let (sc, im, insts) = &self.items[index];
-        let img = candle_radet::preprocess::to_rgb8(&self.ds.load_image(*sc, *im)?);
-        let (w, h) = (img.width() as f32, img.height() as f32);
-        let boxes: Vec<[f32; 4]> = insts
-            .iter()
-            .map(|(_, _, b)| {
-                [
-                    b[0].clamp(0.0, w),
-                    b[1].clamp(0.0, h),
-                    b[2].clamp(0.0, w),
-                    b[3].clamp(0.0, h),
-                ]
-            })
-            .collect();
-        let masks = if self.masks {
-            let mut ms = Vec::new();
-            for (k, _, _) in insts {
-                let p = self.ds.mask_visib_path(*sc, *im, *k);
-                let m = image::open(&p)
-                    .map_err(|e| candle_radet::Error::Train(format!("{}: {e}", p.display())))?
-                    .to_luma8();
-                ms.push(m);
-            }
-            Some(ms)
-        } else {
-            None
-        };
-        let r = resize_keep_ratio(&img, &boxes, masks.as_deref(), self.size)?;
-        // Boxes that clipping emptied cannot be learned from.
-        let keep: Vec<usize> = (0..r.boxes.len())
-            .filter(|&i| r.boxes[i][2] > r.boxes[i][0] && r.boxes[i][3] > r.boxes[i][1])
-            .collect();
-        Ok(TrainSample {
-            image: r.image,
-            boxes: keep.iter().map(|&i| r.boxes[i]).collect(),
-            labels: keep.iter().map(|&i| insts[i].1).collect(),
-            masks: r
-                .masks
-                .map(|m| keep.iter().map(|&i| m[i].clone()).collect()),
-            source: format!("{}/{sc:06}/{im:06}", self.ds.root().display()),
-        })
-    }
-    fn categories(&self) -> Vec<(u32, String)> {
-        self.cats.clone()
-    }
-}
 
 fn parse_size(s: &str) -> Result<(u32, u32)> {
     let (w, h) = s.split_once('x').context("--size must be WxH")?;
@@ -233,30 +136,17 @@ fn parse_size(s: &str) -> Result<(u32, u32)> {
     ))
 }
 
-fn categories(args: &Args) -> Result<Vec<(u32, String)>> {
+/// The run's classes: `--dataset`, `--classes`, or `None` for `objects.json`.
+fn classes(args: &Args) -> Result<Option<Classes>> {
     if let Some(d) = &args.dataset {
-        let p = presets::preset(d)
-            .with_context(|| format!("unknown dataset `{d}` (one of {:?})", presets::DATASETS))?;
-        return Ok(p.category_ids.into_iter().zip(p.classes).collect());
+        return Ok(Some(Classes::preset(d)?));
     }
     if let Some(c) = &args.classes {
-        let all_ids = c.iter().all(|s| s.parse::<u32>().is_ok());
-        return Ok(c
-            .iter()
-            .enumerate()
-            .map(|(i, s)| {
-                (
-                    if all_ids {
-                        s.parse().unwrap()
-                    } else {
-                        i as u32 + 1
-                    },
-                    s.clone(),
-                )
-            })
-            .collect());
+        return Ok(Some(
+            Classes::parse_list(c).with_context(|| format!("--classes {c}"))?,
+        ));
     }
-    bail!("give --dataset NAME or --classes a,b,c")
+    Ok(None)
 }
 
 fn batch(src: &dyn SampleSource, n: usize, seed: u64, iter: u64) -> Result<Vec<TrainSample>> {
@@ -268,6 +158,40 @@ fn batch(src: &dyn SampleSource, n: usize, seed: u64, iter: u64) -> Result<Vec<T
                 .map_err(anyhow::Error::from)
         })
         .collect()
+}
+
+/// Keeps the lines of `log.jsonl` for iterations before `iter` (a killed run
+/// may have logged past its last checkpoint) and returns them for the curves.
+fn truncate_log(path: &Path, iter: u64) -> Result<Vec<StepStats>> {
+    let Ok(f) = std::fs::File::open(path) else {
+        return Ok(Vec::new());
+    };
+    let mut keep = String::new();
+    let mut stats = Vec::new();
+    for line in std::io::BufReader::new(f).lines() {
+        let line = line.with_context(|| format!("reading {}", path.display()))?;
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) else {
+            continue; // a line cut by the kill
+        };
+        let Some(i) = v["iter"].as_u64() else { continue };
+        if i >= iter {
+            continue;
+        }
+        let f = |k: &str| v[k].as_f64().unwrap_or(0.0);
+        stats.push(StepStats {
+            iter: i,
+            lr: f("lr"),
+            loss_cls: f("loss_cls") as f32,
+            loss_bbox: f("loss_bbox") as f32,
+            loss_iou: f("loss_iou") as f32,
+            grad_norm: f("grad_norm"),
+            positives: f("positives") as f32,
+        });
+        keep.push_str(&line);
+        keep.push('\n');
+    }
+    std::fs::write(path, keep).with_context(|| format!("writing {}", path.display()))?;
+    Ok(stats)
 }
 
 /// Loss curves (total, cls, bbox, iou) as a PNG line chart.
@@ -317,18 +241,70 @@ fn main() -> Result<()> {
             .build_global()
             .context("thread pool")?;
     }
+    if args.checkpoint_every == 0 {
+        bail!("--checkpoint-every must be at least 1");
+    }
     let size = parse_size(&args.size)?;
-    let cats = categories(&args)?;
-    let names: Vec<String> = cats.iter().map(|(_, n)| n.clone()).collect();
     let sampling = match args.sampling {
         SamplingArg::Mask => Sampling::Mask,
         SamplingArg::Mbd => Sampling::Mbd,
         SamplingArg::Center => Sampling::Center,
     };
-    let needs_masks = matches!(sampling, Sampling::Mask);
-    let src = BopSource::open(&args.data, &args.split, &cats, size, needs_masks)?;
+    // Masks drive mask sampling and the random background.
+    let with_masks = matches!(sampling, Sampling::Mask) || args.backgrounds.is_some();
+    let augment = AugmentConfig {
+        size,
+        background_prob: if args.backgrounds.is_some() {
+            args.background_p
+        } else {
+            0.0
+        },
+        color: if args.no_colour {
+            None
+        } else {
+            AugmentConfig::default().color
+        },
+        flip_prob: if args.no_flip { 0.0 } else { 0.5 },
+        ..AugmentConfig::default()
+    };
+    let data_cfg = TrainDataConfig {
+        split: args.split.clone(),
+        classes: classes(&args)?,
+        with_masks,
+        skip_bad: args.skip_bad,
+        augment,
+        background_dir: args.backgrounds.clone(),
+        ..TrainDataConfig::default()
+    };
+    let src = BopTrainSet::open(&args.data, data_cfg.clone())
+        .with_context(|| format!("opening {}/{}", args.data.display(), args.split))?;
+    let st = src.stats();
+    eprintln!(
+        "{}: {} images, {} instances",
+        args.data.display(),
+        st.images,
+        st.instances
+    );
+    let open_skipped = st.skipped.clone();
+    let cats = src.classes().pairs().to_vec();
+    let names: Vec<String> = cats.iter().map(|(_, n)| n.clone()).collect();
     let val = match (&args.val_data, &args.val_split) {
-        (Some(d), Some(s)) => Some(BopSource::open(d, s, &cats, size, needs_masks)?),
+        (Some(d), Some(s)) => {
+            let cfg = TrainDataConfig {
+                split: s.clone(),
+                classes: Some(src.classes().clone()),
+                background_dir: None,
+                augment: AugmentConfig {
+                    size,
+                    ..AugmentConfig::none()
+                },
+                ..data_cfg.clone()
+            };
+            Some(
+                BopTrainSet::open(d, cfg)
+                    .with_context(|| format!("opening {}/{s}", d.display()))?,
+            )
+        }
         (None, None) => None,
         _ => bail!("--val-data and --val-split go together"),
     };
@@ -342,12 +318,10 @@ fn main() -> Result<()> {
             TrainNet::load(p, opts, &dev).with_context(|| format!("loading {}", p.display()))?
         }
         None => {
-            let mut cfg = match args.preset {
+            let cfg = match args.preset {
                 Preset::Small => Config::small(names.clone()),
                 Preset::R50 => Config::r50(names.clone()),
             };
-            cfg.category_ids = Some(cats.iter().map(|(i, _)| *i).collect());
-            cfg.dataset = args.dataset.clone();
             TrainNet::init(&cfg, args.seed, opts, &dev)?
         }
     };
@@ -358,6 +332,7 @@ fn main() -> Result<()> {
             names.len()
         );
     }
+    net.set_classes(&cats, args.dataset.clone())?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let last = args.out.join("last.safetensors");
@@ -365,21 +340,38 @@ fn main() -> Result<()> {
         lr: args.lr,
         ..TrainerConfig::new(sampling, args.iters, args.seed)
     };
-    let _ = &mut net;
     let mut trainer = Trainer::new(net, tc);
+    let log_path = args.out.join("log.jsonl");
     let mut log: Vec<StepStats> = Vec::new();
     if args.resume {
         trainer
             .resume(&last)
             .with_context(|| format!("resuming from {}", last.display()))?;
+        // The checkpoint holds the weights; the metadata is this run's.
+        trainer.net.set_classes(&cats, args.dataset.clone())?;
+        log = truncate_log(&log_path, trainer.iter)?;
         eprintln!("resumed at iteration {}", trainer.iter);
+    } else if log_path.exists() {
+        std::fs::remove_file(&log_path)
+            .with_context(|| format!("removing the old {}", log_path.display()))?;
     }
-    let log_path = args.out.join("log.jsonl");
     let mut logf = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(&log_path)
         .with_context(|| format!("opening {}", log_path.display()))?;
+    let src: Arc<dyn SampleSource> = Arc::new(src);
+    let mut loader = Loader::with_options(
+        src,
+        args.batch,
+        args.seed,
+        trainer.iter,
+        args.threads.unwrap_or(0),
+        LoaderOptions {
+            skip_bad: args.skip_bad,
+            ..LoaderOptions::default()
+        },
+    )?;
     let bar = indicatif::ProgressBar::new(args.iters);
     bar.set_position(trainer.iter);
     bar.set_style(
@@ -390,7 +382,10 @@ fn main() -> Result<()> {
     );
     while trainer.iter < args.iters {
         let it = trainer.iter;
-        let samples = batch(&src, args.batch, args.seed, it)?;
+        let samples = loader
+            .next()
+            .context("the loader stopped")?
+            .with_context(|| format!("loading the batch of iteration {it}"))?;
         let t0 = std::time::Instant::now();
         let s = trainer
             .step(&samples)
@@ -398,7 +393,9 @@ fn main() -> Result<()> {
         let secs = t0.elapsed().as_secs_f64();
         let mut line = serde_json::json!({
             "iter": s.iter, "lr": s.lr, "loss_cls": s.loss_cls, "loss_bbox": s.loss_bbox,
-            "loss_iou": s.loss_iou, "loss": s.total(), "grad_norm": s.grad_norm, "seconds": secs,
+            "loss_iou": s.loss_iou, "loss": s.total(), "grad_norm": s.grad_norm,
+            "positives": s.positives, "seconds": secs,
+            "images_per_s": samples.len() as f64 / secs.max(1e-9),
         });
         if let Some(v) = &val {
             if args.eval_every > 0 && (it + 1).is_multiple_of(args.eval_every) {
@@ -411,7 +408,7 @@ fn main() -> Result<()> {
         bar.set_message(format!("loss {:.3} lr {:.2e}", s.total(), s.lr));
         bar.inc(1);
         log.push(s);
-        if trainer.iter.is_multiple_of(50) || trainer.iter == args.iters {
+        if trainer.iter.is_multiple_of(args.checkpoint_every) || trainer.iter == args.iters {
             trainer.save_checkpoint(&last)?;
             draw_curves(&args.out.join("curves.png"), &log)?;
         }
@@ -419,6 +416,18 @@ fn main() -> Result<()> {
     bar.finish();
     trainer.net.save(&args.out.join("model.safetensors"))?;
     draw_curves(&args.out.join("curves.png"), &log)?;
+    if loader.skipped() > 0 {
+        eprintln!("skipped {} samples:", loader.skipped());
+        for m in loader.skip_messages() {
+            eprintln!("  {m}");
+        }
+    }
+    if !open_skipped.is_empty() {
+        eprintln!("skipped while indexing: {}", open_skipped.len());
+        for m in &open_skipped {
+            eprintln!("  {m}");
+        }
+    }
     eprintln!("wrote {}", args.out.display());
     Ok(())
 }

@@ -226,6 +226,24 @@ impl TrainNet {
     pub fn config(&self) -> &Config {
         &self.cfg
     }
+
+    /// Names the classes and their BOP category ids in the saved model's
+    /// metadata (what `Detector` labels with and `bop` writes as `obj_id`),
+    /// e.g. when fine-tuning weights converted for another class list.
+    /// The count must equal the network's class count.
+    pub fn set_classes(&mut self, pairs: &[(u32, String)], dataset: Option<String>) -> Result<()> {
+        if pairs.len() != self.cfg.classes.len() {
+            return Err(Error::InvalidConfig(format!(
+                "{} classes given for a network with {}",
+                pairs.len(),
+                self.cfg.classes.len()
+            )));
+        }
+        self.cfg.classes = pairs.iter().map(|p| p.1.clone()).collect();
+        self.cfg.category_ids = Some(pairs.iter().map(|p| p.0).collect());
+        self.cfg.dataset = dataset;
+        Ok(())
+    }
     pub fn options(&self) -> &NetOptions {
         &self.opts
     }
