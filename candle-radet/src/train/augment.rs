@@ -234,58 +234,20 @@ pub fn augment(
     Ok(s)
 }
 
-/// mmdet's keep-ratio `Resize`: the image with OpenCV's bilinear resize
-/// (bit-exact, [`imgops::resize_bilinear_u8`]), boxes times the f32 scale
-/// factors `(new_w / w, new_h / h)` and clipped to the new image, masks
-/// nearest-neighbour.
+/// mmdet's keep-ratio `Resize` of a sample in place
+/// ([`super::prep::resize_keep_ratio`], shared with the fidelity test):
+/// OpenCV-exact bilinear image, boxes scaled and clipped, masks nearest.
+/// A sample already at its target size is left as it is.
 pub fn resize_sample(s: &mut TrainSample, size: (u32, u32)) -> Result<()> {
     let (w, h) = (s.image.width() as usize, s.image.height() as usize);
-    if w == 0 || h == 0 {
-        return Err(Error::EmptyImage {
-            width: w as u32,
-            height: h as u32,
-        });
-    }
-    let (nw, nh) = crate::preprocess::rescale_size(w, h, size);
-    if (nw, nh) == (w, h) {
+    if w > 0 && h > 0 && crate::preprocess::rescale_size(w, h, size) == (w, h) {
         return Ok(());
     }
-    let data = imgops::resize_bilinear_u8(s.image.as_raw(), w, h, 3, nw, nh);
-    s.image = RgbImage::from_raw(nw as u32, nh as u32, data).expect("sized buffer");
-    let (sx, sy) = ((nw as f64 / w as f64) as f32, (nh as f64 / h as f64) as f32);
-    for b in &mut s.boxes {
-        *b = [
-            (b[0] * sx).clamp(0.0, nw as f32),
-            (b[1] * sy).clamp(0.0, nh as f32),
-            (b[2] * sx).clamp(0.0, nw as f32),
-            (b[3] * sy).clamp(0.0, nh as f32),
-        ];
-    }
-    if let Some(masks) = &mut s.masks {
-        for m in masks.iter_mut() {
-            *m = resize_nearest(m, nw, nh);
-        }
-    }
+    let r = super::prep::resize_keep_ratio(&s.image, &s.boxes, s.masks.as_deref(), size)?;
+    s.image = r.image;
+    s.boxes = r.boxes;
+    s.masks = r.masks;
     Ok(())
-}
-
-/// OpenCV `INTER_NEAREST`: source index ⌊d · src/dst⌋ (in f64), clamped.
-pub fn resize_nearest(m: &GrayImage, nw: usize, nh: usize) -> GrayImage {
-    let (w, h) = (m.width() as usize, m.height() as usize);
-    let map = |n: usize, src: usize| -> Vec<usize> {
-        let inv = 1.0 / (n as f64 / src as f64);
-        (0..n)
-            .map(|d| ((d as f64 * inv).floor() as usize).min(src - 1))
-            .collect()
-    };
-    let (xs, ys) = (map(nw, w), map(nh, h));
-    let src = m.as_raw();
-    let mut out = Vec::with_capacity(nw * nh);
-    for &y in &ys {
-        let row = &src[y * w..(y + 1) * w];
-        out.extend(xs.iter().map(|&x| row[x]));
-    }
-    GrayImage::from_raw(nw as u32, nh as u32, out).expect("sized buffer")
 }
 
 /// The official `RandomBackground`: `back` is resized to the image
