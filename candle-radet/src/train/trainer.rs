@@ -171,9 +171,12 @@ impl Trainer {
     /// A non-finite loss stops with [`Error::NonFiniteLoss`] before any
     /// parameter changes.
     pub fn step(&mut self, samples: &[TrainSample]) -> Result<StepStats> {
-        let (x, (h, w)) = self.batch_tensor(samples)?;
+        let (x, _) = self.batch_tensor(samples)?;
         let hc = self.net.config().head.clone();
-        let grid = Grid::new(h, w, &hc.strides)?;
+        // The head's cells cover the padded batch (mmdet's featmap sizes);
+        // points in the padding fall outside every box.
+        let (ph, pw) = (x.dim(2)?, x.dim(3)?);
+        let grid = Grid::new(ph, pw, &hc.strides)?;
         let mut per = Vec::with_capacity(samples.len());
         for (k, s) in samples.iter().enumerate() {
             let seed =
@@ -244,9 +247,12 @@ impl Trainer {
     /// The three losses on `samples` without learning: BatchNorm on its
     /// running statistics, no backward, no step (validation).
     pub fn evaluate(&self, samples: &[TrainSample]) -> Result<StepStats> {
-        let (x, (h, w)) = self.batch_tensor(samples)?;
+        let (x, _) = self.batch_tensor(samples)?;
         let hc = self.net.config().head.clone();
-        let grid = Grid::new(h, w, &hc.strides)?;
+        // The head's cells cover the padded batch (mmdet's featmap sizes);
+        // points in the padding fall outside every box.
+        let (ph, pw) = (x.dim(2)?, x.dim(3)?);
+        let grid = Grid::new(ph, pw, &hc.strides)?;
         let mut per = Vec::with_capacity(samples.len());
         for (k, s) in samples.iter().enumerate() {
             let seed = splitmix64(self.cfg.seed ^ 0xE7A1 ^ (k as u64).rotate_left(40));
