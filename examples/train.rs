@@ -173,7 +173,9 @@ fn truncate_log(path: &Path, iter: u64) -> Result<Vec<StepStats>> {
         let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) else {
             continue; // a line cut by the kill
         };
-        let Some(i) = v["iter"].as_u64() else { continue };
+        let Some(i) = v["iter"].as_u64() else {
+            continue;
+        };
         if i >= iter {
             continue;
         }

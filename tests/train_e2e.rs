@@ -73,7 +73,14 @@ fn read_log(run: &Path) -> Vec<(u64, f64, f64, f64)> {
     text.lines()
         .map(|l| {
             let v: serde_json::Value = serde_json::from_str(l).unwrap();
-            for k in ["lr", "loss_cls", "loss_bbox", "loss_iou", "grad_norm", "images_per_s"] {
+            for k in [
+                "lr",
+                "loss_cls",
+                "loss_bbox",
+                "loss_iou",
+                "grad_norm",
+                "images_per_s",
+            ] {
                 assert!(v[k].as_f64().is_some_and(f64::is_finite), "{k} in {l}");
             }
             (
@@ -159,7 +166,10 @@ fn synth_train_detect_resume() {
         if done >= 3 && cut.join("last.safetensors").is_file() {
             break;
         }
-        assert!(child.try_wait().unwrap().is_none(), "run ended before the kill");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "run ended before the kill"
+        );
         assert!(t0.elapsed() < Duration::from_secs(120), "no checkpoint");
         std::thread::sleep(Duration::from_millis(20));
     }

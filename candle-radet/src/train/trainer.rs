@@ -143,6 +143,34 @@ impl Trainer {
         Ok((x, (h, w)))
     }
 
+    /// The batch tensor and its targets, sample `k` assigned with the
+    /// randomness of `seed(k)`.
+    fn inputs(
+        &self,
+        samples: &[TrainSample],
+        seed: impl Fn(usize) -> u64,
+    ) -> Result<(Tensor, BatchTargets)> {
+        let (x, _) = self.batch_tensor(samples)?;
+        let hc = &self.net.config().head;
+        // The head's cells cover the padded batch (mmdet's featmap sizes);
+        // points in the padding fall outside every box.
+        let grid = Grid::new(x.dim(2)?, x.dim(3)?, &hc.strides)?;
+        let mut per = Vec::with_capacity(samples.len());
+        for (k, s) in samples.iter().enumerate() {
+            let a = self.assign(s, &grid, seed(k))?;
+            per.push(image_targets(
+                &grid,
+                &s.boxes,
+                &s.labels,
+                &a,
+                hc.num_classes,
+                hc.octave_base_scale,
+                hc.normalizer,
+            )?);
+        }
+        Ok((x, BatchTargets::new(&per, hc.num_classes, hc.normalizer)?))
+    }
+
     /// The sampler's assignment of one sample, its randomness from `seed`.
     pub fn assign(&self, s: &TrainSample, grid: &Grid, seed: u64) -> Result<assign::Assignment> {
         let (w, h) = (s.image.width() as usize, s.image.height() as usize);
@@ -171,28 +199,10 @@ impl Trainer {
     /// A non-finite loss stops with [`Error::NonFiniteLoss`] before any
     /// parameter changes.
     pub fn step(&mut self, samples: &[TrainSample]) -> Result<StepStats> {
-        let (x, _) = self.batch_tensor(samples)?;
-        let hc = self.net.config().head.clone();
-        // The head's cells cover the padded batch (mmdet's featmap sizes);
-        // points in the padding fall outside every box.
-        let (ph, pw) = (x.dim(2)?, x.dim(3)?);
-        let grid = Grid::new(ph, pw, &hc.strides)?;
-        let mut per = Vec::with_capacity(samples.len());
-        for (k, s) in samples.iter().enumerate() {
-            let seed =
-                splitmix64(self.cfg.seed ^ splitmix64(self.iter) ^ (k as u64).rotate_left(40));
-            let a = self.assign(s, &grid, seed)?;
-            per.push(image_targets(
-                &grid,
-                &s.boxes,
-                &s.labels,
-                &a,
-                hc.num_classes,
-                hc.octave_base_scale,
-                hc.normalizer,
-            )?);
-        }
-        let targets = BatchTargets::new(&per, hc.num_classes, hc.normalizer)?;
+        let iter = self.iter;
+        let (x, targets) = self.inputs(samples, |k| {
+            splitmix64(self.cfg.seed ^ splitmix64(iter) ^ (k as u64).rotate_left(40))
+        })?;
         let out = self.net.forward(&x, true)?;
         let losses = radet_losses(&out.cls, &out.reg, &out.iou, &targets, &self.cfg.loss)?;
         let (lc, lb, li) = losses.values()?;
@@ -247,27 +257,9 @@ impl Trainer {
     /// The three losses on `samples` without learning: BatchNorm on its
     /// running statistics, no backward, no step (validation).
     pub fn evaluate(&self, samples: &[TrainSample]) -> Result<StepStats> {
-        let (x, _) = self.batch_tensor(samples)?;
-        let hc = self.net.config().head.clone();
-        // The head's cells cover the padded batch (mmdet's featmap sizes);
-        // points in the padding fall outside every box.
-        let (ph, pw) = (x.dim(2)?, x.dim(3)?);
-        let grid = Grid::new(ph, pw, &hc.strides)?;
-        let mut per = Vec::with_capacity(samples.len());
-        for (k, s) in samples.iter().enumerate() {
-            let seed = splitmix64(self.cfg.seed ^ 0xE7A1 ^ (k as u64).rotate_left(40));
-            let a = self.assign(s, &grid, seed)?;
-            per.push(image_targets(
-                &grid,
-                &s.boxes,
-                &s.labels,
-                &a,
-                hc.num_classes,
-                hc.octave_base_scale,
-                hc.normalizer,
-            )?);
-        }
-        let targets = BatchTargets::new(&per, hc.num_classes, hc.normalizer)?;
+        let (x, targets) = self.inputs(samples, |k| {
+            splitmix64(self.cfg.seed ^ 0xE7A1 ^ (k as u64).rotate_left(40))
+        })?;
         let out = self.net.forward(&x, false)?;
         let losses = radet_losses(&out.cls, &out.reg, &out.iou, &targets, &self.cfg.loss)?;
         let (lc, lb, li) = losses.values()?;
