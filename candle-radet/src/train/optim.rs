@@ -198,7 +198,13 @@ impl OneCycle {
         let mut start = 0.0;
         for (end, s, e) in phases {
             if cur <= end {
-                let pct = (cur - start) / (end - start);
+                // A phase of zero length (pct·total = 1: warm-up ends at
+                // iteration 0) is at its end; mmcv divides by zero there.
+                let pct = if end > start {
+                    (cur - start) / (end - start)
+                } else {
+                    1.0
+                };
                 return base * s + (base * e - base * s) * pct;
             }
             start = end;
@@ -211,6 +217,14 @@ impl OneCycle {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn zero_length_warm_up_is_finite() {
+        // 0.05 · 20 − 1 = 0: the warm-up phase spans no iteration.
+        let s = OneCycle::new(4e-4, 20);
+        assert!((s.lr(0) - 4e-4).abs() < 1e-15);
+        assert!((0..25).all(|i| s.lr(i).is_finite() && s.lr(i) > 0.0));
+    }
 
     #[test]
     fn adamw_matches_a_hand_computed_second_step() {
