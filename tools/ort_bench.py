@@ -8,7 +8,7 @@ onnxruntime on 2 intra-op threads with all graph optimisations, so that our
 instead of against a figure from another day.
 
 The graph follows /work/shared/SPEC.md section 2 and counts exactly the conv
-shapes of ``examples/conv_bench.rs::r50_shapes`` (120.96 GFLOP at 640x480).
+shapes of ``benches/conv_bench.rs::r50_shapes`` (120.96 GFLOP at 640x480).
 BatchNorm is folded into conv biases (ORT fuses Conv+BN at ENABLE_ALL
 anyway). GroupNorm is composed from Reshape/InstanceNormalization/Mul/Add at
 opset 17 (what torch.onnx exports at that opset); at opset >= 21 the native

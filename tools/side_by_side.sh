@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # ONNX Runtime vs our `bench` on the R50 RADet network, interleaved in one run
-# on the same machine (issue 4). Per round prints both medians and the ratio
+# on the same machine. Per round prints both medians and the ratio
 # ours/ORT, then the median ratio over the rounds.
 #
 #   tools/side_by_side.sh [-r ROUNDS] [-b BENCH] [-s WxH] [-i ITERS] [-c CLASSES] [-o DIR]
