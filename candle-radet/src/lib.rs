@@ -24,6 +24,8 @@
 //! # Ok::<(), candle_radet::Error>(())
 //! ```
 
+#![deny(unsafe_op_in_unsafe_fn)]
+
 pub mod config;
 pub mod error;
 pub mod fsutil;
@@ -37,11 +39,7 @@ pub mod boxes;
 pub mod fusion;
 pub mod postprocess;
 
-// Every unsafe operation in an `unsafe fn` needs its own `unsafe` block
-// (and SAFETY comment) in the kernels and the model.
-#[deny(unsafe_op_in_unsafe_fn)]
 pub mod kernels;
-#[deny(unsafe_op_in_unsafe_fn)]
 pub mod model;
 
 pub mod detector;

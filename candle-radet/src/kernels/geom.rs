@@ -18,7 +18,8 @@ pub(crate) fn valid_range(
     (lo, hi.max(lo))
 }
 
-/// Geometry of one convolution on one image.
+/// Geometry of one convolution on one image (the x86-64 microkernels').
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Geom {
     pub ci: usize,

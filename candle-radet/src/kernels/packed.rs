@@ -262,6 +262,7 @@ impl PackedConv {
     }
 
     /// The microkernel's geometry for an `h × w` input with output `ho × wo`.
+    #[cfg(target_arch = "x86_64")]
     pub(super) fn geom(
         &self,
         (h, w): (usize, usize),

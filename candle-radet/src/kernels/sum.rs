@@ -5,6 +5,7 @@ use candle_core::{bail, Result, Tensor};
 #[cfg(target_arch = "x86_64")]
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape};
 
+#[cfg(target_arch = "x86_64")]
 use super::cpu::cpu_f32;
 #[cfg(target_arch = "x86_64")]
 use super::epilogue::Epilogue;

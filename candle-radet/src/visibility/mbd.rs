@@ -460,21 +460,25 @@ unsafe fn relax<const CHECK: bool>(
     x: i32,
     y: i32,
 ) {
-    let n = *cells.add(q);
-    let v = max_bytes(n.aux, *ctx.pix.get_unchecked(p));
-    let hi = v & 0xFF_FFFF;
-    let lo = !(v >> 24) & 0xFF_FFFF;
-    // hi ≥ lo in every byte, so one subtraction gives the three ranges.
-    let r = hi - lo;
-    let m = (r & 0xFF).max((r >> 8) & 0xFF).max(r >> 16) as u8;
-    let lab = (v >> 48) as usize;
-    // lab ≤ none < seeds.len() by construction.
-    let s = *ctx.seeds.get_unchecked(lab);
-    let dy = (s[0] - y) as i64;
-    let dx = (s[1] - x) as i64;
-    let cost = ctx.b2[m as usize] + ctx.factor * ((dy * dy + dx * dx) as f64);
-    let cur = &mut *cells.add(p);
-    select(cur, cost, v, !CHECK || lab != ctx.none);
+    // SAFETY: callers pass indices and pointers inside the workspace's
+    // planes and run this only where its target features were detected.
+    unsafe {
+        let n = *cells.add(q);
+        let v = max_bytes(n.aux, *ctx.pix.get_unchecked(p));
+        let hi = v & 0xFF_FFFF;
+        let lo = !(v >> 24) & 0xFF_FFFF;
+        // hi ≥ lo in every byte, so one subtraction gives the three ranges.
+        let r = hi - lo;
+        let m = (r & 0xFF).max((r >> 8) & 0xFF).max(r >> 16) as u8;
+        let lab = (v >> 48) as usize;
+        // lab ≤ none < seeds.len() by construction.
+        let s = *ctx.seeds.get_unchecked(lab);
+        let dy = (s[0] - y) as i64;
+        let dx = (s[1] - x) as i64;
+        let cost = ctx.b2[m as usize] + ctx.factor * ((dy * dy + dx * dx) as f64);
+        let cur = &mut *cells.add(p);
+        select(cur, cost, v, !CHECK || lab != ctx.none);
+    }
 }
 
 /// `if labelled && cost < cur.d { cur = (cost, aux) }` without a branch: it
@@ -820,23 +824,31 @@ mod wave {
     #[target_feature(enable = "avx512f,avx512bw")]
     #[inline]
     unsafe fn load(p: &Planes, v: usize) -> St {
-        St {
-            d: _mm512_load_pd(p.d.add(v * 8)),
-            sy: _mm512_load_pd(p.sy.add(v * 8)),
-            sx: _mm512_load_pd(p.sx.add(v * 8)),
-            aux: _mm512_load_si512(p.aux.add(v * 8).cast()),
+        // SAFETY: callers pass indices and pointers inside the workspace's
+        // planes and run this only where its target features were detected.
+        unsafe {
+            St {
+                d: _mm512_load_pd(p.d.add(v * 8)),
+                sy: _mm512_load_pd(p.sy.add(v * 8)),
+                sx: _mm512_load_pd(p.sx.add(v * 8)),
+                aux: _mm512_load_si512(p.aux.add(v * 8).cast()),
+            }
         }
     }
 
     #[target_feature(enable = "avx512f,avx512bw")]
     #[inline]
     unsafe fn store(p: &Planes, v: usize, c: &St, changed: __mmask8) {
-        // Only changed lanes: after the first pass most vectors do not
-        // change, and their cache lines then stay clean (no write-back).
-        _mm512_mask_store_pd(p.d.add(v * 8), changed, c.d);
-        _mm512_mask_store_pd(p.sy.add(v * 8), changed, c.sy);
-        _mm512_mask_store_pd(p.sx.add(v * 8), changed, c.sx);
-        _mm512_mask_store_epi64(p.aux.add(v * 8).cast(), changed, c.aux);
+        // SAFETY: callers pass indices and pointers inside the workspace's
+        // planes and run this only where its target features were detected.
+        unsafe {
+            // Only changed lanes: after the first pass most vectors do not
+            // change, and their cache lines then stay clean (no write-back).
+            _mm512_mask_store_pd(p.d.add(v * 8), changed, c.d);
+            _mm512_mask_store_pd(p.sy.add(v * 8), changed, c.sy);
+            _mm512_mask_store_pd(p.sx.add(v * 8), changed, c.sx);
+            _mm512_mask_store_epi64(p.aux.add(v * 8).cast(), changed, c.aux);
+        }
     }
 
     /// Lanes `[b[I], …, b[7], a[0], …, a[I−1]]`: `a` shifted up by 8−I lanes
@@ -921,79 +933,87 @@ mod wave {
     /// Forward pass over one band (top-left to bottom-right; up, then left).
     #[target_feature(enable = "avx512f,avx512bw")]
     unsafe fn forward(b: &mut Bands, geo: &Geo, band: usize, factor: f64) {
-        let p = Planes::of(b);
-        let f = _mm512_set1_pd(factor);
-        let one = _mm512_set1_pd(1.0);
-        let y0 = _mm512_set1_pd(((band - 1) * R) as f64);
-        let mut yv = [_mm512_setzero_pd(); G];
-        let mut xv = [_mm512_setzero_pd(); G];
-        for g in 0..G {
-            yv[g] = _mm512_add_pd(y0, rows(g));
-            xv[g] = _mm512_sub_pd(_mm512_setzero_pd(), rows(g)); // slot k = 0
-        }
-        // Slot k = −1 is all padding.
-        let mut prev = [load(&p, geo.vec(band, R - 2)); G];
-        for (g, pr) in prev.iter_mut().enumerate() {
-            *pr = load(&p, geo.vec(band, R - 2) + g);
-        }
-        for k in 0..geo.w + R - 1 {
-            let s = k + R - 1;
-            let cur = geo.vec(band, s);
-            // Row R−1 of the band above, column x = k.
-            let above = load(&p, geo.vec(band - 1, s + R - 1) + G - 1);
-            let mut next = prev;
+        // SAFETY: callers pass indices and pointers inside the workspace's
+        // planes and run this only where its target features were detected.
+        unsafe {
+            let p = Planes::of(b);
+            let f = _mm512_set1_pd(factor);
+            let one = _mm512_set1_pd(1.0);
+            let y0 = _mm512_set1_pd(((band - 1) * R) as f64);
+            let mut yv = [_mm512_setzero_pd(); G];
+            let mut xv = [_mm512_setzero_pd(); G];
             for g in 0..G {
-                let up = align::<7>(&prev[g], if g == 0 { &above } else { &prev[g - 1] });
-                let mut c = load(&p, cur + g);
-                let px = _mm512_load_si512(p.pix.add((cur + g) * 8).cast());
-                let k1 = relax(&mut c, &up, px, xv[g], yv[g], f);
-                let k2 = relax(&mut c, &prev[g], px, xv[g], yv[g], f);
-                store(&p, cur + g, &c, k1 | k2);
-                next[g] = c;
-                xv[g] = _mm512_add_pd(xv[g], one);
+                yv[g] = _mm512_add_pd(y0, rows(g));
+                xv[g] = _mm512_sub_pd(_mm512_setzero_pd(), rows(g)); // slot k = 0
             }
-            prev = next;
+            // Slot k = −1 is all padding.
+            let mut prev = [load(&p, geo.vec(band, R - 2)); G];
+            for (g, pr) in prev.iter_mut().enumerate() {
+                *pr = load(&p, geo.vec(band, R - 2) + g);
+            }
+            for k in 0..geo.w + R - 1 {
+                let s = k + R - 1;
+                let cur = geo.vec(band, s);
+                // Row R−1 of the band above, column x = k.
+                let above = load(&p, geo.vec(band - 1, s + R - 1) + G - 1);
+                let mut next = prev;
+                for g in 0..G {
+                    let up = align::<7>(&prev[g], if g == 0 { &above } else { &prev[g - 1] });
+                    let mut c = load(&p, cur + g);
+                    let px = _mm512_load_si512(p.pix.add((cur + g) * 8).cast());
+                    let k1 = relax(&mut c, &up, px, xv[g], yv[g], f);
+                    let k2 = relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                    store(&p, cur + g, &c, k1 | k2);
+                    next[g] = c;
+                    xv[g] = _mm512_add_pd(xv[g], one);
+                }
+                prev = next;
+            }
         }
     }
 
     /// Backward pass over one band (bottom-right to top-left; down, then right).
     #[target_feature(enable = "avx512f,avx512bw")]
     unsafe fn backward(b: &mut Bands, geo: &Geo, band: usize, factor: f64) {
-        let p = Planes::of(b);
-        let f = _mm512_set1_pd(factor);
-        let one = _mm512_set1_pd(1.0);
-        let y0 = _mm512_set1_pd(((band - 1) * R) as f64);
-        let steps = geo.w + R - 1;
-        let k0 = _mm512_set1_pd((steps - 1) as f64);
-        let mut yv = [_mm512_setzero_pd(); G];
-        let mut xv = [_mm512_setzero_pd(); G];
-        for g in 0..G {
-            yv[g] = _mm512_add_pd(y0, rows(g));
-            xv[g] = _mm512_sub_pd(k0, rows(g));
-        }
-        // Slot k = steps is all padding.
-        let last = geo.vec(band, steps + R - 1);
-        let mut prev = [load(&p, last); G];
-        for (g, pr) in prev.iter_mut().enumerate() {
-            *pr = load(&p, last + g);
-        }
-        for k in (0..steps).rev() {
-            let s = k + R - 1;
-            let cur = geo.vec(band, s);
-            // Row 0 of the band below, column x = k − (R−1).
-            let below = load(&p, geo.vec(band + 1, s + 1 - R));
-            let mut next = prev;
+        // SAFETY: callers pass indices and pointers inside the workspace's
+        // planes and run this only where its target features were detected.
+        unsafe {
+            let p = Planes::of(b);
+            let f = _mm512_set1_pd(factor);
+            let one = _mm512_set1_pd(1.0);
+            let y0 = _mm512_set1_pd(((band - 1) * R) as f64);
+            let steps = geo.w + R - 1;
+            let k0 = _mm512_set1_pd((steps - 1) as f64);
+            let mut yv = [_mm512_setzero_pd(); G];
+            let mut xv = [_mm512_setzero_pd(); G];
             for g in 0..G {
-                let down = align::<1>(if g == G - 1 { &below } else { &prev[g + 1] }, &prev[g]);
-                let mut c = load(&p, cur + g);
-                let px = _mm512_load_si512(p.pix.add((cur + g) * 8).cast());
-                let k1 = relax(&mut c, &down, px, xv[g], yv[g], f);
-                let k2 = relax(&mut c, &prev[g], px, xv[g], yv[g], f);
-                store(&p, cur + g, &c, k1 | k2);
-                next[g] = c;
-                xv[g] = _mm512_sub_pd(xv[g], one);
+                yv[g] = _mm512_add_pd(y0, rows(g));
+                xv[g] = _mm512_sub_pd(k0, rows(g));
             }
-            prev = next;
+            // Slot k = steps is all padding.
+            let last = geo.vec(band, steps + R - 1);
+            let mut prev = [load(&p, last); G];
+            for (g, pr) in prev.iter_mut().enumerate() {
+                *pr = load(&p, last + g);
+            }
+            for k in (0..steps).rev() {
+                let s = k + R - 1;
+                let cur = geo.vec(band, s);
+                // Row 0 of the band below, column x = k − (R−1).
+                let below = load(&p, geo.vec(band + 1, s + 1 - R));
+                let mut next = prev;
+                for g in 0..G {
+                    let down = align::<1>(if g == G - 1 { &below } else { &prev[g + 1] }, &prev[g]);
+                    let mut c = load(&p, cur + g);
+                    let px = _mm512_load_si512(p.pix.add((cur + g) * 8).cast());
+                    let k1 = relax(&mut c, &down, px, xv[g], yv[g], f);
+                    let k2 = relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                    store(&p, cur + g, &c, k1 | k2);
+                    next[g] = c;
+                    xv[g] = _mm512_sub_pd(xv[g], one);
+                }
+                prev = next;
+            }
         }
     }
 }
@@ -1197,24 +1217,32 @@ mod wave2 {
     #[target_feature(enable = "avx2,fma")]
     #[inline]
     unsafe fn load(p: &Planes, v: usize) -> St {
-        St {
-            d: _mm256_load_pd(p.d.add(v * 4)),
-            sy: _mm256_load_pd(p.sy.add(v * 4)),
-            sx: _mm256_load_pd(p.sx.add(v * 4)),
-            aux: _mm256_load_pd(p.aux.add(v * 4)),
+        // SAFETY: callers pass indices and pointers inside the workspace's
+        // planes and run this only where its target features were detected.
+        unsafe {
+            St {
+                d: _mm256_load_pd(p.d.add(v * 4)),
+                sy: _mm256_load_pd(p.sy.add(v * 4)),
+                sx: _mm256_load_pd(p.sx.add(v * 4)),
+                aux: _mm256_load_pd(p.aux.add(v * 4)),
+            }
         }
     }
 
     #[target_feature(enable = "avx2,fma")]
     #[inline]
     unsafe fn store(p: &Planes, v: usize, c: &St) {
-        // Unconditional: skipping unchanged vectors on a movemask branch
-        // (mispredicted where many pixels still change) and `vmaskmovpd`
-        // both measured slower on Zen 3.
-        _mm256_store_pd(p.d.add(v * 4), c.d);
-        _mm256_store_pd(p.sy.add(v * 4), c.sy);
-        _mm256_store_pd(p.sx.add(v * 4), c.sx);
-        _mm256_store_pd(p.aux.add(v * 4), c.aux);
+        // SAFETY: callers pass indices and pointers inside the workspace's
+        // planes and run this only where its target features were detected.
+        unsafe {
+            // Unconditional: skipping unchanged vectors on a movemask branch
+            // (mispredicted where many pixels still change) and `vmaskmovpd`
+            // both measured slower on Zen 3.
+            _mm256_store_pd(p.d.add(v * 4), c.d);
+            _mm256_store_pd(p.sy.add(v * 4), c.sy);
+            _mm256_store_pd(p.sx.add(v * 4), c.sx);
+            _mm256_store_pd(p.aux.add(v * 4), c.aux);
+        }
     }
 
     /// `[b3, a0, a1, a2]`: the cells one row up of `a`'s rows, `b` being
@@ -1305,79 +1333,87 @@ mod wave2 {
     /// Forward pass over one band (top-left to bottom-right; up, then left).
     #[target_feature(enable = "avx2,fma")]
     unsafe fn forward(b: &mut Bands, geo: &Geo, band: usize, factor: f64) {
-        let p = Planes::of(b);
-        let f = _mm256_set1_pd(factor);
-        let one = _mm256_set1_pd(1.0);
-        let y0 = _mm256_set1_pd(((band - 1) * R) as f64);
-        let mut yv = [_mm256_setzero_pd(); G];
-        let mut xv = [_mm256_setzero_pd(); G];
-        for g in 0..G {
-            yv[g] = _mm256_add_pd(y0, rows(g));
-            xv[g] = _mm256_sub_pd(_mm256_setzero_pd(), rows(g)); // slot k = 0
-        }
-        // Slot k = −1 is all padding.
-        let mut prev = [load(&p, geo.vec(band, R - 2)); G];
-        for (g, pr) in prev.iter_mut().enumerate() {
-            *pr = load(&p, geo.vec(band, R - 2) + g);
-        }
-        for k in 0..geo.w + R - 1 {
-            let s = k + R - 1;
-            let cur = geo.vec(band, s);
-            // Row R−1 of the band above, column x = k.
-            let above = load(&p, geo.vec(band - 1, s + R - 1) + G - 1);
-            let mut next = prev;
+        // SAFETY: callers pass indices and pointers inside the workspace's
+        // planes and run this only where its target features were detected.
+        unsafe {
+            let p = Planes::of(b);
+            let f = _mm256_set1_pd(factor);
+            let one = _mm256_set1_pd(1.0);
+            let y0 = _mm256_set1_pd(((band - 1) * R) as f64);
+            let mut yv = [_mm256_setzero_pd(); G];
+            let mut xv = [_mm256_setzero_pd(); G];
             for g in 0..G {
-                let up = shift_up(&prev[g], if g == 0 { &above } else { &prev[g - 1] });
-                let mut c = load(&p, cur + g);
-                let px = _mm256_load_si256(p.pix.add(cur + g));
-                relax(&mut c, &up, px, xv[g], yv[g], f);
-                relax(&mut c, &prev[g], px, xv[g], yv[g], f);
-                store(&p, cur + g, &c);
-                next[g] = c;
-                xv[g] = _mm256_add_pd(xv[g], one);
+                yv[g] = _mm256_add_pd(y0, rows(g));
+                xv[g] = _mm256_sub_pd(_mm256_setzero_pd(), rows(g)); // slot k = 0
             }
-            prev = next;
+            // Slot k = −1 is all padding.
+            let mut prev = [load(&p, geo.vec(band, R - 2)); G];
+            for (g, pr) in prev.iter_mut().enumerate() {
+                *pr = load(&p, geo.vec(band, R - 2) + g);
+            }
+            for k in 0..geo.w + R - 1 {
+                let s = k + R - 1;
+                let cur = geo.vec(band, s);
+                // Row R−1 of the band above, column x = k.
+                let above = load(&p, geo.vec(band - 1, s + R - 1) + G - 1);
+                let mut next = prev;
+                for g in 0..G {
+                    let up = shift_up(&prev[g], if g == 0 { &above } else { &prev[g - 1] });
+                    let mut c = load(&p, cur + g);
+                    let px = _mm256_load_si256(p.pix.add(cur + g));
+                    relax(&mut c, &up, px, xv[g], yv[g], f);
+                    relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                    store(&p, cur + g, &c);
+                    next[g] = c;
+                    xv[g] = _mm256_add_pd(xv[g], one);
+                }
+                prev = next;
+            }
         }
     }
 
     /// Backward pass over one band (bottom-right to top-left; down, then right).
     #[target_feature(enable = "avx2,fma")]
     unsafe fn backward(b: &mut Bands, geo: &Geo, band: usize, factor: f64) {
-        let p = Planes::of(b);
-        let f = _mm256_set1_pd(factor);
-        let one = _mm256_set1_pd(1.0);
-        let y0 = _mm256_set1_pd(((band - 1) * R) as f64);
-        let steps = geo.w + R - 1;
-        let k0 = _mm256_set1_pd((steps - 1) as f64);
-        let mut yv = [_mm256_setzero_pd(); G];
-        let mut xv = [_mm256_setzero_pd(); G];
-        for g in 0..G {
-            yv[g] = _mm256_add_pd(y0, rows(g));
-            xv[g] = _mm256_sub_pd(k0, rows(g));
-        }
-        // Slot k = steps is all padding.
-        let last = geo.vec(band, steps + R - 1);
-        let mut prev = [load(&p, last); G];
-        for (g, pr) in prev.iter_mut().enumerate() {
-            *pr = load(&p, last + g);
-        }
-        for k in (0..steps).rev() {
-            let s = k + R - 1;
-            let cur = geo.vec(band, s);
-            // Row 0 of the band below, column x = k − (R−1).
-            let below = load(&p, geo.vec(band + 1, s + 1 - R));
-            let mut next = prev;
+        // SAFETY: callers pass indices and pointers inside the workspace's
+        // planes and run this only where its target features were detected.
+        unsafe {
+            let p = Planes::of(b);
+            let f = _mm256_set1_pd(factor);
+            let one = _mm256_set1_pd(1.0);
+            let y0 = _mm256_set1_pd(((band - 1) * R) as f64);
+            let steps = geo.w + R - 1;
+            let k0 = _mm256_set1_pd((steps - 1) as f64);
+            let mut yv = [_mm256_setzero_pd(); G];
+            let mut xv = [_mm256_setzero_pd(); G];
             for g in 0..G {
-                let down = shift_down(if g == G - 1 { &below } else { &prev[g + 1] }, &prev[g]);
-                let mut c = load(&p, cur + g);
-                let px = _mm256_load_si256(p.pix.add(cur + g));
-                relax(&mut c, &down, px, xv[g], yv[g], f);
-                relax(&mut c, &prev[g], px, xv[g], yv[g], f);
-                store(&p, cur + g, &c);
-                next[g] = c;
-                xv[g] = _mm256_sub_pd(xv[g], one);
+                yv[g] = _mm256_add_pd(y0, rows(g));
+                xv[g] = _mm256_sub_pd(k0, rows(g));
             }
-            prev = next;
+            // Slot k = steps is all padding.
+            let last = geo.vec(band, steps + R - 1);
+            let mut prev = [load(&p, last); G];
+            for (g, pr) in prev.iter_mut().enumerate() {
+                *pr = load(&p, last + g);
+            }
+            for k in (0..steps).rev() {
+                let s = k + R - 1;
+                let cur = geo.vec(band, s);
+                // Row 0 of the band below, column x = k − (R−1).
+                let below = load(&p, geo.vec(band + 1, s + 1 - R));
+                let mut next = prev;
+                for g in 0..G {
+                    let down = shift_down(if g == G - 1 { &below } else { &prev[g + 1] }, &prev[g]);
+                    let mut c = load(&p, cur + g);
+                    let px = _mm256_load_si256(p.pix.add(cur + g));
+                    relax(&mut c, &down, px, xv[g], yv[g], f);
+                    relax(&mut c, &prev[g], px, xv[g], yv[g], f);
+                    store(&p, cur + g, &c);
+                    next[g] = c;
+                    xv[g] = _mm256_sub_pd(xv[g], one);
+                }
+                prev = next;
+            }
         }
     }
 }
