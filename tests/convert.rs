@@ -23,15 +23,6 @@ fn load(p: &Path) -> std::collections::HashMap<String, Tensor> {
     candle_core::safetensors::load(p, &Device::Cpu).unwrap()
 }
 
-fn values(t: &Tensor) -> Vec<f32> {
-    t.to_dtype(DType::F32)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
-
 #[test]
 fn converts_all_three_fixtures_with_identical_tensors() {
     let dir = common::tmpdir("convert-three");
@@ -52,8 +43,8 @@ fn converts_all_three_fixtures_with_identical_tensors() {
         assert_eq!(ta.dtype(), DType::F32);
         assert_eq!(tb.dims(), ta.dims(), "{name}");
         assert_eq!(tc.dims(), ta.dims(), "{name}");
-        let (va, vb, vc) = (values(ta), values(tb), values(tc));
-        let vr = values(&ta.to_dtype(DType::F16).unwrap());
+        let (va, vb, vc) = (common::f32s(ta), common::f32s(tb), common::f32s(tc));
+        let vr = common::f32s(&ta.to_dtype(DType::F16).unwrap());
         // zip and legacy: bit-identical.
         assert!(
             va.iter().zip(&vb).all(|(x, y)| x.to_bits() == y.to_bits()),
@@ -461,8 +452,11 @@ fn corpus_nonfinite_converts_when_allowed() {
     };
     convert(&corpus("nonfinite.zip.pth"), &out, &o).unwrap();
     let t = load(&out);
-    assert!(values(&t["backbone.layer1.0.conv1.weight"])[0].is_nan());
-    assert_eq!(values(&t["bbox_head.atss_cls.bias"])[1], f32::INFINITY);
+    assert!(common::f32s(&t["backbone.layer1.0.conv1.weight"])[0].is_nan());
+    assert_eq!(
+        common::f32s(&t["bbox_head.atss_cls.bias"])[1],
+        f32::INFINITY
+    );
 }
 
 #[test]
@@ -485,7 +479,7 @@ fn corpus_valid_tiny_zip_and_legacy() {
     let (ta, tb) = (load(&a), load(&b));
     assert_eq!(ta.len(), 151);
     for (k, v) in &ta {
-        assert_eq!(values(v), values(&tb[k]), "{k}");
+        assert_eq!(common::f32s(v), common::f32s(&tb[k]), "{k}");
     }
 }
 

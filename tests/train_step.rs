@@ -66,15 +66,6 @@ fn r(name: &str) -> &'static Tensor {
         .unwrap_or_else(|| panic!("reference lacks `{name}`"))
 }
 
-fn f32s(t: &Tensor) -> Vec<f32> {
-    t.to_dtype(DType::F32)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
-
 fn i64s(t: &Tensor) -> Vec<i64> {
     t.to_dtype(DType::I64)
         .unwrap()
@@ -97,7 +88,7 @@ fn img_shape() -> (usize, usize) {
 }
 
 fn boxes_and_labels() -> (Vec<[f32; 4]>, Vec<usize>) {
-    let b = f32s(r("gt_bboxes"));
+    let b = common::f32s(r("gt_bboxes"));
     let boxes = b.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
     let labels = i64s(r("gt_labels"))
         .into_iter()
@@ -136,8 +127,8 @@ fn official_step_losses_gradients_and_adamw() {
     let x = r("input");
     let out = net.forward(x, true).expect("forward");
     for (l, cls) in out.cls.iter().enumerate() {
-        let want = f32s(r(&format!("head.cls.{l}")));
-        let got = f32s(cls);
+        let want = common::f32s(r(&format!("head.cls.{l}")));
+        let got = common::f32s(cls);
         let d = got
             .iter()
             .zip(&want)
@@ -149,7 +140,7 @@ fn official_step_losses_gradients_and_adamw() {
     let (h, w) = img_shape();
     let grid = Grid::new(h, w, &net.config().head.strides).unwrap();
     let gt = i64s(r("points_to_gt_index"));
-    let weight = f32s(r("points_weight"));
+    let weight = common::f32s(r("points_weight"));
     assert_eq!(gt.len(), grid.len());
     let a = Assignment {
         gt,
@@ -202,12 +193,12 @@ fn official_step_losses_gradients_and_adamw() {
     let mut head_grads: Vec<(Tensor, Tensor)> = Vec::new();
     for (kind, vars) in [("cls", &vc), ("reg", &vr), ("iou", &vi)] {
         let wants: Vec<Vec<f32>> = (0..vars.len())
-            .map(|l| f32s(r(&format!("grad.{kind}.{l}"))))
+            .map(|l| common::f32s(r(&format!("grad.{kind}.{l}"))))
             .collect();
         let scale = wants.iter().map(|v| max_abs(v)).fold(0f32, f32::max);
         for (l, v) in vars.iter().enumerate() {
             let gv = g.get(v.as_tensor()).expect("head gradient").clone();
-            let got = f32s(&gv);
+            let got = common::f32s(&gv);
             let d = got
                 .iter()
                 .zip(&wants[l])
@@ -238,7 +229,7 @@ fn official_step_losses_gradients_and_adamw() {
     let mut grads: Vec<Vec<f32>> = trainable
         .iter()
         .map(|(n, v)| match pg.get(v.as_tensor()) {
-            Some(t) => f32s(t),
+            Some(t) => common::f32s(t),
             None => panic!("no gradient for trainable `{n}`"),
         })
         .collect();
@@ -323,7 +314,7 @@ fn official_step_losses_gradients_and_adamw() {
     let mut well = vec![false; trainable.len()];
     for n in &picked {
         let i = index[n.as_str()];
-        let want = f32s(r(&format!("grad_clipped.{n}")));
+        let want = common::f32s(r(&format!("grad_clipped.{n}")));
         let got = &grads[i];
         let m = max_abs(&want);
         let d = got
@@ -382,16 +373,19 @@ fn official_step_losses_gradients_and_adamw() {
         eps: ad["eps"].as_f64().unwrap(),
         weight_decay: ad["weight_decay"].as_f64().unwrap(),
     };
-    let mut params: Vec<Vec<f32>> = trainable.iter().map(|(_, v)| f32s(v.as_tensor())).collect();
+    let mut params: Vec<Vec<f32>> = trainable
+        .iter()
+        .map(|(_, v)| common::f32s(v.as_tensor()))
+        .collect();
     for n in &picked {
-        let want = f32s(r(&format!("param.{n}")));
+        let want = common::f32s(r(&format!("param.{n}")));
         assert_eq!(params[index[n.as_str()]], want, "initial value of {n}");
     }
     // (a) The optimiser alone: the official clipped gradients of the picked
     // tensors through our AdamW (elementwise, so a subset steps the same).
     let gofficial: Vec<Vec<f32>> = picked
         .iter()
-        .map(|n| f32s(r(&format!("grad_clipped.{n}"))))
+        .map(|n| common::f32s(r(&format!("grad_clipped.{n}"))))
         .collect();
     let mut sub: Vec<Vec<f32>> = picked
         .iter()
@@ -405,7 +399,7 @@ fn official_step_losses_gradients_and_adamw() {
         opt.step(&mut pr, &gr, lr).unwrap();
     }
     let check_step = |n: &str, got: &[f32], gref: &[f32]| {
-        let want = f32s(r(&format!("after_step.{n}")));
+        let want = common::f32s(r(&format!("after_step.{n}")));
         let gmax = max_abs(gref);
         let m = max_abs(&want);
         for (k, (a, b)) in got.iter().zip(&want).enumerate() {
@@ -435,9 +429,13 @@ fn official_step_losses_gradients_and_adamw() {
     for n in &picked {
         let i = index[n.as_str()];
         if well[i] {
-            check_step(n, &params[i], &f32s(r(&format!("grad_clipped.{n}"))));
+            check_step(
+                n,
+                &params[i],
+                &common::f32s(r(&format!("grad_clipped.{n}"))),
+            );
         } else {
-            let want = f32s(r(&format!("after_step.{n}")));
+            let want = common::f32s(r(&format!("after_step.{n}")));
             let d = params[i]
                 .iter()
                 .zip(&want)
@@ -465,20 +463,7 @@ fn own_pipeline_and_sampler_match_the_official_sets() {
     let img = candle_radet::preprocess::load_image(c.dir.join(c.json["image"].as_str().unwrap()))
         .unwrap();
     let rgb = candle_radet::preprocess::to_rgb8(&img);
-    let boxes_o: Vec<[f32; 4]> = c.json["boxes_original"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|b| {
-            let v: Vec<f32> = b
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|x| x.as_f64().unwrap() as f32)
-                .collect();
-            [v[0], v[1], v[2], v[3]]
-        })
-        .collect();
+    let boxes_o: Vec<[f32; 4]> = common::json_boxes(&c.json["boxes_original"]);
     let masks: Vec<image::GrayImage> = c.json["masks"]
         .as_array()
         .unwrap()
@@ -504,7 +489,7 @@ fn own_pipeline_and_sampler_match_the_official_sets() {
     assert_eq!(r("input").dims(), [1, 3, ph, pw]);
     let cfg = candle_radet::TestConfig::default();
     let chw = normalize_pad(&res.image, cfg.mean, cfg.std, ph, pw).unwrap();
-    let want = f32s(r("input"));
+    let want = common::f32s(r("input"));
     let d = chw
         .iter()
         .zip(&want)
@@ -546,7 +531,7 @@ fn own_pipeline_and_sampler_match_the_official_sets() {
     let acfg = AssignConfig::default();
     let grid = Grid::new(h, w, &acfg.strides).unwrap();
     let gt_ref = i64s(r("points_to_gt_index"));
-    let w_ref = f32s(r("points_weight"));
+    let w_ref = common::f32s(r("points_weight"));
     let refs: Vec<&[u8]> = ours.iter().map(|m| m.as_raw().as_slice()).collect();
     for seed in [0u64, 1, 7, 123] {
         let a = mask_sampling(&grid, &boxes, &refs, h, w, &acfg, &mut Rng::new(seed)).unwrap();

@@ -18,20 +18,7 @@ fn fixture() -> Fixture {
     let dir = common::fixtures().join("ops");
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("ops_reference.json")).unwrap()).unwrap();
-    let boxes = json["boxes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|b| {
-            let v: Vec<f32> = b
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|x| x.as_f64().unwrap() as f32)
-                .collect();
-            [v[0], v[1], v[2], v[3]]
-        })
-        .collect();
+    let boxes = common::json_boxes(&json["boxes"]);
     let image = image::open(dir.join("image.png")).unwrap().to_rgb8();
     let tensors = std::fs::read(dir.join("ops_reference.safetensors")).unwrap();
     Fixture {

@@ -71,3 +71,27 @@ pub fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
     let f = |t: &candle_core::Tensor| t.to_dtype(candle_core::DType::F32).expect("to f32");
     max_abs(&(f(a) - f(b)).expect("a - b"))
 }
+
+/// All values of a tensor as f32.
+pub fn f32s(t: &candle_core::Tensor) -> Vec<f32> {
+    t.to_dtype(candle_core::DType::F32)
+        .and_then(|t| t.flatten_all()?.to_vec1())
+        .expect("tensor values")
+}
+
+/// A JSON list of `[x1, y1, x2, y2]` boxes.
+pub fn json_boxes(v: &serde_json::Value) -> Vec<[f32; 4]> {
+    v.as_array()
+        .expect("a list of boxes")
+        .iter()
+        .map(|b| {
+            let v: Vec<f32> = b
+                .as_array()
+                .expect("a box")
+                .iter()
+                .map(|x| x.as_f64().expect("a number") as f32)
+                .collect();
+            [v[0], v[1], v[2], v[3]]
+        })
+        .collect()
+}
