@@ -26,7 +26,9 @@
 //! - `check` (the first-use check of the ISA paths), `packed` (packing and
 //!   per-image dispatch), `conv` (the custom ops), `sum`
 //!   ([`PackedConvSum`]), `plan` (how a model's layers are scheduled);
-//! - `norm`, `pool`, `resize`: the other layers' kernels.
+//! - `norm`, `pool`, `resize`: the other layers' kernels;
+//! - `train_conv`: the training network's convolution and its backward
+//!   ([`conv2d_train`]).
 
 mod cpu;
 mod levels;
@@ -53,6 +55,7 @@ pub mod plan;
 mod norm;
 mod pool;
 mod resize;
+mod train_conv;
 
 /// Runs `f` on a thread of rayon's global pool (directly if already on one).
 ///
@@ -84,6 +87,7 @@ pub use packed::PackedConv;
 pub use pool::{max_pool2d, max_pool2d_candle};
 pub use resize::{upsample_nearest, upsample_nearest_candle};
 pub use sum::PackedConvSum;
+pub use train_conv::conv2d_train;
 
 /// Whether this CPU can run the AMX kernel (whatever the options say).
 pub fn amx_supported() -> bool {

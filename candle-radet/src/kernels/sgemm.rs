@@ -33,6 +33,30 @@ pub(crate) unsafe fn sgemm(
     b: *const f32,
     ldb: usize,
 ) {
+    // SAFETY: the same contract.
+    unsafe { sgemm_strided(m, n, k, dst, ldd, accumulate, a, a_rs, a_cs, b, ldb, 1) }
+}
+
+/// [`sgemm`] with `b` at strides `(b_rs, b_cs)` (a transposed `b` has a
+/// column stride other than 1), the same blocking over `k`.
+///
+/// # Safety
+/// The pointers must cover the described matrices.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn sgemm_strided(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    ldd: usize,
+    accumulate: bool,
+    a: *const f32,
+    a_rs: usize,
+    a_cs: usize,
+    b: *const f32,
+    b_rs: usize,
+    b_cs: usize,
+) {
     // SAFETY: the caller upholds this function's `# Safety` contract,
     // which is what every pointer access and intrinsic below relies on.
     unsafe {
@@ -65,9 +89,9 @@ pub(crate) unsafe fn sgemm(
                 a.add(k0 * a_cs),
                 a_cs as isize,
                 a_rs as isize,
-                b.add(k0 * ldb),
-                1,
-                ldb as isize,
+                b.add(k0 * b_rs),
+                b_cs as isize,
+                b_rs as isize,
                 if acc { 1.0 } else { 0.0 },
                 1.0,
                 false,

@@ -564,10 +564,8 @@ fn normal(rng: &mut Rng, n: usize, std: f64) -> Vec<f32> {
         .collect()
 }
 
-/// A convolution (square kernel) plus optional bias, on candle's conv2d.
-/// Strided ones read the input zero-padded and cropped to the extent the
-/// output uses, so candle's backward (one output padding for both axes)
-/// gets each axis right.
+/// A convolution (square kernel) plus optional bias: the im2col-GEMM op
+/// with its own backward for f32 ([`crate::kernels::conv2d_train`]).
 pub fn conv(
     x: &Tensor,
     w: &Tensor,
@@ -575,27 +573,7 @@ pub fn conv(
     stride: usize,
     pad: usize,
 ) -> candle_core::Result<Tensor> {
-    let y = if stride == 1 {
-        x.conv2d(w, pad, 1, 1, 1)?
-    } else {
-        let (_, _, h, wd) = x.dims4()?;
-        let k = w.dim(2)?;
-        let xp = if pad > 0 {
-            x.pad_with_zeros(2, pad, pad)?.pad_with_zeros(3, pad, pad)?
-        } else {
-            x.clone()
-        };
-        if h + 2 * pad < k || wd + 2 * pad < k {
-            candle_core::bail!("conv: {h}x{wd} input smaller than the {k}x{k} kernel");
-        }
-        let oh = (h + 2 * pad - k) / stride + 1;
-        let ow = (wd + 2 * pad - k) / stride + 1;
-        let xp = xp
-            .narrow(2, 0, (oh - 1) * stride + k)?
-            .narrow(3, 0, (ow - 1) * stride + k)?
-            .contiguous()?;
-        xp.conv2d(w, 0, stride, 1, 1)?
-    };
+    let y = crate::kernels::conv2d_train(x, w, stride, pad)?;
     match bias {
         Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
         None => Ok(y),

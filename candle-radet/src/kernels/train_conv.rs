@@ -1,0 +1,635 @@
+//! The convolution of the training network: forward, input gradient and
+//! weight gradient, each as im2col GEMMs on the blocked [`sgemm`], in one
+//! candle op whose backward candle's autograd calls ([`conv2d_train`]).
+//!
+//! Candle's own conv backward runs the input gradient as a direct
+//! transposed convolution and the weight gradient as a convolution whose
+//! kernel is the whole output; here the three products are
+//! `Y = W·cols(X)`, `dcols = Wᵀ·dY` (scattered back by col2im) and
+//! `dW = Σₙ dYₙ·cols(Xₙ)ᵀ`. The columns are rebuilt in the backward pass
+//! instead of kept, so a layer holds only its input, as with candle's op.
+//!
+//! Work splits into items of whole images and row bands (forward) or
+//! channel blocks (backward), and each element's sum runs in an order fixed
+//! by the shapes alone (`sgemm` blocks `k` the same way whatever the item
+//! size; the weight gradient sums per-image parts in image order), so the
+//! bits do not depend on the number of threads.
+
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::ptr::SendPtr;
+use super::sgemm::{sgemm, sgemm_strided};
+
+/// The geometry of one square-kernel convolution over a batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Geom {
+    n: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    o: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    ho: usize,
+    wo: usize,
+}
+
+impl Geom {
+    fn new(
+        (n, c, h, w): (usize, usize, usize, usize),
+        o: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> candle_core::Result<Self> {
+        if stride == 0 || k == 0 {
+            candle_core::bail!("conv2d_train: stride and kernel size must be positive");
+        }
+        if h + 2 * pad < k || w + 2 * pad < k {
+            candle_core::bail!("conv2d_train: {h}x{w} input smaller than the {k}x{k} kernel");
+        }
+        Ok(Self {
+            n,
+            c,
+            h,
+            w,
+            o,
+            k,
+            stride,
+            pad,
+            ho: (h + 2 * pad - k) / stride + 1,
+            wo: (w + 2 * pad - k) / stride + 1,
+        })
+    }
+
+    fn kk(&self) -> usize {
+        self.k * self.k
+    }
+
+    /// Rows of the column matrix (the GEMMs' reduction over the input).
+    fn kdim(&self) -> usize {
+        self.c * self.kk()
+    }
+
+    /// Output pixels per image.
+    fn l(&self) -> usize {
+        self.ho * self.wo
+    }
+
+    /// A 1x1 stride-1 conv: the input is its own column matrix.
+    fn pointwise(&self) -> bool {
+        self.k == 1 && self.stride == 1 && self.pad == 0
+    }
+
+    /// Items per image so that a batch gives every thread about two.
+    fn split(&self, limit: usize) -> usize {
+        (2 * rayon::current_num_threads())
+            .div_ceil(self.n.max(1))
+            .clamp(1, limit.max(1))
+    }
+}
+
+/// Input coordinate of output coordinate `o` at kernel offset `kx`, if inside.
+#[inline]
+fn src(o: usize, kx: usize, g: &Geom, size: usize) -> Option<usize> {
+    let i = (o * g.stride + kx) as isize - g.pad as isize;
+    (i >= 0 && (i as usize) < size).then_some(i as usize)
+}
+
+/// Output columns `[lo, hi)` of a row whose input row is `row` (kernel
+/// offset `kx`), where the input is inside; the rest reads zero.
+#[inline]
+fn valid_cols(g: &Geom, kx: usize) -> (usize, usize) {
+    // ox·s + kx − pad ∈ [0, w)
+    let lo = g.pad.saturating_sub(kx).div_ceil(g.stride).min(g.wo);
+    let hi = if g.w + g.pad > kx {
+        (g.w + g.pad - kx).div_ceil(g.stride).min(g.wo)
+    } else {
+        0
+    };
+    (lo, hi.max(lo))
+}
+
+/// The column matrix of channels `c0..c1` of one image `x` (`[C, H, W]`)
+/// for output rows `oy0..oy1`: row `(c−c0)·k² + ky·k + kx`, column
+/// `(oy−oy0)·Wo + ox`.
+fn im2col(
+    x: &[f32],
+    g: &Geom,
+    (c0, c1): (usize, usize),
+    (oy0, oy1): (usize, usize),
+    out: &mut [f32],
+) {
+    let cols = (oy1 - oy0) * g.wo;
+    debug_assert_eq!(out.len(), (c1 - c0) * g.kk() * cols);
+    let mut rows = out.chunks_exact_mut(cols.max(1));
+    for c in c0..c1 {
+        let plane = &x[c * g.h * g.w..(c + 1) * g.h * g.w];
+        for ky in 0..g.k {
+            for kx in 0..g.k {
+                let row = rows.next().expect("sized rows");
+                let (lo, hi) = valid_cols(g, kx);
+                for (oy, dst) in (oy0..oy1).zip(row.chunks_exact_mut(g.wo)) {
+                    let Some(iy) = src(oy, ky, g, g.h) else {
+                        dst.fill(0.0);
+                        continue;
+                    };
+                    let line = &plane[iy * g.w..(iy + 1) * g.w];
+                    dst[..lo].fill(0.0);
+                    dst[hi..].fill(0.0);
+                    if g.stride == 1 {
+                        let s0 = lo + kx - g.pad;
+                        dst[lo..hi].copy_from_slice(&line[s0..s0 + (hi - lo)]);
+                    } else {
+                        for (ox, d) in (lo..hi).zip(&mut dst[lo..hi]) {
+                            *d = line[ox * g.stride + kx - g.pad];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Adds the column matrix `cols` of channels `c0..c1` (all output rows)
+/// back onto those channels of one image's input gradient `dx`
+/// (`[c1−c0, H, W]`, zeroed here first), in a fixed order.
+fn col2im(cols: &[f32], g: &Geom, (c0, c1): (usize, usize), dx: &mut [f32]) {
+    dx.fill(0.0);
+    let l = g.l();
+    let mut rows = cols.chunks_exact(l.max(1));
+    for c in 0..c1 - c0 {
+        let plane = &mut dx[c * g.h * g.w..(c + 1) * g.h * g.w];
+        for ky in 0..g.k {
+            for kx in 0..g.k {
+                let row = rows.next().expect("sized rows");
+                let (lo, hi) = valid_cols(g, kx);
+                for (oy, s) in row.chunks_exact(g.wo).enumerate() {
+                    let Some(iy) = src(oy, ky, g, g.h) else {
+                        continue;
+                    };
+                    let line = &mut plane[iy * g.w..(iy + 1) * g.w];
+                    if g.stride == 1 {
+                        let s0 = lo + kx - g.pad;
+                        for (d, &v) in line[s0..s0 + (hi - lo)].iter_mut().zip(&s[lo..hi]) {
+                            *d += v;
+                        }
+                    } else {
+                        for ox in lo..hi {
+                            line[ox * g.stride + kx - g.pad] += s[ox];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Start and end of part `i` of `parts` over `0..len`.
+fn part(i: usize, parts: usize, len: usize) -> (usize, usize) {
+    (i * len / parts, (i + 1) * len / parts)
+}
+
+/// `Y[n] = W · cols(X[n])`, `[N, O, Ho·Wo]`.
+fn forward(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
+    let (l, kd) = (g.l(), g.kdim());
+    let bands = g.split(g.ho);
+    let mut y = vec![0f32; g.n * g.o * l];
+    let yp = SendPtr(y.as_mut_ptr());
+    (0..g.n * bands).into_par_iter().for_each(|item| {
+        let (img, band) = (item / bands, item % bands);
+        let (oy0, oy1) = part(band, bands, g.ho);
+        if oy0 == oy1 {
+            return;
+        }
+        let xi = &x[img * g.c * g.h * g.w..(img + 1) * g.c * g.h * g.w];
+        let cols_n = (oy1 - oy0) * g.wo;
+        let mut buf = Vec::new();
+        let (b, ldb) = if g.pointwise() {
+            (xi[oy0 * g.wo..].as_ptr(), l)
+        } else {
+            buf.resize(kd * cols_n, 0.0);
+            im2col(xi, g, (0, g.c), (oy0, oy1), &mut buf);
+            (buf.as_ptr(), cols_n)
+        };
+        // SAFETY: item (img, band) writes only columns oy0·Wo..oy1·Wo of
+        // image img's rows of `y`, which no other item writes; `w` is
+        // [O, K] and `b` covers K rows of `ldb` from `cols_n` columns.
+        unsafe {
+            let dst = yp.get().add(img * g.o * l + oy0 * g.wo);
+            sgemm(g.o, cols_n, kd, dst, l, false, w.as_ptr(), kd, 1, b, ldb);
+        }
+    });
+    y
+}
+
+/// `dX[n] = col2im(Wᵀ · dY[n])`, `[N, C, H, W]`.
+fn grad_input(dy: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
+    let (l, kd, kk) = (g.l(), g.kdim(), g.kk());
+    let blocks = g.split(g.c);
+    let plane = g.h * g.w;
+    let mut dx = vec![0f32; g.n * g.c * plane];
+    let dxp = SendPtr(dx.as_mut_ptr());
+    (0..g.n * blocks).into_par_iter().for_each(|item| {
+        let (img, blk) = (item / blocks, item % blocks);
+        let (c0, c1) = part(blk, blocks, g.c);
+        if c0 == c1 {
+            return;
+        }
+        let dyi = &dy[img * g.o * l..(img + 1) * g.o * l];
+        // SAFETY: item (img, blk) owns channels c0..c1 of image img.
+        let out = unsafe {
+            std::slice::from_raw_parts_mut(
+                dxp.get().add((img * g.c + c0) * plane),
+                (c1 - c0) * plane,
+            )
+        };
+        let m = (c1 - c0) * kk;
+        // Wᵀ rows c0·k²..c1·k²: element (r, o) at w[o·K + r].
+        let a = w[c0 * kk..].as_ptr();
+        if g.pointwise() {
+            // SAFETY: `out` is [m, L]; `a` is read at strides (1, K) for
+            // m rows and O columns, `dyi` is [O, L].
+            unsafe {
+                sgemm(
+                    m,
+                    l,
+                    g.o,
+                    out.as_mut_ptr(),
+                    l,
+                    false,
+                    a,
+                    1,
+                    kd,
+                    dyi.as_ptr(),
+                    l,
+                )
+            };
+        } else {
+            let mut cols = vec![0f32; m * l];
+            // SAFETY: as above, into the [m, L] `cols`.
+            unsafe {
+                sgemm(
+                    m,
+                    l,
+                    g.o,
+                    cols.as_mut_ptr(),
+                    l,
+                    false,
+                    a,
+                    1,
+                    kd,
+                    dyi.as_ptr(),
+                    l,
+                )
+            };
+            col2im(&cols, g, (c0, c1), out);
+        }
+    });
+    dx
+}
+
+/// `dW = Σₙ dY[n] · cols(X[n])ᵀ`, `[O, K]`, the images summed in order.
+fn grad_weight(x: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
+    let (l, kd, kk) = (g.l(), g.kdim(), g.kk());
+    let blocks = g.split(g.c);
+    let mut parts = vec![0f32; g.n * g.o * kd];
+    let pp = SendPtr(parts.as_mut_ptr());
+    (0..g.n * blocks).into_par_iter().for_each(|item| {
+        let (img, blk) = (item / blocks, item % blocks);
+        let (c0, c1) = part(blk, blocks, g.c);
+        if c0 == c1 {
+            return;
+        }
+        let xi = &x[img * g.c * g.h * g.w..(img + 1) * g.c * g.h * g.w];
+        let dyi = &dy[img * g.o * l..(img + 1) * g.o * l];
+        let cols_m = (c1 - c0) * kk;
+        let mut buf = Vec::new();
+        let b = if g.pointwise() {
+            xi[c0 * l..].as_ptr()
+        } else {
+            buf.resize(cols_m * l, 0.0);
+            im2col(xi, g, (c0, c1), (0, g.ho), &mut buf);
+            buf.as_ptr()
+        };
+        // SAFETY: item (img, blk) writes columns c0·k²..c1·k² of image
+        // img's part, which no other item writes; `b` is cols [cols_m, L]
+        // read transposed at strides (1, L).
+        unsafe {
+            let dst = pp.get().add(img * g.o * kd + c0 * kk);
+            sgemm_strided(g.o, cols_m, l, dst, kd, false, dyi.as_ptr(), l, 1, b, 1, l);
+        }
+    });
+    let per = g.o * kd;
+    let mut dw = parts[..per].to_vec();
+    dw.par_chunks_mut(4096).enumerate().for_each(|(i, chunk)| {
+        let at = i * 4096;
+        for img in 1..g.n {
+            let p = &parts[img * per + at..img * per + at + chunk.len()];
+            for (d, &v) in chunk.iter_mut().zip(p) {
+                *d += v;
+            }
+        }
+    });
+    dw
+}
+
+fn f32s<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!("conv2d_train: the {what} must be f32");
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("conv2d_train: the {what} must be contiguous"),
+    }
+}
+
+/// The forward op: `(x [N,C,H,W], w [O,C,k,k]) → y [N,O,Ho,Wo]`.
+struct ConvTrain {
+    stride: usize,
+    pad: usize,
+}
+
+impl ConvTrain {
+    fn geom(&self, x: &Shape, w: &Shape) -> candle_core::Result<Geom> {
+        let (o, c, k, k2) = w.dims4()?;
+        let xd = x.dims4()?;
+        if k != k2 || c != xd.1 {
+            candle_core::bail!("conv2d_train: weight {w:?} does not fit input {x:?}");
+        }
+        Geom::new(xd, o, k, self.stride, self.pad)
+    }
+}
+
+impl CustomOp2 for ConvTrain {
+    fn name(&self) -> &'static str {
+        "radet-train-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let g = self.geom(l1.shape(), l2.shape())?;
+        let y = forward(f32s(s1, l1, "input")?, f32s(s2, l2, "weight")?, &g);
+        Ok((CpuStorage::F32(y), Shape::from((g.n, g.o, g.ho, g.wo))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        dy: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let dy = dy.contiguous()?;
+        let dx = if x.track_op() {
+            Some(dy.apply_op2_no_bwd(
+                w,
+                &GradInput {
+                    fwd: self,
+                    x: x.shape().clone(),
+                },
+            )?)
+        } else {
+            None
+        };
+        let dw = if w.track_op() {
+            Some(x.apply_op2_no_bwd(
+                &dy,
+                &GradWeight {
+                    fwd: self,
+                    w: w.shape().clone(),
+                },
+            )?)
+        } else {
+            None
+        };
+        Ok((dx, dw))
+    }
+}
+
+/// `(dy, w) → dx`.
+struct GradInput<'a> {
+    fwd: &'a ConvTrain,
+    x: Shape,
+}
+
+impl CustomOp2 for GradInput<'_> {
+    fn name(&self) -> &'static str {
+        "radet-train-conv2d-grad-input"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let g = self.fwd.geom(&self.x, l2.shape())?;
+        if l1.shape().dims4()? != (g.n, g.o, g.ho, g.wo) {
+            candle_core::bail!(
+                "conv2d_train: output gradient {:?} for input {:?}",
+                l1.shape(),
+                self.x
+            );
+        }
+        let dx = grad_input(
+            f32s(s1, l1, "output gradient")?,
+            f32s(s2, l2, "weight")?,
+            &g,
+        );
+        Ok((CpuStorage::F32(dx), self.x.clone()))
+    }
+}
+
+/// `(x, dy) → dw`.
+struct GradWeight<'a> {
+    fwd: &'a ConvTrain,
+    w: Shape,
+}
+
+impl CustomOp2 for GradWeight<'_> {
+    fn name(&self) -> &'static str {
+        "radet-train-conv2d-grad-weight"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let g = self.fwd.geom(l1.shape(), &self.w)?;
+        if l2.shape().dims4()? != (g.n, g.o, g.ho, g.wo) {
+            candle_core::bail!(
+                "conv2d_train: output gradient {:?} for input {:?}",
+                l2.shape(),
+                l1.shape()
+            );
+        }
+        let dw = grad_weight(f32s(s1, l1, "input")?, f32s(s2, l2, "output gradient")?, &g);
+        Ok((CpuStorage::F32(dw), self.w.clone()))
+    }
+}
+
+/// A square-kernel convolution without bias for training, `x [N,C,H,W]`,
+/// `w [O,C,k,k]`, with a backward of im2col GEMMs. f32 CPU tensors run
+/// the GEMM op; others (f64 for gradient checks, other devices) candle's
+/// `conv2d` on an input padded and cropped to the extent the output uses,
+/// so that its backward (one output padding for both axes) gets each axis
+/// right.
+///
+/// ```
+/// use candle_core::{Device, Tensor, Var};
+/// let x = Var::new(&[[[[1f32, 2.], [3., 4.]]]], &Device::Cpu)?;
+/// let w = Tensor::new(&[[[[2f32]]]], &Device::Cpu)?;
+/// let y = candle_radet::kernels::conv2d_train(x.as_tensor(), &w, 1, 0)?;
+/// assert_eq!(y.flatten_all()?.to_vec1::<f32>()?, [2., 4., 6., 8.]);
+/// let g = y.sum_all()?.backward()?;
+/// assert_eq!(g.get(x.as_tensor()).unwrap().flatten_all()?.to_vec1::<f32>()?, [2.; 4]);
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+pub fn conv2d_train(
+    x: &Tensor,
+    w: &Tensor,
+    stride: usize,
+    pad: usize,
+) -> candle_core::Result<Tensor> {
+    if x.dtype() == DType::F32 && w.dtype() == DType::F32 && x.device().is_cpu() {
+        return x
+            .contiguous()?
+            .apply_op2(&w.contiguous()?, ConvTrain { stride, pad });
+    }
+    if stride == 1 {
+        return x.conv2d(w, pad, 1, 1, 1);
+    }
+    let (o, _, k, _) = w.dims4()?;
+    let g = Geom::new(x.dims4()?, o, k, stride, pad)?;
+    let xp = if pad > 0 {
+        x.pad_with_zeros(2, pad, pad)?.pad_with_zeros(3, pad, pad)?
+    } else {
+        x.clone()
+    };
+    xp.narrow(2, 0, (g.ho - 1) * stride + k)?
+        .narrow(3, 0, (g.wo - 1) * stride + k)?
+        .contiguous()?
+        .conv2d(w, 0, stride, 1, 1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn rand(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = crate::train::splitmix64(s);
+                (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+            })
+            .collect()
+    }
+
+    /// Forward, input and weight gradients against candle's conv2d in f64
+    /// (the fallback path).
+    fn check(n: usize, c: usize, h: usize, w: usize, o: usize, k: usize, s: usize, p: usize) {
+        let dev = Device::Cpu;
+        let xv = rand(n * c * h * w, 1 + h as u64);
+        let wv = rand(o * c * k * k, 7 + k as u64);
+        let x = Var::from_vec(xv.clone(), (n, c, h, w), &dev).unwrap();
+        let wt = Var::from_vec(wv.clone(), (o, c, k, k), &dev).unwrap();
+        let y = conv2d_train(x.as_tensor(), wt.as_tensor(), s, p).unwrap();
+        let (_, _, ho, wo) = y.dims4().unwrap();
+        let r = Tensor::from_vec(rand(n * o * ho * wo, 99), (n, o, ho, wo), &dev).unwrap();
+        let gr = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+
+        let x64 =
+            Var::from_vec(xv.iter().map(|&v| v as f64).collect(), (n, c, h, w), &dev).unwrap();
+        let w64 =
+            Var::from_vec(wv.iter().map(|&v| v as f64).collect(), (o, c, k, k), &dev).unwrap();
+        let y64 = conv2d_train(x64.as_tensor(), w64.as_tensor(), s, p).unwrap();
+        assert_eq!(y64.dims4().unwrap(), (n, o, ho, wo));
+        let r64 = r.to_dtype(DType::F64).unwrap();
+        let g64 = (&y64 * &r64)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let close = |a: &Tensor, b: &Tensor, what: &str| {
+            let a: Vec<f64> = a
+                .to_dtype(DType::F64)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let b: Vec<f64> = b.flatten_all().unwrap().to_vec1().unwrap();
+            let m = b.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-30);
+            for (i, (u, v)) in a.iter().zip(&b).enumerate() {
+                assert!(
+                    (u - v).abs() <= 1e-5 * m,
+                    "{what}[{i}] {u} vs {v} (max {m}) k{k} s{s} p{p} {h}x{w}"
+                );
+            }
+        };
+        close(&y, &y64, "y");
+        close(
+            gr.get(x.as_tensor()).unwrap(),
+            g64.get(x64.as_tensor()).unwrap(),
+            "dx",
+        );
+        close(
+            gr.get(wt.as_tensor()).unwrap(),
+            g64.get(w64.as_tensor()).unwrap(),
+            "dw",
+        );
+    }
+
+    #[test]
+    fn matches_candle_in_f64() {
+        check(2, 3, 9, 7, 4, 3, 1, 1);
+        check(3, 5, 10, 11, 6, 3, 2, 1);
+        check(2, 3, 13, 12, 5, 7, 2, 3);
+        check(2, 6, 8, 6, 3, 1, 1, 0);
+        check(2, 6, 9, 8, 3, 1, 2, 0);
+        check(1, 4, 5, 6, 2, 3, 1, 0);
+        check(3, 2, 1, 1, 3, 3, 1, 1);
+    }
+
+    #[test]
+    fn bits_do_not_depend_on_threads() {
+        let run = |t: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .unwrap()
+                .install(|| {
+                    let dev = Device::Cpu;
+                    let x = Var::from_vec(rand(3 * 8 * 12 * 10, 3), (3, 8, 12, 10), &dev).unwrap();
+                    let w = Var::from_vec(rand(16 * 8 * 9, 4), (16, 8, 3, 3), &dev).unwrap();
+                    let y = conv2d_train(x.as_tensor(), w.as_tensor(), 2, 1).unwrap();
+                    let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+                    let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                    (
+                        v(&y),
+                        v(g.get(x.as_tensor()).unwrap()),
+                        v(g.get(w.as_tensor()).unwrap()),
+                    )
+                })
+        };
+        let one = run(1);
+        for t in [2, 3, 5] {
+            assert_eq!(run(t), one, "{t} threads");
+        }
+    }
+}
