@@ -29,6 +29,8 @@
 //! - `norm`, `pool`, `resize`: the other layers' kernels;
 //! - `train_conv`: the training network's convolution and its backward
 //!   ([`conv2d_train`]).
+//! - `train_norm`: its BatchNorm / GroupNorm (+ ReLU) and their backward
+//!   ([`norm_act`]).
 
 mod cpu;
 mod levels;
@@ -56,6 +58,7 @@ mod norm;
 mod pool;
 mod resize;
 mod train_conv;
+mod train_norm;
 
 /// Runs `f` on a thread of rayon's global pool (directly if already on one).
 ///
@@ -88,6 +91,7 @@ pub use pool::{max_pool2d, max_pool2d_candle};
 pub use resize::{upsample_nearest, upsample_nearest_candle};
 pub use sum::PackedConvSum;
 pub use train_conv::conv2d_train;
+pub use train_norm::{norm_act, relu_train, Norm, NormOutput};
 
 /// Whether this CPU can run the AMX kernel (whatever the options say).
 pub fn amx_supported() -> bool {

@@ -20,11 +20,12 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Shape, Tensor, Var, D};
+use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Shape, Tensor, Var};
 use candle_nn::VarMap;
 
 use crate::config::{Config, FORMAT_KEY, FORMAT_VERSION, METADATA_KEY};
 use crate::error::{Error, Result};
+use crate::kernels::{norm_act, Norm};
 use crate::visibility::Rng;
 use crate::weights::{self, expected_tensors, SrcDtype, TensorView};
 
@@ -330,7 +331,7 @@ impl TrainNet {
         let bb = &self.cfg.backbone;
         let blocks = bb.stage_blocks()?;
         let mut x = conv(x, &self.p("backbone.conv1.weight")?, None, 2, 3)?;
-        x = relu(&self.bn(&x, "backbone.bn1", train)?)?;
+        x = self.bn(&x, "backbone.bn1", train, true)?;
         x = max_pool_3x3_s2(&x)?;
         let mut outs = Vec::with_capacity(4);
         for (i, &n) in blocks.iter().enumerate() {
@@ -346,61 +347,68 @@ impl TrainNet {
 
     fn block(&self, x: &Tensor, pre: &str, stride: usize, train: bool) -> Result<Tensor> {
         let w = |s: &str| self.p(&format!("{pre}.{s}.weight"));
-        let bn = |t: &Tensor, s: &str| self.bn(t, &format!("{pre}.{s}"), train);
+        let bn = |t: &Tensor, s: &str, relu: bool| self.bn(t, &format!("{pre}.{s}"), train, relu);
         let y = if self.cfg.backbone.bottleneck() {
-            let y = relu(&bn(&conv(x, &w("conv1")?, None, 1, 0)?, "bn1")?)?;
-            let y = relu(&bn(&conv(&y, &w("conv2")?, None, stride, 1)?, "bn2")?)?;
-            bn(&conv(&y, &w("conv3")?, None, 1, 0)?, "bn3")?
+            let y = bn(&conv(x, &w("conv1")?, None, 1, 0)?, "bn1", true)?;
+            let y = bn(&conv(&y, &w("conv2")?, None, stride, 1)?, "bn2", true)?;
+            bn(&conv(&y, &w("conv3")?, None, 1, 0)?, "bn3", false)?
         } else {
-            let y = relu(&bn(&conv(x, &w("conv1")?, None, stride, 1)?, "bn1")?)?;
-            bn(&conv(&y, &w("conv2")?, None, 1, 1)?, "bn2")?
+            let y = bn(&conv(x, &w("conv1")?, None, stride, 1)?, "bn1", true)?;
+            bn(&conv(&y, &w("conv2")?, None, 1, 1)?, "bn2", false)?
         };
         let ds = format!("{pre}.downsample.0.weight");
         let short = if self.vars.contains_key(&ds) {
             let s = conv(x, &self.p(&ds)?, None, stride, 0)?;
-            self.bn(&s, &format!("{pre}.downsample.1"), train)?
+            self.bn(&s, &format!("{pre}.downsample.1"), train, false)?
         } else {
             x.clone()
         };
         relu(&(y + short)?).map_err(Into::into)
     }
 
-    fn bn(&self, x: &Tensor, pre: &str, train: bool) -> Result<Tensor> {
-        let (n, c, h, w) = x.dims4()?;
-        let r = |t: Tensor| t.reshape((1, c, 1, 1));
-        let gamma = r(self.p(&format!("{pre}.weight"))?)?;
-        let beta = r(self.p(&format!("{pre}.bias"))?)?;
+    /// BatchNorm `pre` (then ReLU if `relu`): batch statistics when training
+    /// a [`BnMode::Batch`] network (updating the running averages), the
+    /// running statistics otherwise.
+    fn bn(&self, x: &Tensor, pre: &str, train: bool, relu: bool) -> Result<Tensor> {
+        let (n, _, h, w) = x.dims4()?;
+        let gamma = self.p(&format!("{pre}.weight"))?;
+        let beta = self.p(&format!("{pre}.bias"))?;
         match (self.opts.bn, train) {
             (BnMode::Batch { momentum }, true) => {
-                let m = (n * h * w) as f64;
-                let xt = x.transpose(0, 1)?.reshape((c, n * h * w))?;
-                let mean = xt.mean_keepdim(1)?;
-                let var = xt.broadcast_sub(&mean)?.sqr()?.mean_keepdim(1)?;
+                let out = norm_act(x, &gamma, &beta, Norm::Batch, BN_EPS, relu)?;
                 // Running averages (PyTorch: unbiased batch variance).
-                let rm = &self.vars[&format!("{pre}.running_mean")];
-                let rv = &self.vars[&format!("{pre}.running_var")];
+                let m = (n * h * w) as f64;
                 let unbiased = if m > 1.0 { m / (m - 1.0) } else { 1.0 };
-                let new_rm = ((rm.as_tensor().detach() * (1.0 - momentum))?
-                    + (mean.detach().flatten_all()? * momentum)?)?;
-                let new_rv = ((rv.as_tensor().detach() * (1.0 - momentum))?
-                    + (var.detach().flatten_all()? * (momentum * unbiased))?)?;
-                rm.set(&new_rm)?;
-                rv.set(&new_rv)?;
-                let mean = r(mean)?;
-                let inv = r((var + BN_EPS)?.sqrt()?.recip()?)?;
-                Ok(x.broadcast_sub(&mean)?
-                    .broadcast_mul(&inv)?
-                    .broadcast_mul(&gamma)?
-                    .broadcast_add(&beta)?)
+                for (name, stat, k) in [
+                    ("running_mean", &out.mean, 1.0),
+                    ("running_var", &out.var, unbiased),
+                ] {
+                    let v = &self.vars[&format!("{pre}.{name}")];
+                    let old: Vec<f32> = v
+                        .as_tensor()
+                        .to_dtype(DType::F64)?
+                        .to_vec1::<f64>()?
+                        .iter()
+                        .zip(stat)
+                        .map(|(o, s)| (o * (1.0 - momentum) + s * k * momentum) as f32)
+                        .collect();
+                    v.set(&Tensor::new(old, v.device())?.to_dtype(v.dtype())?)?;
+                }
+                Ok(out.y)
             }
             _ => {
-                let rm = r(self.p(&format!("{pre}.running_mean"))?)?;
-                let rv = r(self.p(&format!("{pre}.running_var"))?)?;
-                let inv = (rv + BN_EPS)?.sqrt()?.recip()?;
-                Ok(x.broadcast_sub(&rm)?
-                    .broadcast_mul(&inv)?
-                    .broadcast_mul(&gamma)?
-                    .broadcast_add(&beta)?)
+                let f = |s: &str| -> Result<Vec<f32>> {
+                    Ok(self
+                        .p(&format!("{pre}.{s}"))?
+                        .to_dtype(DType::F32)?
+                        .to_vec1()?)
+                };
+                let (mean, var) = (f("running_mean")?, f("running_var")?);
+                let frozen = Norm::Frozen {
+                    mean: &mean,
+                    var: &var,
+                };
+                Ok(norm_act(x, &gamma, &beta, frozen, BN_EPS, relu)?.y)
             }
         }
     }
@@ -471,12 +479,15 @@ impl TrainNet {
                 for i in 0..h.stacked_convs {
                     let pre = format!("bbox_head.{name}.{i}");
                     y = conv(&y, &self.p(&format!("{pre}.conv.weight"))?, None, 1, 1)?;
-                    y = relu(&group_norm(
+                    y = norm_act(
                         &y,
-                        h.gn_groups,
                         &self.p(&format!("{pre}.gn.weight"))?,
                         &self.p(&format!("{pre}.gn.bias"))?,
-                    )?)?;
+                        Norm::Group(h.gn_groups),
+                        GN_EPS,
+                        true,
+                    )?
+                    .y;
                 }
                 Ok(y)
             };
@@ -582,28 +593,7 @@ pub fn conv(
 
 /// ReLU with PyTorch's gradient: zero where the input is not positive
 /// (candle's own `relu` passes the gradient at exactly 0).
-pub fn relu(x: &Tensor) -> candle_core::Result<Tensor> {
-    let mask = x.gt(&x.zeros_like()?)?.to_dtype(x.dtype())?;
-    x * mask
-}
-
-/// GroupNorm (biased variance, eps 1e-5) from differentiable ops.
-pub fn group_norm(
-    x: &Tensor,
-    groups: usize,
-    gamma: &Tensor,
-    beta: &Tensor,
-) -> candle_core::Result<Tensor> {
-    let (n, c, h, w) = x.dims4()?;
-    let xg = x.reshape((n, groups, (c / groups) * h * w))?;
-    let mean = xg.mean_keepdim(D::Minus1)?;
-    let xc = xg.broadcast_sub(&mean)?;
-    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-    let y = xc.broadcast_div(&(var + GN_EPS)?.sqrt()?)?;
-    y.reshape((n, c, h, w))?
-        .broadcast_mul(&gamma.reshape((1, c, 1, 1))?)?
-        .broadcast_add(&beta.reshape((1, c, 1, 1))?)
-}
+pub use crate::kernels::relu_train as relu;
 
 /// PyTorch 'nearest' upsampling (`src = ⌊dst · in / out⌋`) as two
 /// `index_select`s, whose backward candle has.

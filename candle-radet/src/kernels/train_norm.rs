@@ -1,0 +1,639 @@
+//! The training network's normalisations, each with an optional ReLU, as
+//! one candle op with its own backward ([`norm_act`], [`relu_train`]).
+//!
+//! Composed from candle's elementwise ops, a BatchNorm in training mode is
+//! about ten passes over the activation forward and as many backward, each
+//! with a fresh allocation and most of them single-threaded reductions over
+//! strided views; here the forward is one pass (after one for the batch
+//! statistics) and the backward two. Statistics and the parameter gradients
+//! are summed in `f64` per `(image, channel)` plane and then over planes in
+//! a fixed order, so the bits do not depend on the number of threads.
+
+use std::sync::{Arc, OnceLock};
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Layout, Shape, Storage, Tensor, D};
+use rayon::prelude::*;
+
+/// How [`norm_act`] normalises an `[N, C, H, W]` activation.
+#[derive(Clone, Copy, Debug)]
+pub enum Norm<'a> {
+    /// BatchNorm over the batch's per-channel statistics (biased variance);
+    /// the gradient flows through them (PyTorch's `train()` mode).
+    Batch,
+    /// BatchNorm over fixed per-channel statistics (`eval()` mode): the
+    /// gradient treats them as constants.
+    Frozen { mean: &'a [f32], var: &'a [f32] },
+    /// GroupNorm with this many groups (statistics per image and group).
+    Group(usize),
+}
+
+/// The output of [`norm_act`] and the statistics it normalised with: per
+/// channel for BatchNorm, per `(image, group)` for GroupNorm.
+pub struct NormOutput {
+    pub y: Tensor,
+    pub mean: Vec<f64>,
+    /// Biased variance.
+    pub var: Vec<f64>,
+}
+
+/// `act(γ · (x − μ) / √(σ² + eps) + β)` with `act` ReLU or the identity,
+/// differentiable in `x`, `γ` and `β` (each `[C]`).
+///
+/// f32 on the CPU runs the fused op; other dtypes and devices compose
+/// candle's ops (the reference the op is tested against).
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// use candle_radet::kernels::{norm_act, Norm};
+/// let x = Tensor::arange(0f32, 16., &Device::Cpu)?.reshape((2, 2, 2, 2))?;
+/// let (g, b) = (Tensor::ones(2, candle_core::DType::F32, &Device::Cpu)?, Tensor::zeros(2, candle_core::DType::F32, &Device::Cpu)?);
+/// let out = norm_act(&x, &g, &b, Norm::Batch, 1e-5, true)?;
+/// assert_eq!(out.mean, vec![5.5, 9.5]);
+/// assert!(out.y.flatten_all()?.to_vec1::<f32>()?.iter().all(|&v| v >= 0.0));
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+pub fn norm_act(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    norm: Norm<'_>,
+    eps: f64,
+    relu: bool,
+) -> candle_core::Result<NormOutput> {
+    let (n, c, _, _) = x.dims4()?;
+    if gamma.dims1()? != c || beta.dims1()? != c {
+        candle_core::bail!("norm_act: γ and β must have {c} elements");
+    }
+    let kind = match norm {
+        Norm::Batch => Kind::Batch,
+        Norm::Frozen { mean, var } => {
+            if mean.len() != c || var.len() != c {
+                candle_core::bail!("norm_act: the frozen statistics must have {c} elements");
+            }
+            Kind::Frozen(
+                mean.iter().map(|&v| v as f64).collect(),
+                var.iter().map(|&v| v as f64).collect(),
+            )
+        }
+        Norm::Group(g) => {
+            if g == 0 || !c.is_multiple_of(g) {
+                candle_core::bail!("norm_act: {c} channels do not split into {g} groups");
+            }
+            Kind::Group(g)
+        }
+    };
+    let fused = [x, gamma, beta]
+        .iter()
+        .all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
+    if !fused {
+        return composed(x, gamma, beta, &kind, eps, relu, n, c);
+    }
+    let op = NormAct {
+        kind,
+        eps,
+        relu,
+        stats: Arc::new(OnceLock::new()),
+    };
+    let stats = op.stats.clone();
+    let y = x
+        .contiguous()?
+        .apply_op3(&gamma.contiguous()?, &beta.contiguous()?, op)?;
+    let s = stats.get().expect("the forward sets the statistics");
+    Ok(NormOutput {
+        y,
+        mean: s.mean.clone(),
+        var: s.var.clone(),
+    })
+}
+
+/// ReLU with PyTorch's gradient (zero where the input is not positive) as
+/// one op each way for f32 on the CPU; composed otherwise.
+pub fn relu_train(x: &Tensor) -> candle_core::Result<Tensor> {
+    if x.dtype() == DType::F32 && x.device().is_cpu() {
+        x.contiguous()?.apply_op1(Relu)
+    } else {
+        x * x.gt(&x.zeros_like()?)?.to_dtype(x.dtype())?
+    }
+}
+
+#[derive(Clone, Debug)]
+enum Kind {
+    Batch,
+    Frozen(Vec<f64>, Vec<f64>),
+    Group(usize),
+}
+
+impl Kind {
+    /// Index of the statistic of plane `(image, channel)`.
+    fn stat(&self, n: usize, c: usize, channels: usize) -> usize {
+        match self {
+            Kind::Group(g) => n * g + c / (channels / g),
+            _ => c,
+        }
+    }
+}
+
+/// The reference: candle's ops (any dtype and device).
+#[allow(clippy::too_many_arguments)]
+fn composed(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    kind: &Kind,
+    eps: f64,
+    relu: bool,
+    n: usize,
+    c: usize,
+) -> candle_core::Result<NormOutput> {
+    let (_, _, h, w) = x.dims4()?;
+    let r = |t: &Tensor| t.reshape((1, c, 1, 1));
+    let (xn, mean, var) = match kind {
+        Kind::Batch => {
+            let xt = x.transpose(0, 1)?.reshape((c, n * h * w))?;
+            let mean = xt.mean_keepdim(1)?;
+            let var = xt.broadcast_sub(&mean)?.sqr()?.mean_keepdim(1)?;
+            let inv = r(&(&var + eps)?.sqrt()?.recip()?)?;
+            let xn = x.broadcast_sub(&r(&mean)?)?.broadcast_mul(&inv)?;
+            (xn, mean, var)
+        }
+        Kind::Frozen(m, v) => {
+            let mean = Tensor::new(m.as_slice(), x.device())?.to_dtype(x.dtype())?;
+            let var = Tensor::new(v.as_slice(), x.device())?.to_dtype(x.dtype())?;
+            let inv = r(&(&var + eps)?.sqrt()?.recip()?)?;
+            let xn = x.broadcast_sub(&r(&mean)?)?.broadcast_mul(&inv)?;
+            (xn, mean, var)
+        }
+        Kind::Group(g) => {
+            let xg = x.reshape((n, *g, (c / g) * h * w))?;
+            let mean = xg.mean_keepdim(D::Minus1)?;
+            let xc = xg.broadcast_sub(&mean)?;
+            let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+            let xn = xc
+                .broadcast_div(&(&var + eps)?.sqrt()?)?
+                .reshape((n, c, h, w))?;
+            (xn, mean, var)
+        }
+    };
+    let y = xn.broadcast_mul(&r(gamma)?)?.broadcast_add(&r(beta)?)?;
+    let y = if relu { relu_train(&y)? } else { y };
+    let f64s = |t: &Tensor| -> candle_core::Result<Vec<f64>> {
+        t.detach().to_dtype(DType::F64)?.flatten_all()?.to_vec1()
+    };
+    Ok(NormOutput {
+        y,
+        mean: f64s(&mean)?,
+        var: f64s(&var)?,
+    })
+}
+
+struct Stats {
+    mean: Vec<f64>,
+    var: Vec<f64>,
+    inv: Vec<f64>,
+}
+
+struct NormAct {
+    kind: Kind,
+    eps: f64,
+    relu: bool,
+    /// Set by the forward, read by the caller and the backward.
+    stats: Arc<OnceLock<Stats>>,
+}
+
+fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!("norm_act: the {what} must be f32");
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("norm_act: the {what} must be contiguous"),
+    }
+}
+
+/// Runs `f` on the contiguous f32 data of a CPU tensor.
+fn with_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> R) -> candle_core::Result<R> {
+    let t = t.contiguous()?;
+    let (s, l) = t.storage_and_layout();
+    let Storage::Cpu(s) = &*s else {
+        candle_core::bail!("norm_act: the {what} must be on the CPU");
+    };
+    Ok(f(slice(s, l, what)?))
+}
+
+/// Per-plane `(Σ a, Σ b)` in f64 for each `hw`-sized plane, in parallel.
+fn plane_sums(
+    planes: usize,
+    hw: usize,
+    f: impl Fn(usize, usize) -> (f64, f64) + Sync,
+) -> Vec<(f64, f64)> {
+    (0..planes)
+        .into_par_iter()
+        .map(|p| {
+            let (mut a, mut b) = (0f64, 0f64);
+            for i in 0..hw {
+                let (u, v) = f(p, p * hw + i);
+                a += u;
+                b += v;
+            }
+            (a, b)
+        })
+        .collect()
+}
+
+impl NormAct {
+    fn stats(&self, x: &[f32], (n, c, hw): (usize, usize, usize)) -> Stats {
+        let (mean, var) = match &self.kind {
+            Kind::Frozen(m, v) => (m.clone(), v.clone()),
+            kind => {
+                let sums = plane_sums(n * c, hw, |_, i| {
+                    let v = x[i] as f64;
+                    (v, v * v)
+                });
+                let groups = match kind {
+                    Kind::Group(g) => n * g,
+                    _ => c,
+                };
+                let mut acc = vec![(0f64, 0f64); groups];
+                let mut count = vec![0usize; groups];
+                for ni in 0..n {
+                    for ci in 0..c {
+                        let s = kind.stat(ni, ci, c);
+                        let (a, b) = sums[ni * c + ci];
+                        acc[s].0 += a;
+                        acc[s].1 += b;
+                        count[s] += hw;
+                    }
+                }
+                acc.iter()
+                    .zip(&count)
+                    .map(|(&(a, b), &m)| {
+                        let m = m.max(1) as f64;
+                        let mean = a / m;
+                        (mean, (b / m - mean * mean).max(0.0))
+                    })
+                    .unzip()
+            }
+        };
+        let inv = var.iter().map(|v| 1.0 / (v + self.eps).sqrt()).collect();
+        Stats { mean, var, inv }
+    }
+}
+
+impl CustomOp3 for NormAct {
+    fn name(&self) -> &'static str {
+        "radet-train-norm-act"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = l1.shape().dims4()?;
+        let hw = h * w;
+        let x = slice(s1, l1, "input")?;
+        let gamma = slice(s2, l2, "γ")?;
+        let beta = slice(s3, l3, "β")?;
+        let st = self.stats(x, (n, c, hw));
+        let mut y = vec![0f32; x.len()];
+        if hw > 0 {
+            y.par_chunks_mut(hw).enumerate().for_each(|(p, out)| {
+                let (ni, ci) = (p / c, p % c);
+                let s = self.kind.stat(ni, ci, c);
+                let a = st.inv[s] * gamma[ci] as f64;
+                let b = beta[ci] as f64 - st.mean[s] * a;
+                let (a, b) = (a as f32, b as f32);
+                for (o, &v) in out.iter_mut().zip(&x[p * hw..(p + 1) * hw]) {
+                    let t = v * a + b;
+                    *o = if self.relu && !(t > 0.0) && !t.is_nan() {
+                        0.0
+                    } else {
+                        t
+                    };
+                }
+            });
+        }
+        // A repeated forward of the same op (not done by candle) keeps the first.
+        let _ = self.stats.set(st);
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        res: &Tensor,
+        dy: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (n, c, h, w) = x.dims4()?;
+        let hw = h * w;
+        let st = self
+            .stats
+            .get()
+            .ok_or_else(|| candle_core::Error::Msg("norm_act: backward before forward".into()))?;
+        let gam: Vec<f32> = gamma.to_vec1()?;
+        let (dx, dg, db) = with_f32(x, "input", |x| {
+            with_f32(res, "output", |y| {
+                with_f32(dy, "gradient", |dy| {
+                    self.backward(x, y, dy, &gam, st, (n, c, hw))
+                })
+            })
+        })????;
+        let dev = x.device();
+        let dx = Tensor::from_vec(dx, x.shape(), dev)?;
+        let dg = Tensor::from_vec(dg, c, dev)?.reshape(gamma.shape())?;
+        let db = Tensor::from_vec(db, c, dev)?.reshape(beta.shape())?;
+        Ok((Some(dx), Some(dg), Some(db)))
+    }
+}
+
+impl NormAct {
+    #[allow(clippy::type_complexity)]
+    fn backward(
+        &self,
+        x: &[f32],
+        y: &[f32],
+        dy: &[f32],
+        gamma: &[f32],
+        st: &Stats,
+        (n, c, hw): (usize, usize, usize),
+    ) -> candle_core::Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+        let relu = self.relu;
+        let kind = &self.kind;
+        // The gradient reaching the normalised value.
+        let g = |i: usize| {
+            if relu && !(y[i] > 0.0) {
+                0.0
+            } else {
+                dy[i] as f64
+            }
+        };
+        let xhat = |p: usize, i: usize| {
+            let s = kind.stat(p / c, p % c, c);
+            (x[i] as f64 - st.mean[s]) * st.inv[s]
+        };
+        let sums = plane_sums(n * c, hw, |p, i| {
+            let gi = g(i);
+            (gi, gi * xhat(p, i))
+        });
+        let mut dbeta = vec![0f64; c];
+        let mut dgamma = vec![0f64; c];
+        for ni in 0..n {
+            for ci in 0..c {
+                dbeta[ci] += sums[ni * c + ci].0;
+                dgamma[ci] += sums[ni * c + ci].1;
+            }
+        }
+        // Per statistic: the mean of dL/dx̂ and of dL/dx̂ · x̂ over its group.
+        let (ma, mb): (Vec<f64>, Vec<f64>) = match kind {
+            Kind::Frozen(..) => (vec![0.0; c], vec![0.0; c]),
+            Kind::Batch => {
+                let m = (n * hw).max(1) as f64;
+                (0..c)
+                    .map(|ci| {
+                        let gm = gamma[ci] as f64;
+                        (gm * dbeta[ci] / m, gm * dgamma[ci] / m)
+                    })
+                    .unzip()
+            }
+            Kind::Group(groups) => {
+                let per = c / groups;
+                let m = (per * hw).max(1) as f64;
+                let mut a = vec![0f64; n * groups];
+                let mut b = vec![0f64; n * groups];
+                for ni in 0..n {
+                    for ci in 0..c {
+                        let s = kind.stat(ni, ci, c);
+                        let gm = gamma[ci] as f64;
+                        a[s] += gm * sums[ni * c + ci].0;
+                        b[s] += gm * sums[ni * c + ci].1;
+                    }
+                }
+                (
+                    a.iter().map(|v| v / m).collect(),
+                    b.iter().map(|v| v / m).collect(),
+                )
+            }
+        };
+        let mut dx = vec![0f32; x.len()];
+        if hw > 0 {
+            dx.par_chunks_mut(hw).enumerate().for_each(|(p, out)| {
+                let ci = p % c;
+                let s = kind.stat(p / c, ci, c);
+                let gm = gamma[ci] as f64;
+                for (k, o) in out.iter_mut().enumerate() {
+                    let i = p * hw + k;
+                    *o = (st.inv[s] * (gm * g(i) - ma[s] - xhat(p, i) * mb[s])) as f32;
+                }
+            });
+        }
+        let f = |v: Vec<f64>| v.into_iter().map(|a| a as f32).collect();
+        Ok((dx, f(dgamma), f(dbeta)))
+    }
+}
+
+struct Relu;
+
+impl CustomOp1 for Relu {
+    fn name(&self) -> &'static str {
+        "radet-train-relu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = slice(s, l, "input")?;
+        let y = x
+            .par_chunks(1 << 14)
+            .flat_map_iter(|c| {
+                c.iter()
+                    .map(|&v| if v > 0.0 || v.is_nan() { v } else { 0.0 })
+            })
+            .collect();
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, dy: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let g = with_f32(x, "input", |x| {
+            with_f32(dy, "gradient", |dy| -> Vec<f32> {
+                x.par_chunks(1 << 14)
+                    .zip(dy.par_chunks(1 << 14))
+                    .flat_map_iter(|(x, d)| {
+                        x.iter()
+                            .zip(d)
+                            .map(|(&v, &g)| if v > 0.0 { g } else { 0.0 })
+                    })
+                    .collect()
+            })
+        })??;
+        Ok(Some(Tensor::from_vec(g, x.shape(), x.device())?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn rand(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = crate::train::splitmix64(s);
+                (s >> 40) as f32 / (1u64 << 24) as f32 * 3.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// The fused op against the composed ops in f64: output, statistics and
+    /// the three gradients (under a random upstream gradient).
+    fn check(shape: (usize, usize, usize, usize), norm: Norm<'_>, relu: bool) {
+        let (n, c, h, w) = shape;
+        let dev = Device::Cpu;
+        let xv = rand(n * c * h * w, 3 + c as u64);
+        let gv: Vec<f32> = rand(c, 5).iter().map(|v| v + 1.0).collect();
+        let bv = rand(c, 6);
+        let rv = rand(n * c * h * w, 9);
+        let run = |dt: DType| {
+            let v = |d: &[f32], s: &[usize]| {
+                Var::from_tensor(
+                    &Tensor::from_slice(d, s, &dev)
+                        .unwrap()
+                        .to_dtype(dt)
+                        .unwrap(),
+                )
+                .unwrap()
+            };
+            let (x, g, b) = (v(&xv, &[n, c, h, w]), v(&gv, &[c]), v(&bv, &[c]));
+            let out = norm_act(
+                x.as_tensor(),
+                g.as_tensor(),
+                b.as_tensor(),
+                norm,
+                1e-5,
+                relu,
+            )
+            .unwrap();
+            let r = Tensor::from_slice(&rv, (n, c, h, w), &dev)
+                .unwrap()
+                .to_dtype(dt)
+                .unwrap();
+            let grads = (&out.y * &r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let f = |t: &Tensor| -> Vec<f64> {
+                t.to_dtype(DType::F64)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap()
+            };
+            (
+                f(&out.y),
+                out.mean,
+                out.var,
+                f(grads.get(x.as_tensor()).unwrap()),
+                f(grads.get(g.as_tensor()).unwrap()),
+                f(grads.get(b.as_tensor()).unwrap()),
+            )
+        };
+        let a = run(DType::F32);
+        let b = run(DType::F64);
+        let close = |u: &[f64], v: &[f64], what: &str| {
+            assert_eq!(u.len(), v.len(), "{what}");
+            let m = v.iter().fold(0f64, |m, x| m.max(x.abs())).max(1e-30);
+            for (i, (p, q)) in u.iter().zip(v).enumerate() {
+                assert!(
+                    (p - q).abs() <= 2e-5 * m,
+                    "{what}[{i}] {p} vs {q} (max {m}) {norm:?} relu {relu}"
+                );
+            }
+        };
+        close(&a.0, &b.0, "y");
+        close(&a.1, &b.1, "mean");
+        close(&a.2, &b.2, "var");
+        close(&a.3, &b.3, "dx");
+        close(&a.4, &b.4, "dγ");
+        close(&a.5, &b.5, "dβ");
+    }
+
+    #[test]
+    fn matches_the_composed_ops_in_f64() {
+        let mean = [0.3f32, -0.2, 0.1, 0.0, 0.5, -0.4];
+        let var = [0.5f32, 1.5, 0.9, 2.0, 0.1, 1.0];
+        for relu in [false, true] {
+            check((3, 6, 5, 7), Norm::Batch, relu);
+            check(
+                (2, 6, 4, 3),
+                Norm::Frozen {
+                    mean: &mean,
+                    var: &var,
+                },
+                relu,
+            );
+            check((2, 6, 5, 4), Norm::Group(3), relu);
+            check((1, 6, 1, 1), Norm::Group(2), relu);
+        }
+    }
+
+    #[test]
+    fn relu_passes_no_gradient_at_zero() -> candle_core::Result<()> {
+        let x = Var::new(&[-1f32, 0.0, 2.0], &Device::Cpu)?;
+        let y = relu_train(x.as_tensor())?;
+        assert_eq!(y.to_vec1::<f32>()?, [0.0, 0.0, 2.0]);
+        let g = y.sum_all()?.backward()?;
+        assert_eq!(
+            g.get(x.as_tensor()).unwrap().to_vec1::<f32>()?,
+            [0.0, 0.0, 1.0]
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn bits_do_not_depend_on_threads() {
+        let run = |t: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .unwrap()
+                .install(|| {
+                    let dev = Device::Cpu;
+                    let x = Var::from_vec(rand(4 * 8 * 9 * 7, 1), (4, 8, 9, 7), &dev).unwrap();
+                    let g = Var::from_vec(rand(8, 2), 8, &dev).unwrap();
+                    let b = Var::from_vec(rand(8, 3), 8, &dev).unwrap();
+                    let mut outs = vec![];
+                    for norm in [Norm::Batch, Norm::Group(4)] {
+                        let o = norm_act(
+                            x.as_tensor(),
+                            g.as_tensor(),
+                            b.as_tensor(),
+                            norm,
+                            1e-5,
+                            true,
+                        )
+                        .unwrap();
+                        let gr = o.y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+                        for t in [
+                            &o.y,
+                            gr.get(x.as_tensor()).unwrap(),
+                            gr.get(g.as_tensor()).unwrap(),
+                        ] {
+                            outs.push(t.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+                        }
+                    }
+                    outs
+                })
+        };
+        let one = run(1);
+        for t in [2, 3] {
+            assert_eq!(run(t), one, "{t} threads");
+        }
+    }
+}
