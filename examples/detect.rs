@@ -1,12 +1,16 @@
-//! Detect objects in one image with a converted RADet model.
+//! Detect objects in one image with a RADet model.
 //!
 //! ```text
-//! cargo run --release --example detect -- --weights W.safetensors --image I \
+//! cargo run --release --example detect
+//! cargo run --release --example detect -- [--weights W.safetensors] [--image I] \
 //!     [--json OUT.json] [--out DRAWN.png] [--fusion vote|global-vote|nms] [--score-thr F]
 //! ```
 //!
-//! Prints a table of the detections; `--json` writes them, `--out` draws
-//! them. Everything is computed before anything is written, and each file
+//! Without arguments it runs the shipped default model
+//! (`weights/default.safetensors`) on the bundled demo image
+//! (`examples/assets/demo.png`) and draws the result to
+//! `target/detect-demo.png`. Prints a table of the detections; `--json`
+//! writes them, `--out` draws them. Everything is computed before anything is written, and each file
 //! is written atomically, so a failure leaves no partial output. (The
 //! intermediate tensors of the pipeline, under the fixture's names, come
 //! from the `dump` example.)
@@ -21,17 +25,23 @@ use candle_radet::{draw, preprocess};
 use clap::Parser;
 use radet_apps::FusionArg;
 
-const DEFAULT_WEIGHTS: &str = "weights/default.safetensors";
+/// The shipped default model, the demo image and where the demo is drawn
+/// (found from any working directory).
+const DEFAULT_WEIGHTS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/default.safetensors");
+const DEMO_IMAGE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/assets/demo.png");
+const DEMO_OUT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/target/detect-demo.png");
 
 #[derive(Parser, Debug)]
 #[command(about = "RADet object detection on one image")]
 struct Args {
-    /// Converted weights (radet-convert output). Default: weights/default.safetensors.
+    /// Weights (radet-convert or train output). Default: the shipped
+    /// weights/default.safetensors.
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// Input image (any format the `image` crate decodes).
+    /// Input image (any format the `image` crate decodes). Default: the demo
+    /// image, drawn to target/detect-demo.png unless --out is given.
     #[arg(long)]
-    image: PathBuf,
+    image: Option<PathBuf>,
     /// Write the detections as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -74,11 +84,10 @@ fn weights_path(w: Option<PathBuf>) -> Result<PathBuf> {
         return Ok(d);
     }
     bail!(
-        "no --weights given and no {DEFAULT_WEIGHTS}.\n\
-         Download an official RADet checkpoint (see weights/README.md for the ten\n\
-         released configurations, e.g. the YCB-V or LM-O R50 models), then convert it:\n\
-         \n    cargo run --release -p radet-convert -- CHECKPOINT.pth {DEFAULT_WEIGHTS}\n\
-         \n(add `--dataset lmo|tless|tudl|icbin|itodd|hb|ycbv` if the checkpoint has no class names)"
+        "no --weights given and the shipped default model {DEFAULT_WEIGHTS} is missing\n\
+         (it is committed to the repository: `git checkout -- weights/default.safetensors`).\n\
+         Or convert an official RADet checkpoint (see weights/README.md):\n\
+         \n    cargo run --release -p radet-convert -- CHECKPOINT.pth W.safetensors --dataset ycbv\n"
     )
 }
 
@@ -90,6 +99,13 @@ fn main() -> Result<()> {
         }
     }
     let weights = weights_path(args.weights.clone())?;
+    let (image, out) = match &args.image {
+        Some(i) => (i.clone(), args.out.clone()),
+        None => (
+            PathBuf::from(DEMO_IMAGE),
+            Some(args.out.clone().unwrap_or_else(|| PathBuf::from(DEMO_OUT))),
+        ),
+    };
     let dev = device(args.cpu)?;
     let mut det = Detector::load(&weights, &dev)
         .with_context(|| format!("loading weights {}", weights.display()))?;
@@ -103,19 +119,19 @@ fn main() -> Result<()> {
         0 => preprocess::LoadOptions::unlimited(),
         n => preprocess::LoadOptions::with_max_pixels(n),
     };
-    let img = preprocess::load_image_with(&args.image, &limits)
-        .with_context(|| format!("reading image {}", args.image.display()))?;
+    let img = preprocess::load_image_with(&image, &limits)
+        .with_context(|| format!("reading image {}", image.display()))?;
     let t0 = std::time::Instant::now();
     let dets = det
         .detect(&img)
-        .with_context(|| format!("detecting in {}", args.image.display()))?;
+        .with_context(|| format!("detecting in {}", image.display()))?;
     let elapsed = t0.elapsed();
 
     // Everything is computed before anything is written.
     let (w, h) = (img.width(), img.height());
     let json = args.json.as_ref().map(|_| {
         serde_json::json!({
-            "image": args.image.display().to_string(),
+            "image": image.display().to_string(),
             "width": w,
             "height": h,
             "detections": dets.iter().map(|d| serde_json::json!({
@@ -123,7 +139,7 @@ fn main() -> Result<()> {
             })).collect::<Vec<_>>(),
         })
     });
-    let drawn = args.out.as_ref().map(|_| {
+    let drawn = out.as_ref().map(|_| {
         let mut rgb = preprocess::to_rgb8(&img);
         // Highest score last, so it is drawn on top.
         for d in dets.iter().rev() {
@@ -140,7 +156,10 @@ fn main() -> Result<()> {
         })
         .with_context(|| format!("writing --json {}", path.display()))?;
     }
-    if let (Some(path), Some(rgb)) = (&args.out, drawn) {
+    if let (Some(path), Some(rgb)) = (&out, drawn) {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
         write_atomic(path, |f| {
             rgb.write_to(f, image::ImageFormat::Png)
                 .map_err(std::io::Error::other)
@@ -148,7 +167,10 @@ fn main() -> Result<()> {
         .with_context(|| format!("writing --out {}", path.display()))?;
     }
     // Printed last, and without panicking on a closed pipe (`detect … | head`).
-    let _ = print_table(&args.image, w, h, &dets, elapsed);
+    let _ = print_table(&image, w, h, &dets, elapsed);
+    if let (None, Some(path)) = (&args.image, &out) {
+        eprintln!("drew the detections to {}", path.display());
+    }
     Ok(())
 }
 

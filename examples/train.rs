@@ -9,16 +9,24 @@
 //!     --init weights/lmo.safetensors --dataset lmo --sampling mask --iters 1000 --batch 2 \
 //!     [--val-data DIR --val-split test --eval-every 200] [--size 640x480] [--lr 4e-4] \
 //!     [--seed 0] [--threads N] [--backgrounds DIR --background-p 0.3] [--no-colour] \
-//!     [--no-flip] [--skip-bad] --out runs/lmo-r50 [--resume]
+//!     [--no-flip] [--skip-bad] [--val-images 200] [--half] --out runs/lmo-r50 [--resume]
 //! ```
 //!
 //! Writes `RUN/last.safetensors` (weights, AdamW moments, iteration; for
 //! `--resume`), `RUN/model.safetensors` (loads with `Detector::load`, with
 //! the class names and BOP object ids of the run), `RUN/log.jsonl` (one line
-//! per iteration) and `RUN/curves.png`.
+//! per iteration; `val_loss`, `val_ap`, `val_ap50` at evaluations) and
+//! `RUN/curves.png` (losses and validation AP).
 //!
 //! Batches are a function of `(data, batch, seed, iteration)` alone, so a
 //! resumed run sees the same samples as an uninterrupted one.
+//!
+//! ```text
+//! cargo run --release --example train -- --bench --preset small --batch 8 --size 320x320 \
+//!     --iters 5 --warmup 2 [--json OUT.json]
+//! ```
+//!
+//! times the training step on random data instead (see `bench`).
 
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
@@ -26,11 +34,15 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
+use candle_radet::bop::{self, BopDataset, GtOptions};
+use candle_radet::eval::{self, CocoGt, EvalParams};
+use candle_radet::preprocess::load_image;
 use candle_radet::train::augment::AugmentConfig;
 use candle_radet::train::data::{BopTrainSet, Classes, Loader, LoaderOptions, TrainDataConfig};
 use candle_radet::train::net::{NetOptions, TrainNet};
-use candle_radet::train::trainer::{Sampling, StepStats, Trainer, TrainerConfig};
-use candle_radet::train::{batch_indices, sample_seed, SampleSource, TrainSample};
+use candle_radet::train::trainer::{Sampling, StageTimes, StepStats, Trainer, TrainerConfig};
+use candle_radet::train::{batch_indices, sample_seed, splitmix64, SampleSource, TrainSample};
+use candle_radet::weights::Dtype;
 use candle_radet::Config;
 use clap::{Parser, ValueEnum};
 use rayon::prelude::*;
@@ -54,11 +66,11 @@ enum SamplingArg {
 #[command(about = "Train RADet on a BOP split")]
 struct Args {
     /// BOP dataset root (holding the split directory).
-    #[arg(long)]
-    data: PathBuf,
+    #[arg(long, required_unless_present = "bench")]
+    data: Option<PathBuf>,
     /// Split directory name (`train_pbr`, `train_real`, …).
-    #[arg(long)]
-    split: String,
+    #[arg(long, required_unless_present = "bench")]
+    split: Option<String>,
     /// Validation dataset root (read without random augmentation).
     #[arg(long)]
     val_data: Option<PathBuf>,
@@ -79,6 +91,7 @@ struct Args {
     classes: Option<String>,
     #[arg(long, value_enum, default_value = "mask")]
     sampling: SamplingArg,
+    /// Iterations to train to (with --bench: timed iterations).
     #[arg(long)]
     iters: u64,
     #[arg(long, default_value_t = 8)]
@@ -95,9 +108,16 @@ struct Args {
     /// (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
-    /// Validation loss every N iterations (0: never).
+    /// Validation loss and COCO AP every N iterations (0: never).
     #[arg(long, default_value_t = 0)]
     eval_every: u64,
+    /// Validation images scored for AP at each evaluation (evenly spaced
+    /// over the split; 0: all).
+    #[arg(long, default_value_t = 200)]
+    val_images: usize,
+    /// Store RUN/model.safetensors in f16 (half the size).
+    #[arg(long)]
+    half: bool,
     /// Folder of background images for the random background (default: off).
     #[arg(long)]
     backgrounds: Option<PathBuf>,
@@ -118,15 +138,99 @@ struct Args {
     #[arg(long, default_value_t = 50)]
     checkpoint_every: u64,
     /// Run directory.
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required_unless_present = "bench")]
+    out: Option<PathBuf>,
     /// Continue from RUN/last.safetensors.
     #[arg(long)]
     resume: bool,
+    /// Time the training step on random data instead of training (see
+    /// `bench`): prints one JSON line.
+    #[arg(long)]
+    bench: bool,
+    /// With --bench: untimed iterations first.
+    #[arg(long, default_value_t = 2)]
+    warmup: u64,
+    /// With --bench: also write the JSON line here.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 /// A loss series of the curves and its colour.
 type Series = (fn(&StepStats) -> f32, [u8; 3]);
+
+/// Validation COCO AP and AP50 after an iteration.
+#[derive(Clone, Copy, Debug)]
+struct ValPoint {
+    iter: u64,
+    ap: f64,
+    ap50: f64,
+}
+
+/// The images of a validation split scored for AP, and their ground truth.
+struct ValAp {
+    ds: BopDataset,
+    images: Vec<(u32, u32)>,
+    gt: CocoGt,
+    category_ids: Vec<u32>,
+}
+
+impl ValAp {
+    fn open(root: &Path, split: &str, n: usize, cats: &[(u32, String)]) -> Result<Self> {
+        let ds = BopDataset::open(root, split)
+            .with_context(|| format!("opening {}/{split}", root.display()))?;
+        let all = ds.all_images()?;
+        let images: Vec<(u32, u32)> = if n == 0 || n >= all.len() {
+            all
+        } else {
+            (0..n).map(|i| all[i * all.len() / n]).collect()
+        };
+        let gt = ds
+            .coco_gt(
+                &images,
+                &GtOptions {
+                    categories: cats.to_vec(),
+                    ..GtOptions::default()
+                },
+            )
+            .context("building the validation ground truth")?;
+        Ok(Self {
+            ds,
+            images,
+            gt,
+            category_ids: cats.iter().map(|c| c.0).collect(),
+        })
+    }
+
+    /// COCO AP and AP50 of the network's current weights (folded for
+    /// inference exactly as a saved model would be).
+    fn score(&self, net: &TrainNet) -> Result<(f64, f64)> {
+        let det = net.detector()?;
+        let mut results = Vec::new();
+        for &(scene, im) in &self.images {
+            let path = self.ds.image_path(scene, im)?;
+            let img = load_image(&path).with_context(|| format!("reading {}", path.display()))?;
+            for d in det.detect(&img)? {
+                results.push(bop::result_from_xyxy(
+                    scene,
+                    im,
+                    d.label,
+                    d.bbox,
+                    d.score,
+                    &self.category_ids,
+                    0.0,
+                )?);
+            }
+        }
+        let mut dets = bop::to_coco_detections(&results);
+        self.gt.resolve_detections(&mut dets)?;
+        let params = EvalParams {
+            honor_ignore: true,
+            ..EvalParams::default()
+        };
+        let s = eval::evaluate(&self.gt, &dets, &params)?.stats.to_array();
+        Ok((s[0], s[1]))
+    }
+}
 
 fn parse_size(s: &str) -> Result<(u32, u32)> {
     let (w, h) = s.split_once('x').context("--size must be WxH")?;
@@ -162,12 +266,13 @@ fn batch(src: &dyn SampleSource, n: usize, seed: u64, iter: u64) -> Result<Vec<T
 
 /// Keeps the lines of `log.jsonl` for iterations before `iter` (a killed run
 /// may have logged past its last checkpoint) and returns them for the curves.
-fn truncate_log(path: &Path, iter: u64) -> Result<Vec<StepStats>> {
+fn truncate_log(path: &Path, iter: u64) -> Result<(Vec<StepStats>, Vec<ValPoint>)> {
     let Ok(f) = std::fs::File::open(path) else {
-        return Ok(Vec::new());
+        return Ok((Vec::new(), Vec::new()));
     };
     let mut keep = String::new();
     let mut stats = Vec::new();
+    let mut val = Vec::new();
     for line in std::io::BufReader::new(f).lines() {
         let line = line.with_context(|| format!("reading {}", path.display()))?;
         let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) else {
@@ -180,6 +285,9 @@ fn truncate_log(path: &Path, iter: u64) -> Result<Vec<StepStats>> {
             continue;
         }
         let f = |k: &str| v[k].as_f64().unwrap_or(0.0);
+        if let (Some(ap), Some(ap50)) = (v["val_ap"].as_f64(), v["val_ap50"].as_f64()) {
+            val.push(ValPoint { iter: i, ap, ap50 });
+        }
         stats.push(StepStats {
             iter: i,
             lr: f("lr"),
@@ -188,16 +296,19 @@ fn truncate_log(path: &Path, iter: u64) -> Result<Vec<StepStats>> {
             loss_iou: f("loss_iou") as f32,
             grad_norm: f("grad_norm"),
             positives: f("positives") as f32,
+            timing: StageTimes::default(),
         });
         keep.push_str(&line);
         keep.push('\n');
     }
     std::fs::write(path, keep).with_context(|| format!("writing {}", path.display()))?;
-    Ok(stats)
+    Ok((stats, val))
 }
 
-/// Loss curves (total, cls, bbox, iou) as a PNG line chart.
-fn draw_curves(path: &Path, log: &[StepStats]) -> Result<()> {
+/// Loss curves (total black, cls red, bbox blue, iou green; scaled to the
+/// largest total) and validation AP (orange) and AP50 (purple) on a 0-1
+/// scale, over iterations, as a PNG line chart.
+fn draw_curves(path: &Path, log: &[StepStats], val: &[ValPoint]) -> Result<()> {
     let (w, h) = (800u32, 400u32);
     let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
     if log.len() >= 2 {
@@ -208,15 +319,17 @@ fn draw_curves(path: &Path, log: &[StepStats]) -> Result<()> {
             (|s| s.loss_iou, [30, 150, 30]),
         ];
         let ymax = log.iter().map(|s| s.total()).fold(0f32, f32::max).max(1e-6);
-        let n = log.len() as f32 - 1.0;
-        for (f, c) in series {
-            let pt = |i: usize| {
-                let x = 20.0 + (w as f32 - 40.0) * i as f32 / n;
-                let y = (h as f32 - 20.0) - (h as f32 - 40.0) * (f(&log[i]) / ymax).clamp(0.0, 1.0);
-                (x, y)
-            };
-            for i in 1..log.len() {
-                let (a, b) = (pt(i - 1), pt(i));
+        let (first, last) = (log[0].iter as f32, log[log.len() - 1].iter as f32);
+        let span = (last - first).max(1.0);
+        // (iteration, value in 0..1) → pixel.
+        let px = |it: f32, v: f32| {
+            let x = 20.0 + (w as f32 - 40.0) * (it - first) / span;
+            let y = (h as f32 - 20.0) - (h as f32 - 40.0) * v.clamp(0.0, 1.0);
+            (x, y)
+        };
+        let mut line = |pts: &[(f32, f32)], c: [u8; 3]| {
+            for p in pts.windows(2) {
+                let (a, b) = (p[0], p[1]);
                 let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()) as usize).max(1);
                 for t in 0..=steps {
                     let u = t as f32 / steps as f32;
@@ -226,6 +339,17 @@ fn draw_curves(path: &Path, log: &[StepStats]) -> Result<()> {
                     }
                 }
             }
+        };
+        for (f, c) in series {
+            let pts: Vec<_> = log.iter().map(|s| px(s.iter as f32, f(s) / ymax)).collect();
+            line(&pts, c);
+        }
+        for (f, c) in [
+            ((|v: &ValPoint| v.ap) as fn(&ValPoint) -> f64, [240, 140, 0]),
+            (|v: &ValPoint| v.ap50, [140, 40, 180]),
+        ] {
+            let pts: Vec<_> = val.iter().map(|v| px(v.iter as f32, f(v) as f32)).collect();
+            line(&pts, c);
         }
     }
     let tmp = path.with_extension("png.tmp");
@@ -233,6 +357,142 @@ fn draw_curves(path: &Path, log: &[StepStats]) -> Result<()> {
         .with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
     Ok(())
+}
+
+/// `--bench`: the training step's speed on random data, the counterpart of
+/// the PyTorch anchor (`train_torch.py`, same preset, batch and size flags).
+///
+/// Each sample is a random image with six random boxes and their visible
+/// masks, trained through the full [`Trainer::step`] (targets, forward, the
+/// three losses, backward, clipping, AdamW); the anchor's step skips the
+/// assignment and draws 60 random positives, so this side does strictly
+/// more work. Prints one JSON line: median seconds per iteration, images/s,
+/// peak RSS and the median time of each stage.
+fn bench(args: &Args) -> Result<()> {
+    if args.iters == 0 || args.batch == 0 {
+        bail!("--iters and --batch must be at least 1");
+    }
+    let (w, h) = parse_size(&args.size)?;
+    let names: Vec<String> = match classes(args)? {
+        Some(c) => c.pairs().iter().map(|p| p.1.clone()).collect(),
+        None => (0..8).map(|i| format!("class_{i}")).collect(),
+    };
+    let n_classes = names.len();
+    let (cfg, opts) = match args.preset {
+        Preset::Small => (Config::small(names), NetOptions::scratch()),
+        Preset::R50 => (Config::r50(names), NetOptions::fine_tune()),
+    };
+    let net = TrainNet::init(&cfg, args.seed, opts, &Device::Cpu)?;
+    let params: usize = net
+        .parameter_names()
+        .iter()
+        .filter_map(|n| net.var(n))
+        .map(|v| v.as_tensor().elem_count())
+        .sum();
+    let sampling = match args.sampling {
+        SamplingArg::Mask => Sampling::Mask,
+        SamplingArg::Mbd => Sampling::Mbd,
+        SamplingArg::Center => Sampling::Center,
+    };
+    let total = args.warmup + args.iters;
+    let mut trainer = Trainer::new(net, TrainerConfig::new(sampling, total, args.seed));
+    let mut secs = Vec::new();
+    let mut stages: Vec<StageTimes> = Vec::new();
+    for i in 0..total {
+        let batch: Vec<TrainSample> = (0..args.batch)
+            .map(|k| random_sample(w, h, n_classes, sample_seed(args.seed, i, k)))
+            .collect();
+        let t0 = std::time::Instant::now();
+        let s = trainer
+            .step(&batch)
+            .with_context(|| format!("iteration {i}"))?;
+        let t = t0.elapsed().as_secs_f64();
+        eprintln!("iteration {i}: {t:.3} s, loss {:.4}", s.total());
+        if i >= args.warmup {
+            secs.push(t);
+            stages.push(s.timing);
+        }
+    }
+    let med = median(secs);
+    let stage = |f: fn(&StageTimes) -> f64| median(stages.iter().map(f).collect());
+    let line = serde_json::json!({
+        "preset": format!("{:?}", args.preset).to_lowercase(),
+        "batch": args.batch,
+        "size": args.size,
+        "params": params,
+        "threads": rayon::current_num_threads(),
+        "median_s": med,
+        "images_per_s": args.batch as f64 / med,
+        "peak_rss_mb": peak_rss_mb(),
+        "stage_s": {
+            "targets": stage(|s| s.targets),
+            "forward": stage(|s| s.forward),
+            "backward": stage(|s| s.backward),
+            "optimizer": stage(|s| s.optimizer),
+        },
+    });
+    println!("{line}");
+    if let Some(p) = &args.json {
+        std::fs::write(p, format!("{line}\n"))
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// A random sample: uniform noise, six boxes, each visible but for a cut-out.
+fn random_sample(w: u32, h: u32, classes: usize, seed: u64) -> TrainSample {
+    let mut s = seed;
+    let mut next = move || {
+        s = splitmix64(s);
+        (s >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let image = image::RgbImage::from_fn(w, h, |_, _| {
+        image::Rgb([0, 1, 2].map(|_| (next() * 255.0) as u8))
+    });
+    let mut boxes = Vec::new();
+    let mut labels = Vec::new();
+    let mut masks = Vec::new();
+    for _ in 0..6 {
+        let bw = (0.15 + 0.35 * next()) * w as f64;
+        let bh = (0.15 + 0.35 * next()) * h as f64;
+        let x1 = next() * (w as f64 - bw);
+        let y1 = next() * (h as f64 - bh);
+        let b = [x1 as f32, y1 as f32, (x1 + bw) as f32, (y1 + bh) as f32];
+        let (cx, cy) = (x1 + next() * bw, y1 + next() * bh);
+        let mask = image::GrayImage::from_fn(w, h, |x, y| {
+            let (x, y) = (x as f64 + 0.5, y as f64 + 0.5);
+            let inside = x >= x1 && x < x1 + bw && y >= y1 && y < y1 + bh;
+            let cut = x >= cx && y >= cy;
+            image::Luma([if inside && !cut { 255 } else { 0 }])
+        });
+        boxes.push(b);
+        labels.push((next() * classes as f64) as usize % classes);
+        masks.push(mask);
+    }
+    TrainSample {
+        image,
+        boxes,
+        labels,
+        masks: Some(masks),
+        source: format!("random/{seed}"),
+    }
+}
+
+fn peak_rss_mb() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb: f64 = s
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()?;
+    Some(kb / 1024.0)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 fn main() -> Result<()> {
@@ -243,6 +503,12 @@ fn main() -> Result<()> {
             .build_global()
             .context("thread pool")?;
     }
+    if args.bench {
+        return bench(&args);
+    }
+    let (Some(data), Some(split), Some(out)) = (&args.data, &args.split, &args.out) else {
+        bail!("--data, --split and --out are required");
+    };
     if args.checkpoint_every == 0 {
         bail!("--checkpoint-every must be at least 1");
     }
@@ -270,7 +536,7 @@ fn main() -> Result<()> {
         ..AugmentConfig::default()
     };
     let data_cfg = TrainDataConfig {
-        split: args.split.clone(),
+        split: split.clone(),
         classes: classes(&args)?,
         with_masks,
         skip_bad: args.skip_bad,
@@ -278,12 +544,12 @@ fn main() -> Result<()> {
         background_dir: args.backgrounds.clone(),
         ..TrainDataConfig::default()
     };
-    let src = BopTrainSet::open(&args.data, data_cfg.clone())
-        .with_context(|| format!("opening {}/{}", args.data.display(), args.split))?;
+    let src = BopTrainSet::open(data, data_cfg.clone())
+        .with_context(|| format!("opening {}/{}", data.display(), split))?;
     let st = src.stats();
     eprintln!(
         "{}: {} images, {} instances",
-        args.data.display(),
+        data.display(),
         st.images,
         st.instances
     );
@@ -335,23 +601,31 @@ fn main() -> Result<()> {
         );
     }
     net.set_classes(&cats, args.dataset.clone())?;
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
-    let last = args.out.join("last.safetensors");
+    net.set_input_size(size);
+    let val_ap = match (&args.val_data, &args.val_split) {
+        (Some(d), Some(s)) if args.eval_every > 0 => {
+            Some(ValAp::open(d, s, args.val_images, &cats)?)
+        }
+        _ => None,
+    };
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let last = out.join("last.safetensors");
     let tc = TrainerConfig {
         lr: args.lr,
         ..TrainerConfig::new(sampling, args.iters, args.seed)
     };
     let mut trainer = Trainer::new(net, tc);
-    let log_path = args.out.join("log.jsonl");
+    let log_path = out.join("log.jsonl");
     let mut log: Vec<StepStats> = Vec::new();
+    let mut val_log: Vec<ValPoint> = Vec::new();
     if args.resume {
         trainer
             .resume(&last)
             .with_context(|| format!("resuming from {}", last.display()))?;
         // The checkpoint holds the weights; the metadata is this run's.
         trainer.net.set_classes(&cats, args.dataset.clone())?;
-        log = truncate_log(&log_path, trainer.iter)?;
+        trainer.net.set_input_size(size);
+        (log, val_log) = truncate_log(&log_path, trainer.iter)?;
         eprintln!("resumed at iteration {}", trainer.iter);
     } else if log_path.exists() {
         std::fs::remove_file(&log_path)
@@ -398,26 +672,47 @@ fn main() -> Result<()> {
             "loss_iou": s.loss_iou, "loss": s.total(), "grad_norm": s.grad_norm,
             "positives": s.positives, "seconds": secs,
             "images_per_s": samples.len() as f64 / secs.max(1e-9),
+            "stage_s": {
+                "targets": s.timing.targets, "forward": s.timing.forward,
+                "backward": s.timing.backward, "optimizer": s.timing.optimizer,
+            },
         });
         if let Some(v) = &val {
             if args.eval_every > 0 && (it + 1).is_multiple_of(args.eval_every) {
                 let vb = batch(v, args.batch, args.seed ^ 0x5A1, 0)?;
                 let e = trainer.evaluate(&vb)?;
                 line["val_loss"] = serde_json::json!(e.total());
+                if let Some(v) = &val_ap {
+                    bar.set_message(format!("scoring {} validation images", v.images.len()));
+                    let (ap, ap50) = v
+                        .score(&trainer.net)
+                        .with_context(|| format!("validation AP after iteration {it}"))?;
+                    line["val_ap"] = serde_json::json!(ap);
+                    line["val_ap50"] = serde_json::json!(ap50);
+                    val_log.push(ValPoint { iter: it, ap, ap50 });
+                }
             }
         }
         writeln!(logf, "{line}").context("writing log.jsonl")?;
-        bar.set_message(format!("loss {:.3} lr {:.2e}", s.total(), s.lr));
+        bar.set_message(format!(
+            "cls {:.3} bbox {:.3} iou {:.3} lr {:.2e} {:.1} img/s",
+            s.loss_cls,
+            s.loss_bbox,
+            s.loss_iou,
+            s.lr,
+            samples.len() as f64 / secs.max(1e-9)
+        ));
         bar.inc(1);
         log.push(s);
         if trainer.iter.is_multiple_of(args.checkpoint_every) || trainer.iter == args.iters {
             trainer.save_checkpoint(&last)?;
-            draw_curves(&args.out.join("curves.png"), &log)?;
+            draw_curves(&out.join("curves.png"), &log, &val_log)?;
         }
     }
     bar.finish();
-    trainer.net.save(&args.out.join("model.safetensors"))?;
-    draw_curves(&args.out.join("curves.png"), &log)?;
+    let dtype = if args.half { Dtype::F16 } else { Dtype::F32 };
+    trainer.net.save_as(&out.join("model.safetensors"), dtype)?;
+    draw_curves(&out.join("curves.png"), &log, &val_log)?;
     if loader.skipped() > 0 {
         eprintln!("skipped {} samples:", loader.skipped());
         for m in loader.skip_messages() {
@@ -430,6 +725,6 @@ fn main() -> Result<()> {
             eprintln!("  {m}");
         }
     }
-    eprintln!("wrote {}", args.out.display());
+    eprintln!("wrote {}", out.display());
     Ok(())
 }

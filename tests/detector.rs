@@ -294,25 +294,6 @@ fn bad_inputs_give_clear_errors_and_no_output() {
 }
 
 #[test]
-fn no_weights_explains_how_to_convert() {
-    let dir = common::tmpdir("detect-noweights");
-    let img = tiny("image.png");
-    let json = dir.join("d.json");
-    assert_fails(
-        &["--image", s(&img), "--json", s(&json)],
-        &dir,
-        "radet-convert",
-        &[&json],
-    );
-    let o = run(&["--image", s(&img)], &dir);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        err.contains("weights/default.safetensors") && err.contains("weights/README.md"),
-        "{err}"
-    );
-}
-
-#[test]
 fn library_rejects_empty_images_and_bad_tensors() {
     let det = Detector::load(weights(), &Device::Cpu).unwrap();
     let empty = image::DynamicImage::new_rgb8(0, 0);

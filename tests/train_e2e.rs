@@ -1,6 +1,7 @@
-//! End to end: `synth` a tiny split, `train` on it, `detect` with the result,
-//! and a run killed with SIGKILL then `--resume`d logs the same losses as an
-//! uninterrupted one.
+//! End to end: `synth` a tiny split, `train` on it (with validation AP),
+//! `detect` with the result, and a run killed with SIGKILL then `--resume`d
+//! on another thread count logs the same losses and saves the same model as
+//! an uninterrupted one.
 
 mod common;
 
@@ -59,6 +60,14 @@ fn train_args(data: &Path, out: &Path, iters: u64) -> Vec<String> {
         "1",
         "--checkpoint-every",
         "2",
+        "--val-data",
+        data.to_str().unwrap(),
+        "--val-split",
+        "train",
+        "--eval-every",
+        "3",
+        "--val-images",
+        "4",
         "--out",
         out.to_str().unwrap(),
     ]
@@ -113,6 +122,19 @@ fn synth_train_detect_resume() {
     }
     image::open(full.join("curves.png")).unwrap();
     let log_full = read_log(&full);
+    // Validation AP at the evaluation steps (iterations 2 and 5), in [0, 1].
+    let text = std::fs::read_to_string(full.join("log.jsonl")).unwrap();
+    let evals: Vec<u64> = text
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| {
+            ["val_ap", "val_ap50"]
+                .iter()
+                .all(|k| v[*k].as_f64().is_some_and(|a| (0.0..=1.0).contains(&a)))
+        })
+        .map(|v| v["iter"].as_u64().unwrap())
+        .collect();
+    assert_eq!(evals, [2, 5]);
     assert_eq!(
         log_full.iter().map(|l| l.0).collect::<Vec<_>>(),
         (0..iters).collect::<Vec<_>>()
@@ -151,7 +173,8 @@ fn synth_train_detect_resume() {
         assert!(cfg.classes.iter().any(|n| n == c), "{c}");
     }
 
-    // Killed after the checkpoint at iteration 2, then resumed.
+    // Killed after the checkpoint at iteration 2, then resumed with another
+    // thread count: the same losses and the same model, bit for bit.
     let cut = root.join("cut");
     let mut child = Command::new(common::example_bin("train"))
         .args(train_args(&data, &cut, iters))
@@ -176,11 +199,18 @@ fn synth_train_detect_resume() {
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
     let mut args = train_args(&data, &cut, iters);
+    let t = args.iter().position(|a| a == "--threads").unwrap();
+    args[t + 1] = "2".into();
     args.push("--resume".into());
     let o = common::run_example("train", &args);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "resume: {err}");
     assert!(err.contains("resumed at iteration"), "{err}");
     assert_eq!(read_log(&cut), log_full);
+    assert!(
+        std::fs::read(cut.join("model.safetensors")).unwrap()
+            == std::fs::read(full.join("model.safetensors")).unwrap(),
+        "the resumed 2-thread run saved another model than the 1-thread run"
+    );
     let _ = std::fs::remove_dir_all(&root);
 }

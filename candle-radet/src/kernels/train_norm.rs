@@ -220,7 +220,10 @@ fn with_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> R) -> candle_co
     Ok(f(slice(s, l, what)?))
 }
 
-/// Per-plane `(Σ a, Σ b)` in f64 for each `hw`-sized plane, in parallel.
+/// Per plane `p` of `hw` elements, `(Σ a, Σ b)` over `f(p, i)` for the
+/// plane's flat indices `i`, in f64, in parallel over planes. Each plane
+/// sums in eight interleaved lanes combined in a fixed order (fast, and
+/// independent of the thread count).
 fn plane_sums(
     planes: usize,
     hw: usize,
@@ -229,13 +232,22 @@ fn plane_sums(
     (0..planes)
         .into_par_iter()
         .map(|p| {
-            let (mut a, mut b) = (0f64, 0f64);
-            for i in 0..hw {
-                let (u, v) = f(p, p * hw + i);
-                a += u;
-                b += v;
+            let (mut a, mut b) = ([0f64; 8], [0f64; 8]);
+            let base = p * hw;
+            let full = hw / 8 * 8;
+            for j in (0..full).step_by(8) {
+                for l in 0..8 {
+                    let (u, v) = f(p, base + j + l);
+                    a[l] += u;
+                    b[l] += v;
+                }
             }
-            (a, b)
+            for (l, j) in (full..hw).enumerate() {
+                let (u, v) = f(p, base + j);
+                a[l] += u;
+                b[l] += v;
+            }
+            (a.iter().sum(), b.iter().sum())
         })
         .collect()
 }
@@ -373,13 +385,16 @@ impl NormAct {
                 dy[i] as f64
             }
         };
-        let xhat = |p: usize, i: usize| {
-            let s = kind.stat(p / c, p % c, c);
-            (x[i] as f64 - st.mean[s]) * st.inv[s]
-        };
+        // Per plane: its statistic's mean and 1/σ.
+        let pm: Vec<(f64, f64)> = (0..n * c)
+            .map(|p| {
+                let s = kind.stat(p / c, p % c, c);
+                (st.mean[s], st.inv[s])
+            })
+            .collect();
         let sums = plane_sums(n * c, hw, |p, i| {
             let gi = g(i);
-            (gi, gi * xhat(p, i))
+            (gi, gi * (x[i] as f64 - pm[p].0) * pm[p].1)
         });
         let mut dbeta = vec![0f64; c];
         let mut dgamma = vec![0f64; c];
@@ -425,10 +440,20 @@ impl NormAct {
             dx.par_chunks_mut(hw).enumerate().for_each(|(p, out)| {
                 let ci = p % c;
                 let s = kind.stat(p / c, ci, c);
-                let gm = gamma[ci] as f64;
-                for (k, o) in out.iter_mut().enumerate() {
-                    let i = p * hw + k;
-                    *o = (st.inv[s] * (gm * g(i) - ma[s] - xhat(p, i) * mb[s])) as f32;
+                let (mean, inv) = pm[p];
+                // dx = inv·(γ·g − ma − x̂·mb), linear in g and (x − μ).
+                let ka = (inv * gamma[ci] as f64) as f32;
+                let kb = (-inv * inv * mb[s]) as f32;
+                let kc = (-inv * ma[s]) as f32;
+                let mean = mean as f32;
+                let r = p * hw..(p + 1) * hw;
+                for ((o, (&xv, &yv)), &d) in out
+                    .iter_mut()
+                    .zip(x[r.clone()].iter().zip(&y[r.clone()]))
+                    .zip(&dy[r])
+                {
+                    let gi = if relu && !(yv > 0.0) { 0.0 } else { d };
+                    *o = ka * gi + kb * (xv - mean) + kc;
                 }
             });
         }
@@ -496,7 +521,7 @@ mod tests {
         let xv = rand(n * c * h * w, 3 + c as u64);
         let gv: Vec<f32> = rand(c, 5).iter().map(|v| v + 1.0).collect();
         let bv = rand(c, 6);
-        let rv = rand(n * c * h * w, 9);
+        let rv = rand(n * c * h * w, 1009);
         let run = |dt: DType| {
             let v = |d: &[f32], s: &[usize]| {
                 Var::from_tensor(

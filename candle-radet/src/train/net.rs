@@ -22,6 +22,7 @@ use std::path::Path;
 
 use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Shape, Tensor, Var};
 use candle_nn::VarMap;
+use rayon::prelude::*;
 
 use crate::config::{Config, FORMAT_KEY, FORMAT_VERSION, METADATA_KEY};
 use crate::error::{Error, Result};
@@ -245,6 +246,13 @@ impl TrainNet {
         self.cfg.dataset = dataset;
         Ok(())
     }
+    /// Sets the saved model's test resize target to the training size
+    /// (`(width, height)`, stored as `(long, short)`), so inference sees
+    /// objects at the scale they were trained at.
+    pub fn set_input_size(&mut self, (w, h): (u32, u32)) {
+        self.cfg.test.input_size = (w.max(h), w.min(h));
+    }
+
     pub fn options(&self) -> &NetOptions {
         &self.opts
     }
@@ -513,11 +521,26 @@ impl TrainNet {
     /// Writes `model.safetensors`-style weights: official key names and the
     /// crate's `radet.config` metadata, so [`crate::Detector::load`] runs it.
     /// Atomic (temporary file, then rename).
+    /// The inference [`crate::detector::Detector`] of the current weights,
+    /// with BN folded exactly as when the saved model loads (for validation
+    /// during training without a round trip through a file).
+    pub fn detector(&self) -> Result<crate::detector::Detector> {
+        let tensors: HashMap<String, Tensor> = self.tensors()?.into_iter().collect();
+        let vb = candle_nn::VarBuilder::from_tensors(tensors, DType::F32, &self.device);
+        crate::detector::Detector::new(self.cfg.clone(), vb, &self.device)
+    }
+
     pub fn save(&self, path: &Path) -> Result<()> {
+        self.save_as(path, weights::Dtype::F32)
+    }
+
+    /// [`TrainNet::save`] storing the tensors as `dtype` (F16 halves the
+    /// file; inference computes in f32 either way).
+    pub fn save_as(&self, path: &Path, dtype: weights::Dtype) -> Result<()> {
         let mut meta = BTreeMap::new();
         meta.insert(METADATA_KEY.to_string(), self.cfg.to_json());
         meta.insert(FORMAT_KEY.to_string(), FORMAT_VERSION.to_string());
-        write_tensors(path, &self.tensors()?, &meta)
+        write_tensors_as(path, &self.tensors()?, &meta, dtype)
     }
 
     /// Replaces every tensor's value (e.g. on resume); shapes must match.
@@ -544,6 +567,16 @@ pub fn write_tensors(
     tensors: &[(String, Tensor)],
     meta: &BTreeMap<String, String>,
 ) -> Result<()> {
+    write_tensors_as(path, tensors, meta, weights::Dtype::F32)
+}
+
+/// [`write_tensors`] storing the tensors as `dtype`.
+pub fn write_tensors_as(
+    path: &Path,
+    tensors: &[(String, Tensor)],
+    meta: &BTreeMap<String, String>,
+    dtype: weights::Dtype,
+) -> Result<()> {
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
         .iter()
         .map(|(n, t)| {
@@ -561,7 +594,7 @@ pub fn write_tensors(
             data: b,
         })
         .collect();
-    weights::write_safetensors(path, &views, weights::Dtype::F32, meta)
+    weights::write_safetensors(path, &views, dtype, meta)
 }
 
 fn normal(rng: &mut Rng, n: usize, std: f64) -> Vec<f32> {
@@ -624,39 +657,76 @@ fn pool_dims(h: usize, w: usize) -> (usize, usize) {
     ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1)
 }
 
-/// For every output, the flat input index of its (first) maximum.
-fn pool_argmax(x: &[f64], n: usize, h: usize, w: usize) -> Vec<usize> {
+/// For every output of one `h × w` plane, the index in the plane of its
+/// maximum (the first; a NaN wins, as in PyTorch).
+fn pool_argmax<T: PartialOrd + Copy>(x: &[T], h: usize, w: usize) -> Vec<usize> {
     let (oh, ow) = pool_dims(h, w);
-    let mut out = Vec::with_capacity(n * oh * ow);
-    for p in 0..n {
-        let base = p * h * w;
-        for oy in 0..oh {
-            for ox in 0..ow {
-                let mut best = usize::MAX;
-                let mut bv = f64::NEG_INFINITY;
-                for ky in 0..3 {
-                    let y = (oy * 2 + ky) as isize - 1;
-                    if y < 0 || y >= h as isize {
+    let mut out = Vec::with_capacity(oh * ow);
+    for oy in 0..oh {
+        for ox in 0..ow {
+            let mut best = usize::MAX;
+            for ky in 0..3 {
+                let y = (oy * 2 + ky) as isize - 1;
+                if y < 0 || y >= h as isize {
+                    continue;
+                }
+                for kx in 0..3 {
+                    let xx = (ox * 2 + kx) as isize - 1;
+                    if xx < 0 || xx >= w as isize {
                         continue;
                     }
-                    for kx in 0..3 {
-                        let xx = (ox * 2 + kx) as isize - 1;
-                        if xx < 0 || xx >= w as isize {
-                            continue;
-                        }
-                        let i = base + y as usize * w + xx as usize;
-                        let v = x[i];
-                        if v > bv || v.is_nan() || best == usize::MAX {
-                            bv = v;
-                            best = i;
-                        }
+                    let i = y as usize * w + xx as usize;
+                    #[allow(clippy::eq_op)]
+                    let nan = x[i] != x[i];
+                    if best == usize::MAX || x[i] > x[best] || nan {
+                        best = i;
                     }
                 }
-                out.push(best);
             }
+            out.push(best);
         }
     }
     out
+}
+
+/// The pooled planes of `x` (`planes × h × w`), in parallel over planes.
+fn pool_forward<T: PartialOrd + Copy + Send + Sync + Default>(
+    x: &[T],
+    h: usize,
+    w: usize,
+) -> Vec<T> {
+    let (oh, ow) = pool_dims(h, w);
+    let mut y = vec![T::default(); x.len() / (h * w).max(1) * oh * ow];
+    if oh * ow > 0 {
+        y.par_chunks_mut(oh * ow)
+            .zip(x.par_chunks(h * w))
+            .for_each(|(out, plane)| {
+                for (o, i) in out.iter_mut().zip(pool_argmax(plane, h, w)) {
+                    *o = plane[i];
+                }
+            });
+    }
+    y
+}
+
+/// Each output's gradient routed to its maximum, in parallel over planes.
+fn pool_backward<T, G>(x: &[T], g: &[G], h: usize, w: usize) -> Vec<G>
+where
+    T: PartialOrd + Copy + Send + Sync,
+    G: Copy + Default + Send + Sync + std::ops::AddAssign,
+{
+    let (oh, ow) = pool_dims(h, w);
+    let mut gi = vec![G::default(); x.len()];
+    if oh * ow > 0 {
+        gi.par_chunks_mut(h * w)
+            .zip(x.par_chunks(h * w).zip(g.par_chunks(oh * ow)))
+            .for_each(|(out, (plane, go))| {
+                for (o, i) in pool_argmax(plane, h, w).into_iter().enumerate() {
+                    out[i] += go[o];
+                }
+            });
+    }
+    gi
 }
 
 impl CustomOp1 for MaxPool3x3S2 {
@@ -668,19 +738,15 @@ impl CustomOp1 for MaxPool3x3S2 {
         let (n, c, h, w) = l.shape().dims4()?;
         let (oh, ow) = pool_dims(h, w);
         let shape = Shape::from((n, c, oh, ow));
-        let gather = |x: Vec<f64>| -> Vec<f64> {
-            pool_argmax(&x, n * c, h, w)
-                .into_iter()
-                .map(|i| x[i])
-                .collect()
-        };
         match s {
-            CpuStorage::F32(v) => {
-                let x: Vec<f64> = contiguous(v, l)?.iter().map(|&a| a as f64).collect();
-                let y = gather(x).into_iter().map(|a| a as f32).collect();
-                Ok((CpuStorage::F32(y), shape))
-            }
-            CpuStorage::F64(v) => Ok((CpuStorage::F64(gather(contiguous(v, l)?)), shape)),
+            CpuStorage::F32(v) => Ok((
+                CpuStorage::F32(pool_forward(&contiguous(v, l)?, h, w)),
+                shape,
+            )),
+            CpuStorage::F64(v) => Ok((
+                CpuStorage::F64(pool_forward(&contiguous(v, l)?, h, w)),
+                shape,
+            )),
             _ => candle_core::bail!("max_pool_3x3_s2: f32 or f64 input"),
         }
     }
@@ -691,16 +757,21 @@ impl CustomOp1 for MaxPool3x3S2 {
         _res: &Tensor,
         grad_res: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
-        let (n, c, h, w) = arg.dims4()?;
-        let x: Vec<f64> = arg.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
-        let g: Vec<f64> = grad_res.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
-        let mut gi = vec![0f64; x.len()];
-        for (o, i) in pool_argmax(&x, n * c, h, w).into_iter().enumerate() {
-            gi[i] += g[o];
-        }
-        Ok(Some(
-            Tensor::from_vec(gi, (n, c, h, w), arg.device())?.to_dtype(arg.dtype())?,
-        ))
+        let (_, _, h, w) = arg.dims4()?;
+        let gi = match arg.dtype() {
+            DType::F32 => {
+                let x: Vec<f32> = arg.flatten_all()?.to_vec1()?;
+                let g: Vec<f32> = grad_res.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+                Tensor::from_vec(pool_backward(&x, &g, h, w), arg.shape(), arg.device())?
+            }
+            _ => {
+                let x: Vec<f64> = arg.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
+                let g: Vec<f64> = grad_res.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
+                Tensor::from_vec(pool_backward(&x, &g, h, w), arg.shape(), arg.device())?
+                    .to_dtype(arg.dtype())?
+            }
+        };
+        Ok(Some(gi))
     }
 }
 

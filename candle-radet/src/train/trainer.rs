@@ -5,6 +5,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
+use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 
@@ -76,6 +77,21 @@ pub struct StepStats {
     pub grad_norm: f64,
     /// Σ weights of the positive cells of the batch.
     pub positives: f32,
+    /// Where the iteration's time went.
+    pub timing: StageTimes,
+}
+
+/// Seconds spent in each stage of one iteration.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    /// Batch tensor, sampling (visibility maps for MBD) and targets.
+    pub targets: f64,
+    /// Network forward and the three losses.
+    pub forward: f64,
+    /// Autograd backward.
+    pub backward: f64,
+    /// Gradient gathering, clipping, AdamW and the parameter update.
+    pub optimizer: f64,
 }
 
 impl StepStats {
@@ -200,12 +216,21 @@ impl Trainer {
     /// parameter changes.
     pub fn step(&mut self, samples: &[TrainSample]) -> Result<StepStats> {
         let iter = self.iter;
+        let mut timing = StageTimes::default();
+        let mut clock = Instant::now();
+        let mut lap = |t: &mut f64| {
+            let now = Instant::now();
+            *t = (now - clock).as_secs_f64();
+            clock = now;
+        };
         let (x, targets) = self.inputs(samples, |k| {
             splitmix64(self.cfg.seed ^ splitmix64(iter) ^ (k as u64).rotate_left(40))
         })?;
+        lap(&mut timing.targets);
         let out = self.net.forward(&x, true)?;
         let losses = radet_losses(&out.cls, &out.reg, &out.iou, &targets, &self.cfg.loss)?;
         let (lc, lb, li) = losses.values()?;
+        lap(&mut timing.forward);
         if !(lc.is_finite() && lb.is_finite() && li.is_finite()) {
             return Err(Error::NonFiniteLoss {
                 iter: self.iter,
@@ -215,6 +240,7 @@ impl Trainer {
             });
         }
         let grads = losses.total()?.backward()?;
+        lap(&mut timing.backward);
         let vars = self.net.trainable();
         let mut g: Vec<Vec<f32>> = vars
             .iter()
@@ -241,6 +267,7 @@ impl Trainer {
             let t = Tensor::from_vec(vals, v.as_tensor().dims(), v.as_tensor().device())?;
             v.set(&t)?;
         }
+        lap(&mut timing.optimizer);
         let stats = StepStats {
             iter: self.iter,
             lr,
@@ -249,6 +276,7 @@ impl Trainer {
             loss_iou: li,
             grad_norm: norm,
             positives: targets.positive_weight(),
+            timing,
         };
         self.iter += 1;
         Ok(stats)
@@ -271,6 +299,7 @@ impl Trainer {
             loss_iou: li,
             grad_norm: 0.0,
             positives: targets.positive_weight(),
+            timing: StageTimes::default(),
         })
     }
 
