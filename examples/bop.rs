@@ -473,6 +473,34 @@ fn evaluate_results(
     print_table(&e);
     let mut j = stats_json(&e);
     j.insert("per_class".into(), serde_json::to_value(&e.per_class)?);
+    // AP by visibility, when the ground truth carries visib_fract.
+    if gt.annotations.iter().any(|a| a.visib_fract.is_some()) {
+        let mut bins = Vec::new();
+        println!();
+        println!(
+            "{:<24} {:>8} {:>8} {:>8} {:>8}",
+            "visib_fract", "#gt", "AP", "AP50", "AP75"
+        );
+        for (lo, hi) in bop::VISIBILITY_BINS {
+            let b = bop::visibility_bin(gt, lo, hi);
+            let n = b.annotations.iter().filter(|a| !a.ignore).count();
+            let s = eval::evaluate(&b, &dets, &params)
+                .context("evaluation by visibility")?
+                .stats
+                .to_array();
+            println!(
+                "{:<24} {n:>8} {:>8.3} {:>8.3} {:>8.3}",
+                format!("{lo:.1}-{hi:.1}"),
+                s[0],
+                s[1],
+                s[2]
+            );
+            bins.push(
+                json!({"lo": lo, "hi": hi, "num_gt": n, "AP": s[0], "AP50": s[1], "AP75": s[2]}),
+            );
+        }
+        j.insert("by_visibility".into(), json!(bins));
+    }
     j.insert("num_images".into(), json!(e.num_images));
     j.insert(
         "num_gt".into(),

@@ -140,6 +140,18 @@ fn synth_train_detect_resume() {
         (0..iters).collect::<Vec<_>>()
     );
 
+    // The checkpoint is not a model, and says so.
+    let e = candle_radet::detector::Detector::load(
+        full.join("last.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .err()
+    .expect("a checkpoint is not a model");
+    assert!(
+        matches!(e, candle_radet::Error::TrainingCheckpoint { .. }),
+        "{e}"
+    );
+
     // The model names the synth classes with their BOP ids.
     let cfg = candle_radet::weights::read_config(&full.join("model.safetensors")).unwrap();
     assert_eq!(cfg.classes, ["logo_disc", "coffee_cup", "gold_coin"]);

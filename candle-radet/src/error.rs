@@ -45,6 +45,10 @@ pub enum Error {
     #[error("{path}: metadata: {reason}")]
     Metadata { path: PathBuf, reason: String },
 
+    /// A `train` checkpoint (`last.safetensors`: the weights plus AdamW
+    /// state) given where a model is expected.
+    #[error("{path}: a training checkpoint (weights plus optimiser state), not a model: load the run's model.safetensors")]
+    TrainingCheckpoint { path: PathBuf },
     /// The tensors do not match the architecture of the configuration.
     #[error("{path}: tensors do not match the architecture: {}", mismatch_text(.missing, .unexpected, .wrong_shape))]
     TensorMismatch {
@@ -228,7 +232,8 @@ impl Error {
     }
 }
 
-/// `"missing: a, b; unexpected: c; wrong shape: d: [1], expected [2]"`
+/// `"2 missing: a, b; 1 unexpected: c; 1 wrong shape: d: [1], expected [2]"`,
+/// each list cut after [`MISMATCH_LISTED`] names (the error struct keeps all).
 fn mismatch_text(missing: &[String], unexpected: &[String], wrong_shape: &[String]) -> String {
     let mut parts = Vec::new();
     for (what, list) in [
@@ -237,8 +242,15 @@ fn mismatch_text(missing: &[String], unexpected: &[String], wrong_shape: &[Strin
         ("wrong shape", wrong_shape),
     ] {
         if !list.is_empty() {
-            parts.push(format!("{} {what}: {}", list.len(), list.join(", ")));
+            let mut text = list[..list.len().min(MISMATCH_LISTED)].join(", ");
+            if list.len() > MISMATCH_LISTED {
+                text.push_str(&format!(", … and {} more", list.len() - MISMATCH_LISTED));
+            }
+            parts.push(format!("{} {what}: {text}", list.len()));
         }
     }
     parts.join("; ")
 }
+
+/// Names listed per kind in a tensor-mismatch message.
+const MISMATCH_LISTED: usize = 12;

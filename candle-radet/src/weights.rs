@@ -211,6 +211,14 @@ pub fn check_tensors(cfg: &Config, actual: &[(String, Vec<usize>)], source: &Pat
     if missing.is_empty() && unexpected.is_empty() && wrong_shape.is_empty() {
         return Ok(());
     }
+    if missing.is_empty()
+        && wrong_shape.is_empty()
+        && unexpected.iter().all(|n| n.starts_with("optim."))
+    {
+        return Err(Error::TrainingCheckpoint {
+            path: source.to_path_buf(),
+        });
+    }
     Err(Error::TensorMismatch {
         path: source.to_path_buf(),
         missing,

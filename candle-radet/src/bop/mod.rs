@@ -27,5 +27,6 @@ pub use results::{
 };
 pub use scene::{
     annotate_scene_ids, mark_low_visibility, parse_image_path, read_targets, target_images,
-    BopDataset, BopScene, Camera, GtBox, GtInstance, GtOptions, Target,
+    visibility_bin, BopDataset, BopScene, Camera, GtBox, GtInstance, GtOptions, Target,
+    VISIBILITY_BINS,
 };

@@ -473,3 +473,34 @@ pub fn mark_low_visibility(gt: &mut CocoGt, min: f64) -> usize {
     }
     n
 }
+
+/// The visibility bins the evaluation reports AP for: `[lo, hi)` of
+/// `visib_fract` (the last bin includes 1).
+pub const VISIBILITY_BINS: [(f64, f64); 3] = [(0.6, 1.0), (0.3, 0.6), (0.1, 0.3)];
+
+/// A copy of `gt` in which only instances with `lo ≤ visib_fract < hi`
+/// (`≤ hi` when `hi` is 1) count: the others are flagged `ignore`, so a
+/// detection matching one of them is neither a hit nor a false positive,
+/// while a detection matching nothing stays a false positive in every bin.
+/// Instances without `visib_fract` are ignored. Evaluate with
+/// `EvalParams::honor_ignore`.
+///
+/// ```
+/// use candle_radet::bop::visibility_bin;
+/// use candle_radet::eval::{CocoGt, GtAnnotation};
+/// let ann = |id, v| GtAnnotation { id, image_id: 1, category_id: 1, bbox: [0.0, 0.0, 9.0, 9.0],
+///     area: None, iscrowd: false, ignore: false, visib_fract: Some(v) };
+/// let gt = CocoGt { annotations: vec![ann(1, 0.2), ann(2, 0.9)], ..Default::default() };
+/// let b = visibility_bin(&gt, 0.6, 1.0);
+/// assert_eq!(b.annotations.iter().map(|a| a.ignore).collect::<Vec<_>>(), [true, false]);
+/// ```
+pub fn visibility_bin(gt: &CocoGt, lo: f64, hi: f64) -> CocoGt {
+    let mut out = gt.clone();
+    for a in &mut out.annotations {
+        let inside = a
+            .visib_fract
+            .is_some_and(|v| v >= lo && (v < hi || (hi >= 1.0 && v <= hi)));
+        a.ignore |= !inside;
+    }
+    out
+}
