@@ -90,7 +90,7 @@ pub use packed::PackedConv;
 pub use pool::{max_pool2d, max_pool2d_candle};
 pub use resize::{upsample_nearest, upsample_nearest_candle};
 pub use sum::PackedConvSum;
-pub use train_conv::conv2d_train;
+pub use train_conv::{add_bias, conv2d_train};
 pub use train_norm::{norm_act, relu_train, Norm, NormOutput};
 
 /// Whether this CPU can run the AMX kernel (whatever the options say).

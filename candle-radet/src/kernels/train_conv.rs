@@ -524,19 +524,89 @@ pub fn conv2d_train(
         .conv2d(w, 0, stride, 1, 1)
 }
 
+/// `y + b` over the channels of `y` `[N, C, H, W]` (`b` `[C]`), in one
+/// pass each way for f32 on the CPU: the bias gradient is a per-plane sum
+/// in f64, summed over images in order (candle's broadcast backward is a
+/// single-threaded strided reduction); composed otherwise.
+pub fn add_bias(y: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    let (_, c, _, _) = y.dims4()?;
+    if b.dims1()? != c {
+        candle_core::bail!("add_bias: {c} channels but a bias of {}", b.elem_count());
+    }
+    if y.dtype() == DType::F32 && b.dtype() == DType::F32 && y.device().is_cpu() {
+        y.contiguous()?.apply_op2(&b.contiguous()?, BiasAdd)
+    } else {
+        y.broadcast_add(&b.reshape((1, c, 1, 1))?)
+    }
+}
+
+struct BiasAdd;
+
+impl CustomOp2 for BiasAdd {
+    fn name(&self) -> &'static str {
+        "radet-train-bias-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (_, c, h, w) = l1.shape().dims4()?;
+        let y = f32s(s1, l1, "input")?;
+        let b = f32s(s2, l2, "bias")?;
+        let mut out = y.to_vec();
+        if h * w > 0 {
+            out.par_chunks_mut(h * w)
+                .enumerate()
+                .for_each(|(p, plane)| {
+                    let v = b[p % c];
+                    plane.iter_mut().for_each(|o| *o += v);
+                });
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _y: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        dy: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n, c, h, w) = dy.dims4()?;
+        let g = dy.contiguous()?;
+        let db = {
+            let (st, l) = g.storage_and_layout();
+            let candle_core::Storage::Cpu(st) = &*st else {
+                candle_core::bail!("add_bias: the gradient must be on the CPU");
+            };
+            let d = f32s(st, l, "gradient")?;
+            let hw = (h * w).max(1);
+            let sums: Vec<f64> = d
+                .par_chunks(hw)
+                .map(|plane| plane.iter().map(|&v| v as f64).sum())
+                .collect();
+            let mut db = vec![0f64; c];
+            for (p, v) in sums.iter().enumerate().take(n * c) {
+                db[p % c] += v;
+            }
+            db.into_iter().map(|v| v as f32).collect::<Vec<f32>>()
+        };
+        let db = Tensor::from_vec(db, c, b.device())?.reshape(b.shape())?;
+        Ok((Some(g), Some(db)))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
     fn rand(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = crate::train::splitmix64(s);
-                (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-            })
-            .collect()
+        crate::train::uniform(n, seed)
     }
 
     /// Forward, input and weight gradients against candle's conv2d in f64
@@ -604,6 +674,32 @@ mod tests {
         check(2, 6, 9, 8, 3, 1, 2, 0);
         check(1, 4, 5, 6, 2, 3, 1, 0);
         check(3, 2, 1, 1, 3, 3, 1, 1);
+    }
+
+    #[test]
+    fn bias_matches_broadcast_add() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let y = Var::from_vec(rand(2 * 3 * 4 * 5, 11), (2, 3, 4, 5), &dev)?;
+        let b = Var::from_vec(rand(3, 12), 3, &dev)?;
+        let r = Tensor::from_vec(rand(2 * 3 * 4 * 5, 13), (2, 3, 4, 5), &dev)?;
+        let ours = add_bias(y.as_tensor(), b.as_tensor())?;
+        let theirs = y
+            .as_tensor()
+            .broadcast_add(&b.as_tensor().reshape((1, 3, 1, 1))?)?;
+        assert_eq!(
+            ours.flatten_all()?.to_vec1::<f32>()?,
+            theirs.flatten_all()?.to_vec1::<f32>()?
+        );
+        let g1 = (&ours * &r)?.sum_all()?.backward()?;
+        let g2 = (&theirs * &r)?.sum_all()?.backward()?;
+        for v in [y.as_tensor(), b.as_tensor()] {
+            let a: Vec<f32> = g1.get(v).unwrap().flatten_all()?.to_vec1()?;
+            let e: Vec<f32> = g2.get(v).unwrap().flatten_all()?.to_vec1()?;
+            for (p, q) in a.iter().zip(&e) {
+                assert!((p - q).abs() <= 1e-5, "{p} vs {q}");
+            }
+        }
+        Ok(())
     }
 
     #[test]

@@ -503,13 +503,11 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
+    /// Uniform in `[-1, 2)`.
     fn rand(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = crate::train::splitmix64(s);
-                (s >> 40) as f32 / (1u64 << 24) as f32 * 3.0 - 1.0
-            })
+        crate::train::uniform(n, seed)
+            .iter()
+            .map(|v| v * 3.0 + 0.5)
             .collect()
     }
 

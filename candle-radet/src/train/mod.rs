@@ -58,6 +58,18 @@ pub fn splitmix64(x: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// `n` values uniform in `[-0.5, 0.5)` from `seed` (test data).
+#[cfg(test)]
+pub(crate) fn uniform(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = splitmix64(s);
+            (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        })
+        .collect()
+}
+
 /// The dataset indices of batch `iter` (0-based) of a run.
 ///
 /// Batches walk epoch-wise permutations of `0..len` drawn from `seed` (a

@@ -619,7 +619,7 @@ pub fn conv(
 ) -> candle_core::Result<Tensor> {
     let y = crate::kernels::conv2d_train(x, w, stride, pad)?;
     match bias {
-        Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
+        Some(b) => crate::kernels::add_bias(&y, b),
         None => Ok(y),
     }
 }
