@@ -662,23 +662,20 @@ fn pool_dims(h: usize, w: usize) -> (usize, usize) {
 fn pool_argmax<T: PartialOrd + Copy>(x: &[T], h: usize, w: usize) -> Vec<usize> {
     let (oh, ow) = pool_dims(h, w);
     let mut out = Vec::with_capacity(oh * ow);
+    // The window of output o covers inputs 2o-1 ..= 2o+1, clipped.
+    let span = |o: usize, n: usize| ((2 * o).saturating_sub(1), (2 * o + 1).min(n - 1));
     for oy in 0..oh {
+        let (y0, y1) = span(oy, h);
         for ox in 0..ow {
-            let mut best = usize::MAX;
-            for ky in 0..3 {
-                let y = (oy * 2 + ky) as isize - 1;
-                if y < 0 || y >= h as isize {
-                    continue;
-                }
-                for kx in 0..3 {
-                    let xx = (ox * 2 + kx) as isize - 1;
-                    if xx < 0 || xx >= w as isize {
-                        continue;
-                    }
-                    let i = y as usize * w + xx as usize;
+            let (x0, x1) = span(ox, w);
+            let mut best = y0 * w + x0;
+            for y in y0..=y1 {
+                let row = &x[y * w..y * w + w];
+                for (xx, &v) in row.iter().enumerate().take(x1 + 1).skip(x0) {
+                    let i = y * w + xx;
                     #[allow(clippy::eq_op)]
-                    let nan = x[i] != x[i];
-                    if best == usize::MAX || x[i] > x[best] || nan {
+                    let nan = v != v;
+                    if i != best && (v > x[best] || nan) {
                         best = i;
                     }
                 }
