@@ -141,12 +141,12 @@ fn synth_train_detect_resume() {
     );
 
     // The checkpoint is not a model, and says so.
-    let e = candle_radet::detector::Detector::load(
+    let Err(e) = candle_radet::detector::Detector::load(
         full.join("last.safetensors"),
         &candle_core::Device::Cpu,
-    )
-    .err()
-    .expect("a checkpoint is not a model");
+    ) else {
+        panic!("a checkpoint loaded as a model");
+    };
     assert!(
         matches!(e, candle_radet::Error::TrainingCheckpoint { .. }),
         "{e}"

@@ -611,6 +611,7 @@ mod tests {
 
     /// Forward, input and weight gradients against candle's conv2d in f64
     /// (the fallback path).
+    #[allow(clippy::too_many_arguments)]
     fn check(n: usize, c: usize, h: usize, w: usize, o: usize, k: usize, s: usize, p: usize) {
         let dev = Device::Cpu;
         let xv = rand(n * c * h * w, 1 + h as u64);

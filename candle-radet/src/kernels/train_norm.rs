@@ -321,11 +321,7 @@ impl CustomOp3 for NormAct {
                 let (a, b) = (a as f32, b as f32);
                 for (o, &v) in out.iter_mut().zip(&x[p * hw..(p + 1) * hw]) {
                     let t = v * a + b;
-                    *o = if self.relu && !(t > 0.0) && !t.is_nan() {
-                        0.0
-                    } else {
-                        t
-                    };
+                    *o = if self.relu && t <= 0.0 { 0.0 } else { t };
                 }
             });
         }
@@ -379,7 +375,8 @@ impl NormAct {
         let kind = &self.kind;
         // The gradient reaching the normalised value.
         let g = |i: usize| {
-            if relu && !(y[i] > 0.0) {
+            let passes = y[i] > 0.0;
+            if relu && !passes {
                 0.0
             } else {
                 dy[i] as f64
@@ -452,7 +449,8 @@ impl NormAct {
                     .zip(x[r.clone()].iter().zip(&y[r.clone()]))
                     .zip(&dy[r])
                 {
-                    let gi = if relu && !(yv > 0.0) { 0.0 } else { d };
+                    let passes = yv > 0.0;
+                    let gi = if relu && !passes { 0.0 } else { d };
                     *o = ka * gi + kb * (xv - mean) + kc;
                 }
             });
