@@ -3,7 +3,8 @@
 //! ```text
 //! cargo run --release --example detect
 //! cargo run --release --example detect -- [--weights W.safetensors] [--image I] \
-//!     [--json OUT.json] [--out DRAWN.png] [--fusion vote|global-vote|nms] [--score-thr F]
+//!     [--json OUT.json] [--out DRAWN.png] [--fusion vote|global-vote|nms] [--score-thr F] \
+//!     [--draw-thr 0.25]
 //! ```
 //!
 //! Without arguments it runs the shipped default model
@@ -54,6 +55,10 @@ struct Args {
     /// Candidate threshold on sigmoid(cls) (official 0.05).
     #[arg(long)]
     score_thr: Option<f32>,
+    /// Draw only detections scoring at least this (all are printed and
+    /// written to --json).
+    #[arg(long, default_value_t = 0.25)]
+    draw_thr: f32,
     /// Refuse images with more pixels than this, read from the header; 0: no limit.
     #[arg(long, default_value_t = preprocess::DEFAULT_MAX_PIXELS)]
     max_pixels: u64,
@@ -142,7 +147,7 @@ fn main() -> Result<()> {
     let drawn = out.as_ref().map(|_| {
         let mut rgb = preprocess::to_rgb8(&img);
         // Highest score last, so it is drawn on top.
-        for d in dets.iter().rev() {
+        for d in dets.iter().rev().filter(|d| d.score >= args.draw_thr) {
             let color = draw::palette(d.label);
             draw::draw_box(&mut rgb, d.bbox, color, 2);
             let text = format!("{} {:.2}", d.class_name, d.score);
