@@ -352,6 +352,32 @@ fn draw_curves(path: &Path, log: &[StepStats], val: &[ValPoint]) -> Result<()> {
             line(&pts, c);
         }
     }
+    // Legend and axis range.
+    use candle_radet::draw::{draw_text, text_size};
+    let mut x = 24;
+    for (t, c) in [
+        ("loss", [0, 0, 0]),
+        ("cls", [200, 30, 30]),
+        ("bbox", [30, 30, 200]),
+        ("iou", [30, 150, 30]),
+        ("val AP", [240, 140, 0]),
+        ("val AP50", [140, 40, 180]),
+    ] {
+        draw_text(&mut img, x, 4, t, c, 1);
+        x += text_size(t, 1).0 as i32 + 14;
+    }
+    if let (Some(a), Some(b)) = (log.first(), log.last()) {
+        let ymax = log.iter().map(|s| s.total()).fold(0f32, f32::max);
+        let grey = [110, 110, 110];
+        let left = format!("iteration {}", a.iter);
+        draw_text(&mut img, 20, h as i32 - 14, &left, grey, 1);
+        let right = format!("iteration {}", b.iter);
+        let rw = text_size(&right, 1).0 as i32;
+        draw_text(&mut img, w as i32 - 20 - rw, h as i32 - 14, &right, grey, 1);
+        let scale = format!("losses / {ymax:.2}, AP 0-1");
+        let sw = text_size(&scale, 1).0 as i32;
+        draw_text(&mut img, w as i32 - 20 - sw, 4, &scale, grey, 1);
+    }
     let tmp = path.with_extension("png.tmp");
     img.save_with_format(&tmp, image::ImageFormat::Png)
         .with_context(|| format!("writing {}", tmp.display()))?;
