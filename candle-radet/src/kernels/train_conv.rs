@@ -337,13 +337,7 @@ fn grad_weight(x: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
 }
 
 fn f32s<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        candle_core::bail!("conv2d_train: the {what} must be f32");
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("conv2d_train: the {what} must be contiguous"),
-    }
+    super::cpu::contiguous_f32(s, l, &format!("conv2d_train: the {what}"))
 }
 
 /// The forward op: `(x [N,C,H,W], w [O,C,k,k]) → y [N,O,Ho,Wo]`.
@@ -706,23 +700,19 @@ mod tests {
     #[test]
     fn bits_do_not_depend_on_threads() {
         let run = |t: usize| {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(t)
-                .build()
-                .unwrap()
-                .install(|| {
-                    let dev = Device::Cpu;
-                    let x = Var::from_vec(rand(3 * 8 * 12 * 10, 3), (3, 8, 12, 10), &dev).unwrap();
-                    let w = Var::from_vec(rand(16 * 8 * 9, 4), (16, 8, 3, 3), &dev).unwrap();
-                    let y = conv2d_train(x.as_tensor(), w.as_tensor(), 2, 1).unwrap();
-                    let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
-                    let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-                    (
-                        v(&y),
-                        v(g.get(x.as_tensor()).unwrap()),
-                        v(g.get(w.as_tensor()).unwrap()),
-                    )
-                })
+            crate::train::in_pool(t, || {
+                let dev = Device::Cpu;
+                let x = Var::from_vec(rand(3 * 8 * 12 * 10, 3), (3, 8, 12, 10), &dev).unwrap();
+                let w = Var::from_vec(rand(16 * 8 * 9, 4), (16, 8, 3, 3), &dev).unwrap();
+                let y = conv2d_train(x.as_tensor(), w.as_tensor(), 2, 1).unwrap();
+                let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+                let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                (
+                    v(&y),
+                    v(g.get(x.as_tensor()).unwrap()),
+                    v(g.get(w.as_tensor()).unwrap()),
+                )
+            })
         };
         let one = run(1);
         for t in [2, 3, 5] {

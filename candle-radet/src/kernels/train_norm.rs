@@ -201,13 +201,7 @@ struct NormAct {
 }
 
 fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        candle_core::bail!("norm_act: the {what} must be f32");
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("norm_act: the {what} must be contiguous"),
-    }
+    super::cpu::contiguous_f32(s, l, &format!("norm_act: the {what}"))
 }
 
 /// Runs `f` on the contiguous f32 data of a CPU tensor.
@@ -620,37 +614,33 @@ mod tests {
     #[test]
     fn bits_do_not_depend_on_threads() {
         let run = |t: usize| {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(t)
-                .build()
-                .unwrap()
-                .install(|| {
-                    let dev = Device::Cpu;
-                    let x = Var::from_vec(rand(4 * 8 * 9 * 7, 1), (4, 8, 9, 7), &dev).unwrap();
-                    let g = Var::from_vec(rand(8, 2), 8, &dev).unwrap();
-                    let b = Var::from_vec(rand(8, 3), 8, &dev).unwrap();
-                    let mut outs = vec![];
-                    for norm in [Norm::Batch, Norm::Group(4)] {
-                        let o = norm_act(
-                            x.as_tensor(),
-                            g.as_tensor(),
-                            b.as_tensor(),
-                            norm,
-                            1e-5,
-                            true,
-                        )
-                        .unwrap();
-                        let gr = o.y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
-                        for t in [
-                            &o.y,
-                            gr.get(x.as_tensor()).unwrap(),
-                            gr.get(g.as_tensor()).unwrap(),
-                        ] {
-                            outs.push(t.flatten_all().unwrap().to_vec1::<f32>().unwrap());
-                        }
+            crate::train::in_pool(t, || {
+                let dev = Device::Cpu;
+                let x = Var::from_vec(rand(4 * 8 * 9 * 7, 1), (4, 8, 9, 7), &dev).unwrap();
+                let g = Var::from_vec(rand(8, 2), 8, &dev).unwrap();
+                let b = Var::from_vec(rand(8, 3), 8, &dev).unwrap();
+                let mut outs = vec![];
+                for norm in [Norm::Batch, Norm::Group(4)] {
+                    let o = norm_act(
+                        x.as_tensor(),
+                        g.as_tensor(),
+                        b.as_tensor(),
+                        norm,
+                        1e-5,
+                        true,
+                    )
+                    .unwrap();
+                    let gr = o.y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+                    for t in [
+                        &o.y,
+                        gr.get(x.as_tensor()).unwrap(),
+                        gr.get(g.as_tensor()).unwrap(),
+                    ] {
+                        outs.push(t.flatten_all().unwrap().to_vec1::<f32>().unwrap());
                     }
-                    outs
-                })
+                }
+                outs
+            })
         };
         let one = run(1);
         for t in [2, 3] {

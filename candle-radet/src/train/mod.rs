@@ -58,6 +58,17 @@ pub fn splitmix64(x: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// Runs `f` in a rayon pool of `threads` threads (tests of thread-count
+/// independence).
+#[cfg(test)]
+pub(crate) fn in_pool<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("a thread pool")
+        .install(f)
+}
+
 /// `n` values uniform in `[-0.5, 0.5)` from `seed` (test data).
 #[cfg(test)]
 pub(crate) fn uniform(n: usize, seed: u64) -> Vec<f32> {
