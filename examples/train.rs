@@ -35,8 +35,7 @@ use std::sync::Arc;
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use candle_radet::bop::{self, BopDataset, GtOptions};
-use candle_radet::eval::{self, CocoGt, EvalParams};
-use candle_radet::preprocess::load_image;
+use candle_radet::eval::CocoGt;
 use candle_radet::train::augment::AugmentConfig;
 use candle_radet::train::data::{BopTrainSet, Classes, Loader, LoaderOptions, TrainDataConfig};
 use candle_radet::train::net::{NetOptions, TrainNet};
@@ -60,6 +59,34 @@ enum SamplingArg {
     Mask,
     Mbd,
     Center,
+}
+
+impl From<SamplingArg> for Sampling {
+    fn from(s: SamplingArg) -> Self {
+        match s {
+            SamplingArg::Mask => Sampling::Mask,
+            SamplingArg::Mbd => Sampling::Mbd,
+            SamplingArg::Center => Sampling::Center,
+        }
+    }
+}
+
+impl Preset {
+    /// The architecture for `classes`.
+    fn config(self, classes: Vec<String>) -> Config {
+        match self {
+            Preset::Small => Config::small(classes),
+            Preset::R50 => Config::r50(classes),
+        }
+    }
+
+    /// How the network trains: from scratch or fine-tuning.
+    fn options(self) -> NetOptions {
+        match self {
+            Preset::Small => NetOptions::scratch(),
+            Preset::R50 => NetOptions::fine_tune(),
+        }
+    }
 }
 
 #[derive(Parser, Debug)]
@@ -171,7 +198,6 @@ struct ValAp {
     ds: BopDataset,
     images: Vec<(u32, u32)>,
     gt: CocoGt,
-    category_ids: Vec<u32>,
 }
 
 impl ValAp {
@@ -193,42 +219,14 @@ impl ValAp {
                 },
             )
             .context("building the validation ground truth")?;
-        Ok(Self {
-            ds,
-            images,
-            gt,
-            category_ids: cats.iter().map(|c| c.0).collect(),
-        })
+        Ok(Self { ds, images, gt })
     }
 
     /// COCO AP and AP50 of the network's current weights (folded for
     /// inference exactly as a saved model would be).
     fn score(&self, net: &TrainNet) -> Result<(f64, f64)> {
-        let det = net.detector()?;
-        let mut results = Vec::new();
-        for &(scene, im) in &self.images {
-            let path = self.ds.image_path(scene, im)?;
-            let img = load_image(&path).with_context(|| format!("reading {}", path.display()))?;
-            for d in det.detect(&img)? {
-                results.push(bop::result_from_xyxy(
-                    scene,
-                    im,
-                    d.label,
-                    d.bbox,
-                    d.score,
-                    &self.category_ids,
-                    0.0,
-                )?);
-            }
-        }
-        let mut dets = bop::to_coco_detections(&results);
-        self.gt.resolve_detections(&mut dets)?;
-        let params = EvalParams {
-            honor_ignore: true,
-            ..EvalParams::default()
-        };
-        let s = eval::evaluate(&self.gt, &dets, &params)?.stats.to_array();
-        Ok((s[0], s[1]))
+        let e = bop::score_detector(&net.detector()?, &self.ds, &self.images, &self.gt)?;
+        Ok((e.stats.ap, e.stats.ap50))
     }
 }
 
@@ -404,22 +402,15 @@ fn bench(args: &Args) -> Result<()> {
         None => (0..8).map(|i| format!("class_{i}")).collect(),
     };
     let n_classes = names.len();
-    let (cfg, opts) = match args.preset {
-        Preset::Small => (Config::small(names), NetOptions::scratch()),
-        Preset::R50 => (Config::r50(names), NetOptions::fine_tune()),
-    };
-    let net = TrainNet::init(&cfg, args.seed, opts, &Device::Cpu)?;
+    let cfg = args.preset.config(names);
+    let net = TrainNet::init(&cfg, args.seed, args.preset.options(), &Device::Cpu)?;
     let params: usize = net
         .parameter_names()
         .iter()
         .filter_map(|n| net.var(n))
         .map(|v| v.as_tensor().elem_count())
         .sum();
-    let sampling = match args.sampling {
-        SamplingArg::Mask => Sampling::Mask,
-        SamplingArg::Mbd => Sampling::Mbd,
-        SamplingArg::Center => Sampling::Center,
-    };
+    let sampling = Sampling::from(args.sampling);
     let total = args.warmup + args.iters;
     let mut trainer = Trainer::new(net, TrainerConfig::new(sampling, total, args.seed));
     let mut secs = Vec::new();
@@ -539,11 +530,7 @@ fn main() -> Result<()> {
         bail!("--checkpoint-every must be at least 1");
     }
     let size = parse_size(&args.size)?;
-    let sampling = match args.sampling {
-        SamplingArg::Mask => Sampling::Mask,
-        SamplingArg::Mbd => Sampling::Mbd,
-        SamplingArg::Center => Sampling::Center,
-    };
+    let sampling = Sampling::from(args.sampling);
     // Masks drive mask sampling and the random background.
     let with_masks = matches!(sampling, Sampling::Mask) || args.backgrounds.is_some();
     let augment = AugmentConfig {
@@ -603,21 +590,12 @@ fn main() -> Result<()> {
         _ => bail!("--val-data and --val-split go together"),
     };
     let dev = Device::Cpu;
-    let opts = match args.preset {
-        Preset::Small => NetOptions::scratch(),
-        Preset::R50 => NetOptions::fine_tune(),
-    };
+    let opts = args.preset.options();
     let mut net = match &args.init {
         Some(p) => {
             TrainNet::load(p, opts, &dev).with_context(|| format!("loading {}", p.display()))?
         }
-        None => {
-            let cfg = match args.preset {
-                Preset::Small => Config::small(names.clone()),
-                Preset::R50 => Config::r50(names.clone()),
-            };
-            TrainNet::init(&cfg, args.seed, opts, &dev)?
-        }
+        None => TrainNet::init(&args.preset.config(names.clone()), args.seed, opts, &dev)?,
     };
     if net.config().classes.len() != names.len() {
         bail!(

@@ -11,8 +11,6 @@ use std::path::PathBuf;
 use candle_core::Device;
 use candle_radet::bop::{self, BopDataset, GtOptions};
 use candle_radet::detector::Detector;
-use candle_radet::eval::{self, EvalParams};
-use candle_radet::preprocess::load_image;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -38,15 +36,6 @@ fn default_model_finds_the_objects_of_held_out_scenes() {
     let ds = BopDataset::open(root().join("tests/data/default-scenes"), "test").unwrap();
     let images = ds.all_images().unwrap();
     assert_eq!(images.len(), 8);
-    let mut results = Vec::new();
-    for &(scene, im) in &images {
-        let img = load_image(ds.image_path(scene, im).unwrap()).unwrap();
-        for d in det.detect(&img).unwrap() {
-            results.push(
-                bop::result_from_xyxy(scene, im, d.label, d.bbox, d.score, &ids, 0.0).unwrap(),
-            );
-        }
-    }
     let cats: Vec<(u32, String)> = ids.iter().copied().zip(cfg.classes.clone()).collect();
     let gt = ds
         .coco_gt(
@@ -57,13 +46,7 @@ fn default_model_finds_the_objects_of_held_out_scenes() {
             },
         )
         .unwrap();
-    let mut dets = bop::to_coco_detections(&results);
-    gt.resolve_detections(&mut dets).unwrap();
-    let params = EvalParams {
-        honor_ignore: true,
-        ..EvalParams::default()
-    };
-    let s = eval::evaluate(&gt, &dets, &params)
+    let s = bop::score_detector(&det, &ds, &images, &gt)
         .unwrap()
         .stats
         .to_array();

@@ -30,3 +30,47 @@ pub use scene::{
     visibility_bin, BopDataset, BopScene, Camera, GtBox, GtInstance, GtOptions, Target,
     VISIBILITY_BINS,
 };
+
+/// Runs `det` on `images` of `ds` and scores the detections against `gt`
+/// (from [`BopDataset::coco_gt`]) as pycocotools would, honouring the
+/// ground truth's `ignore` flags: a model's AP on a split in one call
+/// (validation during training, checks of a shipped model). Category ids
+/// come from the model's metadata.
+///
+/// ```no_run
+/// use candle_radet::bop::{score_detector, BopDataset, GtOptions};
+/// let det = candle_radet::detector::Detector::load("weights/default.safetensors", &candle_core::Device::Cpu)?;
+/// let ds = BopDataset::open("data/synth", "test")?;
+/// let images = ds.all_images()?;
+/// let cfg = det.config();
+/// let categories = cfg.category_ids.clone().unwrap_or_default().into_iter().zip(cfg.classes.clone()).collect();
+/// let gt = ds.coco_gt(&images, &GtOptions { categories, ..GtOptions::default() })?;
+/// println!("AP {:.3}", score_detector(&det, &ds, &images, &gt)?.stats.ap);
+/// # Ok::<(), candle_radet::Error>(())
+/// ```
+pub fn score_detector(
+    det: &crate::detector::Detector,
+    ds: &BopDataset,
+    images: &[(u32, u32)],
+    gt: &crate::eval::CocoGt,
+) -> crate::Result<crate::eval::Evaluation> {
+    let ids = det.config().category_ids.clone().ok_or_else(|| {
+        crate::Error::EvalInput("the model's metadata has no category ids".into())
+    })?;
+    let mut results = Vec::new();
+    for &(scene, im) in images {
+        let img = crate::preprocess::load_image(ds.image_path(scene, im)?)?;
+        for d in det.detect(&img)? {
+            results.push(result_from_xyxy(
+                scene, im, d.label, d.bbox, d.score, &ids, 0.0,
+            )?);
+        }
+    }
+    let mut dets = to_coco_detections(&results);
+    gt.resolve_detections(&mut dets)?;
+    let params = crate::eval::EvalParams {
+        honor_ignore: true,
+        ..crate::eval::EvalParams::default()
+    };
+    crate::eval::evaluate(gt, &dets, &params)
+}

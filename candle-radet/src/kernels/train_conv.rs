@@ -249,42 +249,18 @@ fn grad_input(dy: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
         let m = (c1 - c0) * kk;
         // Wᵀ rows c0·k²..c1·k²: element (r, o) at w[o·K + r].
         let a = w[c0 * kk..].as_ptr();
-        if g.pointwise() {
-            // SAFETY: `out` is [m, L]; `a` is read at strides (1, K) for
-            // m rows and O columns, `dyi` is [O, L].
-            unsafe {
-                sgemm(
-                    m,
-                    l,
-                    g.o,
-                    out.as_mut_ptr(),
-                    l,
-                    false,
-                    a,
-                    1,
-                    kd,
-                    dyi.as_ptr(),
-                    l,
-                )
-            };
+        // A pointwise conv's columns are the gradient itself.
+        let mut cols = Vec::new();
+        let dst = if g.pointwise() {
+            out.as_mut_ptr()
         } else {
-            let mut cols = vec![0f32; m * l];
-            // SAFETY: as above, into the [m, L] `cols`.
-            unsafe {
-                sgemm(
-                    m,
-                    l,
-                    g.o,
-                    cols.as_mut_ptr(),
-                    l,
-                    false,
-                    a,
-                    1,
-                    kd,
-                    dyi.as_ptr(),
-                    l,
-                )
-            };
+            cols.resize(m * l, 0.0);
+            cols.as_mut_ptr()
+        };
+        // SAFETY: `dst` is [m, L]; `a` is read at strides (1, K) for m rows
+        // and O columns, `dyi` is [O, L].
+        unsafe { sgemm(m, l, g.o, dst, l, false, a, 1, kd, dyi.as_ptr(), l) };
+        if !g.pointwise() {
             col2im(&cols, g, (c0, c1), out);
         }
     });

@@ -124,6 +124,22 @@ enum Kind {
 }
 
 impl Kind {
+    /// Number of statistics of an `[n, c, ·, ·]` input.
+    fn stats_len(&self, n: usize, c: usize) -> usize {
+        match self {
+            Kind::Group(g) => n * g,
+            _ => c,
+        }
+    }
+
+    /// Elements each statistic is taken over (at least 1).
+    fn group_len(&self, (n, c, hw): (usize, usize, usize)) -> usize {
+        match self {
+            Kind::Group(g) => (c / g * hw).max(1),
+            _ => (n * hw).max(1),
+        }
+    }
+
     /// Index of the statistic of plane `(image, channel)`.
     fn stat(&self, n: usize, c: usize, channels: usize) -> usize {
         match self {
@@ -255,25 +271,18 @@ impl NormAct {
                     let v = x[i] as f64;
                     (v, v * v)
                 });
-                let groups = match kind {
-                    Kind::Group(g) => n * g,
-                    _ => c,
-                };
-                let mut acc = vec![(0f64, 0f64); groups];
-                let mut count = vec![0usize; groups];
+                let mut acc = vec![(0f64, 0f64); kind.stats_len(n, c)];
                 for ni in 0..n {
                     for ci in 0..c {
                         let s = kind.stat(ni, ci, c);
                         let (a, b) = sums[ni * c + ci];
                         acc[s].0 += a;
                         acc[s].1 += b;
-                        count[s] += hw;
                     }
                 }
+                let m = kind.group_len((n, c, hw)) as f64;
                 acc.iter()
-                    .zip(&count)
-                    .map(|(&(a, b), &m)| {
-                        let m = m.max(1) as f64;
+                    .map(|&(a, b)| {
                         let mean = a / m;
                         (mean, (b / m - mean * mean).max(0.0))
                     })
@@ -396,22 +405,18 @@ impl NormAct {
             }
         }
         // Per statistic: the mean of dL/dx̂ and of dL/dx̂ · x̂ over its group.
+        let m = kind.group_len((n, c, hw)) as f64;
         let (ma, mb): (Vec<f64>, Vec<f64>) = match kind {
             Kind::Frozen(..) => (vec![0.0; c], vec![0.0; c]),
-            Kind::Batch => {
-                let m = (n * hw).max(1) as f64;
-                (0..c)
-                    .map(|ci| {
-                        let gm = gamma[ci] as f64;
-                        (gm * dbeta[ci] / m, gm * dgamma[ci] / m)
-                    })
-                    .unzip()
-            }
-            Kind::Group(groups) => {
-                let per = c / groups;
-                let m = (per * hw).max(1) as f64;
-                let mut a = vec![0f64; n * groups];
-                let mut b = vec![0f64; n * groups];
+            Kind::Batch => (0..c)
+                .map(|ci| {
+                    let gm = gamma[ci] as f64;
+                    (gm * dbeta[ci] / m, gm * dgamma[ci] / m)
+                })
+                .unzip(),
+            Kind::Group(_) => {
+                let mut a = vec![0f64; kind.stats_len(n, c)];
+                let mut b = vec![0f64; kind.stats_len(n, c)];
                 for ni in 0..n {
                     for ci in 0..c {
                         let s = kind.stat(ni, ci, c);
