@@ -4,6 +4,7 @@
 //! cargo run --release --example bench -- (--weights W | --random-weights R50 --classes 21) \
 //!     [--image I | --size WxH] [--iters N] [--warmup N] [--batch N] [--json OUT.json]
 //!     [--ab chain|panel|levels] [--candle]
+//! cargo run --release --example bench -- --random-weights R50 --save-weights r50.safetensors
 //! ```
 //!
 //! `--candle` runs candle's own ops everywhere (the fast kernels off): the
@@ -21,8 +22,10 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use candle_core::Device;
 use candle_radet::detector::Detector;
 use candle_radet::kernels::{KernelOptions, LayerTimes, Winograd};
+use candle_radet::train::net::{NetOptions, TrainNet};
 use candle_radet::{preprocess, Config};
 use clap::Parser;
 use image::{DynamicImage, RgbImage};
@@ -39,6 +42,11 @@ struct Args {
     /// Classes of the random-weights head.
     #[arg(long, default_value_t = 21)]
     classes: usize,
+    /// With --random-weights: write that architecture, freshly initialised
+    /// as `train` initialises it, to this file (loadable by `--weights`, to
+    /// time loading from a file) and exit.
+    #[arg(long, requires = "random_weights", value_name = "OUT.safetensors")]
+    save_weights: Option<PathBuf>,
     /// Image to detect on (decoded every iteration).
     #[arg(long, conflicts_with = "size")]
     image: Option<PathBuf>,
@@ -164,6 +172,23 @@ impl Args {
 }
 
 /// Loads the detector the arguments describe, for `opts`.
+/// The configuration `--random-weights ARCH --classes N` names.
+fn random_config(arch: &str, classes: usize) -> Result<Config> {
+    let depth: usize = arch
+        .trim_start_matches(['R', 'r'])
+        .parse()
+        .with_context(|| format!("--random-weights {arch}: expected R18/R34/R50/R101/R152"))?;
+    if classes == 0 {
+        bail!("--classes must be at least 1");
+    }
+    Ok(Config::with_widths(
+        depth,
+        64,
+        256,
+        (0..classes).map(|i| format!("class_{i}")).collect(),
+    ))
+}
+
 fn load(args: &Args, opts: KernelOptions) -> Result<Detector> {
     match (&args.weights, &args.random_weights) {
         (Some(w), _) => Detector::builder(w)
@@ -171,21 +196,7 @@ fn load(args: &Args, opts: KernelOptions) -> Result<Detector> {
             .build()
             .with_context(|| format!("loading {}", w.display())),
         (None, Some(arch)) => {
-            let depth: usize = arch
-                .trim_start_matches(['R', 'r'])
-                .parse()
-                .with_context(|| {
-                    format!("--random-weights {arch}: expected R18/R34/R50/R101/R152")
-                })?;
-            if args.classes == 0 {
-                bail!("--classes must be at least 1");
-            }
-            let cfg = Config::with_widths(
-                depth,
-                64,
-                256,
-                (0..args.classes).map(|i| format!("class_{i}")).collect(),
-            );
+            let cfg = random_config(arch, args.classes)?;
             Ok(Detector::random_builder(cfg, 0)
                 .kernel_options(opts)
                 .build()?)
@@ -246,9 +257,19 @@ fn synthetic(w: u32, h: u32) -> DynamicImage {
     }))
 }
 
+/// Peak resident set so far (Linux `VmHWM`), in MB.
 fn peak_rss_mb() -> Option<f64> {
+    status_mb("VmHWM:")
+}
+
+/// Resident set now (Linux `VmRSS`), in MB.
+fn rss_mb() -> Option<f64> {
+    status_mb("VmRSS:")
+}
+
+fn status_mb(key: &str) -> Option<f64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let line = s.lines().find(|l| l.starts_with(key))?;
     let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb / 1024.0)
 }
@@ -278,6 +299,14 @@ const STAGES: [&str; 6] = [
 
 fn main() -> Result<()> {
     let args = Args::parse();
+    if let (Some(out), Some(arch)) = (&args.save_weights, &args.random_weights) {
+        let cfg = random_config(arch, args.classes)?;
+        let net = TrainNet::init(&cfg, 0, NetOptions::fine_tune(), &Device::Cpu)?;
+        net.save(out)
+            .with_context(|| format!("writing {}", out.display()))?;
+        println!("wrote {}", out.display());
+        return Ok(());
+    }
     let times = LayerTimes::default();
     let opts = KernelOptions {
         profile: args.layers.then(|| times.clone()),
@@ -286,6 +315,7 @@ fn main() -> Result<()> {
     let t_load = Instant::now();
     let det = load(&args, opts.clone())?;
     let load_ms = t_load.elapsed().as_secs_f64() * 1e3;
+    let (rss_load, peak_load) = (rss_mb(), peak_rss_mb());
     // `--ab`: the same weights with the knob off (not profiled).
     let det_off = match args.ab {
         Some(knob) => Some(load(
@@ -327,6 +357,7 @@ fn main() -> Result<()> {
     let t_first = Instant::now();
     det.detect(&img)?;
     let first_ms = t_first.elapsed().as_secs_f64() * 1e3;
+    let (rss_first, peak_first) = (rss_mb(), peak_rss_mb());
     times.take();
     let mut layer_ns: Vec<(String, Vec<u64>)> = Vec::new();
     if let Some(off) = &det_off {
@@ -458,7 +489,14 @@ fn main() -> Result<()> {
     }
     let rss = peak_rss_mb();
     if let Some(r) = rss {
-        println!("peak RSS {r:.0} MB");
+        let mb = |v: Option<f64>| v.map_or("?".into(), |v| format!("{v:.0}"));
+        println!(
+            "peak RSS {r:.0} MB (after loading: {} MB, peak {}; after the first detection: {} MB, peak {})",
+            mb(rss_load),
+            mb(peak_load),
+            mb(rss_first),
+            mb(peak_first)
+        );
     }
     if let Some(path) = &args.json {
         let j = serde_json::json!({
@@ -476,6 +514,12 @@ fn main() -> Result<()> {
             },
             "threads": threads,
             "peak_rss_mb": rss,
+            "rss_mb": {
+                "after_load": rss_load,
+                "peak_during_load": peak_load,
+                "after_first": rss_first,
+                "peak_during_first": peak_first,
+            },
             "iters": stage_times.len(),
             "candidates": n_cands,
             "detections": n_dets,

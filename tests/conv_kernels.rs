@@ -554,3 +554,47 @@ fn banded_and_unbanded_runs_give_the_same_bits() {
         );
     }
 }
+
+/// The fast path keeps one copy of each weight (its packed form); the
+/// weight it gives back is the one it was made from, bit for bit, on every
+/// lowering, and candle's path runs on it.
+#[test]
+fn packed_convs_give_their_weights_back_exactly() {
+    let dev = Device::Cpu;
+    let winograd = KernelOptions::default();
+    let shifted = KernelOptions {
+        winograd: Winograd::Off,
+        ..gemm_lowering()
+    };
+    // (co, ci, k, stride, pad, options): pointwise, strided 1x1, shifted
+    // 3x3, im2col (strided 3x3, 7x7), Winograd 3x3.
+    let cases = [
+        (24, 40, 1, 1, 0, &winograd),
+        (24, 40, 1, 2, 0, &winograd),
+        (20, 12, 3, 1, 1, &shifted),
+        (20, 12, 3, 2, 1, &winograd),
+        (16, 3, 7, 2, 3, &winograd),
+        (32, 16, 3, 1, 1, &winograd),
+    ];
+    for (co, ci, k, stride, pad, opts) in cases {
+        let w = Tensor::randn(0f32, 1.0, (co, ci, k, k), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, co, &dev).unwrap();
+        let conv = PackedConv::with_options(&w, Some(&b), stride, pad, opts).unwrap();
+        let back = conv.weight().unwrap();
+        assert_eq!(back.dims(), w.dims());
+        let (a, e): (Vec<f32>, Vec<f32>) = (
+            back.flatten_all().unwrap().to_vec1().unwrap(),
+            w.flatten_all().unwrap().to_vec1().unwrap(),
+        );
+        let same = a.iter().zip(&e).all(|(x, y)| x.to_bits() == y.to_bits());
+        assert!(
+            same,
+            "{co}x{ci}x{k}x{k}/{stride}: weight not given back exactly"
+        );
+        let x = Tensor::randn(0f32, 1.0, (1, ci, 9, 11), &dev).unwrap();
+        let fast = conv.forward(&x, true, None).unwrap();
+        let slow = conv.forward_candle(&x, true, None).unwrap();
+        let d = rel_diff(&fast, &slow);
+        assert!(d < 1e-5, "{co}x{ci}x{k}x{k}/{stride}: fast vs candle {d}");
+    }
+}

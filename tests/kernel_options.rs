@@ -197,7 +197,7 @@ fn a_broken_isa_path_falls_back_to_the_portable_one() {
         };
         let (conv, x) = conv_for(&portable);
         let rebuilt = |o: &KernelOptions| {
-            PackedConv::with_options(conv.weight(), conv.bias(), 1, 1, o).unwrap()
+            PackedConv::with_options(&conv.weight().unwrap(), conv.bias(), 1, 1, o).unwrap()
         };
         let run = |c: &PackedConv| bits(&c.forward(&x, false, None).unwrap());
         let (good, fallen, raw) = (rebuilt(&on), rebuilt(&broken), rebuilt(&unchecked));

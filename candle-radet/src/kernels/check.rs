@@ -109,19 +109,9 @@ fn run_path(
 ) {
     match path {
         KernelPath::WinogradAvx2 => {
-            let tr = super::winograd::Transformed::new(true, true, corrupt);
+            let tr = super::winograd::Transformed::new(wt.to_vec(), true, true, corrupt);
             // SAFETY: `out` holds the `co·h·w` outputs and aliases nothing.
-            unsafe {
-                super::winograd::conv_image(
-                    &tr,
-                    || wt.to_vec(),
-                    x,
-                    (ci, h, w),
-                    co,
-                    out.as_mut_ptr(),
-                    epi,
-                )
-            };
+            unsafe { super::winograd::conv_image(&tr, x, (ci, h, w), co, out.as_mut_ptr(), epi) };
         }
         #[cfg(target_arch = "x86_64")]
         KernelPath::Avx512 | KernelPath::Amx => {

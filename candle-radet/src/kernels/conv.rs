@@ -192,7 +192,7 @@ impl PackedConv {
         relu: bool,
         residual: Option<&Tensor>,
     ) -> Result<Tensor> {
-        let mut y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
+        let mut y = x.conv2d(&self.weight()?, self.padding, self.stride, 1, 1)?;
         if let Some(b) = &self.bias {
             y = y.broadcast_add(&b.reshape((1, self.c_out, 1, 1))?)?;
         }
@@ -487,7 +487,6 @@ impl CustomOp1 for LevelsOp<'_> {
             per_image_output(b, oo, |i, dst| {
                 super::winograd::conv_levels(
                     tr,
-                    || c.oihw(),
                     &x[i * xo..(i + 1) * xo],
                     c.c_in,
                     &levels,

@@ -116,6 +116,27 @@ impl GemmConv {
         }
     }
 
+    /// The weights back in OIHW order `[Co, Ci, kh, kw]`, bit for bit (the
+    /// conv keeps no other copy).
+    pub(crate) fn oihw(&self) -> Vec<f32> {
+        match self.algo {
+            Lowering::Shifted => {
+                let taps = self.kh * self.kw;
+                let (co_n, ci_n) = (self.c_out, self.c_in);
+                let mut oihw = vec![0f32; self.w.len()];
+                for co in 0..co_n {
+                    for ci in 0..ci_n {
+                        for t in 0..taps {
+                            oihw[(co * ci_n + ci) * taps + t] = self.w[(t * co_n + co) * ci_n + ci];
+                        }
+                    }
+                }
+                oihw
+            }
+            _ => self.w.clone(),
+        }
+    }
+
     /// Whether [`Self::run_image`] can accumulate onto its output: the
     /// lowerings that end in one GEMM per band plus a separate epilogue.
     pub(crate) fn accumulates(&self) -> bool {

@@ -42,7 +42,9 @@ use super::winograd::Transformed;
 /// ```
 #[derive(Debug, Clone)]
 pub struct PackedConv {
-    pub(super) weight: Tensor,
+    /// The `[Co, Ci, kh, kw]` weight as given, kept only where the packed
+    /// form cannot give it back ([`Self::weight`]): each weight is held once.
+    pub(super) weight: Option<Tensor>,
     pub(super) bias: Option<Tensor>,
     /// The fast path's packing; `None` when it does not run (off in the
     /// options, or weights not f32 on the CPU).
@@ -125,8 +127,20 @@ impl PackedConv {
         } else {
             None
         };
+        // The GEMM and Winograd lowerings keep the weights in a form they
+        // give back exactly; the microkernel's panels do not.
+        #[cfg(target_arch = "x86_64")]
+        let keep = !matches!(
+            packed,
+            Some(Packed {
+                lowered: Lowered::Gemm(_) | Lowered::Winograd(_),
+                ..
+            })
+        );
+        #[cfg(not(target_arch = "x86_64"))]
+        let keep = packed.is_none();
         Ok(Self {
-            weight: weight.clone(),
+            weight: keep.then(|| weight.clone()),
             bias: bias.cloned(),
             packed,
             c_out,
@@ -177,7 +191,7 @@ impl PackedConv {
                 && super::cpu::has_avx2()
                 && check::passes(KernelPath::WinogradAvx2, opts);
             let f4 = opts.winograd == Winograd::F4;
-            return Lowered::Winograd(Transformed::new(f4, avx2, opts.corrupt));
+            return Lowered::Winograd(Transformed::new(oihw, f4, avx2, opts.corrupt));
         }
         Lowered::Gemm(GemmConv::new(
             oihw,
@@ -188,9 +202,30 @@ impl PackedConv {
         ))
     }
 
-    /// The original `[Co, Ci, kh, kw]` weight.
-    pub fn weight(&self) -> &Tensor {
-        &self.weight
+    /// The `[Co, Ci, kh, kw]` weight it was made from, bit for bit (from
+    /// the packed form when that is the only copy: a new tensor each call).
+    pub fn weight(&self) -> Result<Tensor> {
+        if let Some(w) = &self.weight {
+            return Ok(w.clone());
+        }
+        let oihw = match &self.packed {
+            Some(Packed {
+                lowered: Lowered::Gemm(g),
+                ..
+            }) => g.oihw(),
+            Some(Packed {
+                lowered: Lowered::Winograd(t),
+                ..
+            }) => t.oihw().to_vec(),
+            _ => unreachable!("the weight is kept unless a lowering holds it"),
+        };
+        let shape = (self.c_out, self.c_in, self.kh, self.kw);
+        Tensor::from_vec(oihw, shape, &candle_core::Device::Cpu)
+    }
+
+    /// `(Co, Ci, kh, kw)`.
+    pub fn dims(&self) -> (usize, usize, usize, usize) {
+        (self.c_out, self.c_in, self.kh, self.kw)
     }
 
     /// The `[Co]` bias, if any.
@@ -300,12 +335,6 @@ impl PackedConv {
         ))
     }
 
-    /// The weights in OIHW order (for transforms made on first use).
-    pub(super) fn oihw(&self) -> Vec<f32> {
-        let w = self.weight.flatten_all().and_then(|w| w.to_vec1::<f32>());
-        w.expect("a packed weight is a CPU f32 tensor (checked when packed)")
-    }
-
     /// The lowering's name for an `h × w` input, as `bench --layers` and
     /// [`super::LayerTimes`] print it: `candle` (the fast path is off),
     /// `pointwise`, `shifted`, `im2col`, `winograd-f2`, `winograd-f4`,
@@ -413,7 +442,6 @@ impl PackedConv {
                 unsafe {
                     super::winograd::conv_image(
                         tr,
-                        || self.oihw(),
                         x,
                         (self.c_in, h, w),
                         self.c_out,

@@ -41,7 +41,7 @@ impl Residual<'_> {
     /// of a block of at least two convs (a bottleneck's `conv1`).
     fn chainable_first(&self) -> Option<Step<'_>> {
         let first = *self.convs.first()?;
-        let (_, _, kh, kw) = first.conv.weight().dims4().ok()?;
+        let (_, _, kh, kw) = first.conv.dims();
         (self.convs.len() > 1 && (kh, kw) == (1, 1)).then_some(first)
     }
 }
@@ -191,7 +191,7 @@ impl Stacked {
 
     /// `conv` (then ReLU if `relu`) on every level at once.
     pub fn conv(&self, conv: &PackedConv, relu: bool) -> Result<Self> {
-        let (co, ..) = conv.weight().dims4()?;
+        let (co, ..) = conv.dims();
         Ok(self.with(conv.forward_levels(&self.x, &self.levels, relu)?, co))
     }
 

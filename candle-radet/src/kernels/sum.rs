@@ -84,22 +84,22 @@ impl PackedConvSum {
         let keep_packed = fused.is_none();
         #[cfg(not(target_arch = "x86_64"))]
         let keep_packed = true;
-        let part = |c: &PackedConv| {
-            if keep_packed {
+        let part = |c: &PackedConv| -> Result<PackedConv> {
+            Ok(if keep_packed {
                 c.clone()
             } else {
                 PackedConv {
-                    weight: c.weight.clone(),
+                    weight: Some(c.weight()?),
                     bias: c.bias.clone(),
                     packed: None,
                     opts: c.opts.clone(),
                     ..*c
                 }
-            }
+            })
         };
         Ok(Self {
-            first: part(first),
-            second: part(second),
+            first: part(first)?,
+            second: part(second)?,
             #[cfg(target_arch = "x86_64")]
             fused,
         })

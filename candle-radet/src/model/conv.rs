@@ -5,7 +5,7 @@
 //! Keeping every convolution behind [`ConvLayer`] means a faster CPU kernel
 //! can be dropped in at one place without touching the network code.
 
-use candle_core::{DType, Module, Result, Tensor, D};
+use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::kernels::{KernelOptions, PackedConv};
@@ -16,8 +16,6 @@ pub const BN_EPS: f64 = 1e-5;
 /// A 2-D convolution with bias, optional fused residual add and ReLU.
 #[derive(Clone, Debug)]
 pub struct ConvLayer {
-    weight: Tensor,
-    bias: Option<Tensor>,
     stride: usize,
     padding: usize,
     relu: bool,
@@ -69,8 +67,6 @@ impl ConvLayer {
         }
         let packed = PackedConv::with_options(&weight, bias.as_ref(), stride, padding, opts)?;
         Ok(Self {
-            weight,
-            bias,
             stride,
             padding,
             relu,
@@ -134,15 +130,17 @@ impl ConvLayer {
         Self::with_options(weight, Some(bias), stride, padding, relu, opts)
     }
 
-    pub fn weight(&self) -> &Tensor {
-        &self.weight
+    /// The folded `[out, in, k, k]` weight (rebuilt from the packed one,
+    /// which is the only copy on the fast path).
+    pub fn weight(&self) -> Result<Tensor> {
+        self.packed.weight()
     }
     /// The packed weights the fast path runs on.
     pub fn packed(&self) -> &PackedConv {
         &self.packed
     }
     pub fn bias(&self) -> Option<&Tensor> {
-        self.bias.as_ref()
+        self.packed.bias()
     }
     pub fn stride(&self) -> usize {
         self.stride
@@ -155,12 +153,12 @@ impl ConvLayer {
     }
     /// Kernel side.
     pub fn kernel(&self) -> usize {
-        self.weight.dim(D::Minus1).unwrap_or(0)
+        self.packed.dims().3
     }
     /// (out, in) channels.
     pub fn channels(&self) -> (usize, usize) {
-        let d = self.weight.dims();
-        (d[0], d[1])
+        let (o, i, ..) = self.packed.dims();
+        (o, i)
     }
 
     /// `relu?(conv(x) + bias + residual)`: the end of a residual block in one call.
@@ -188,17 +186,7 @@ impl ConvLayer {
 
     /// The same layer on candle's own ops only (the reference for the fast path).
     pub fn forward_candle(&self, x: &Tensor, residual: Option<&Tensor>) -> Result<Tensor> {
-        let mut y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
-        if let Some(b) = &self.bias {
-            y = y.broadcast_add(&b.reshape((1, (), 1, 1))?)?;
-        }
-        if let Some(r) = residual {
-            y = (y + r)?;
-        }
-        if self.relu {
-            y = y.relu()?;
-        }
-        Ok(y)
+        self.packed.forward_candle(x, self.relu, residual)
     }
 }
 

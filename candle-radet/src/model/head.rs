@@ -167,7 +167,7 @@ impl RadetHead {
         {
             candle_core::bail!("head: atss_reg and atss_centerness differ in geometry");
         }
-        let weight = Tensor::cat(&[reg.weight(), iou.weight()], 0)?;
+        let weight = Tensor::cat(&[reg.weight()?, iou.weight()?], 0)?;
         let bias = match (reg.bias(), iou.bias()) {
             (Some(a), Some(b)) => Some(Tensor::cat(&[a, b], 0)?),
             (None, None) => None,

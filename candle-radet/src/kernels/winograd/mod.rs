@@ -208,6 +208,9 @@ pub(crate) struct Transformed {
     /// Test hook: the AVX2 transforms' output is corrupted
     /// ([`super::KernelOptions::corrupt`]).
     corrupt: bool,
+    /// The OIHW weights `[Co, Ci, 3, 3]`, the one copy the conv keeps
+    /// (each `U` is made from them on first use).
+    oihw: Vec<f32>,
     /// `U` for [`Tile::F2`] and [`Tile::F4`].
     u: [OnceLock<Vec<f32>>; 2],
 }
@@ -215,14 +218,20 @@ pub(crate) struct Transformed {
 impl Transformed {
     /// `avx2`: the AVX2 transforms, where the CPU has AVX2; `corrupt`: the
     /// test hook that corrupts their output.
-    pub(crate) fn new(f4: bool, avx2: bool, corrupt: Option<KernelPath>) -> Self {
+    pub(crate) fn new(oihw: Vec<f32>, f4: bool, avx2: bool, corrupt: Option<KernelPath>) -> Self {
         let avx2 = avx2 && super::cpu::has_avx2();
         Self {
             f4,
             avx2,
             corrupt: avx2 && corrupt == Some(KernelPath::WinogradAvx2),
+            oihw,
             u: Default::default(),
         }
+    }
+
+    /// The OIHW weights.
+    pub(crate) fn oihw(&self) -> &[f32] {
+        &self.oihw
     }
 
     /// Whether the transforms run as AVX2 code.
@@ -249,9 +258,9 @@ impl Transformed {
         }
     }
 
-    /// `U` for `tile` from the OIHW weights (asked for on first use only).
-    fn u(&self, tile: Tile, oihw: impl FnOnce() -> Vec<f32>, co: usize, ci: usize) -> &[f32] {
-        self.u[tile as usize].get_or_init(|| transform_weights(tile, &oihw(), co, ci))
+    /// `U` for `tile`, made from the OIHW weights on first use.
+    fn u(&self, tile: Tile, co: usize, ci: usize) -> &[f32] {
+        self.u[tile as usize].get_or_init(|| transform_weights(tile, &self.oihw, co, ci))
     }
 }
 
@@ -310,7 +319,6 @@ pub(crate) struct Level {
 /// `out` must hold `co · h · w` elements and not alias `x` or the residual.
 pub(crate) unsafe fn conv_image(
     tr: &Transformed,
-    oihw: impl FnOnce() -> Vec<f32>,
     x: &[f32],
     (ci, h, w): (usize, usize, usize),
     co: usize,
@@ -319,7 +327,7 @@ pub(crate) unsafe fn conv_image(
 ) {
     let level = [Level { x: 0, out: 0, h, w }];
     // SAFETY: the caller's promise.
-    unsafe { conv_levels(tr, oihw, x, ci, &level, co, out, epi) }
+    unsafe { conv_levels(tr, x, ci, &level, co, out, epi) }
 }
 
 /// [`conv_image`] for several images of different sizes at once: their
@@ -335,7 +343,6 @@ pub(crate) unsafe fn conv_image(
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn conv_levels(
     tr: &Transformed,
-    oihw: impl FnOnce() -> Vec<f32>,
     x: &[f32],
     ci: usize,
     levels: &[Level],
@@ -346,7 +353,7 @@ pub(crate) unsafe fn conv_levels(
     debug_assert!(levels.len() == 1 || epi.residual.is_none());
     debug_assert!(levels.iter().all(|l| l.x + ci * l.h * l.w <= x.len()));
     let tile = tr.tile_levels(co, levels);
-    let u = tr.u(tile, oihw, co, ci);
+    let u = tr.u(tile, co, ci);
     let avx2 = tr.avx2;
     // SAFETY: the caller's promise; `avx2` only where the CPU has it.
     unsafe {
