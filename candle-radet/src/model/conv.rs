@@ -117,6 +117,10 @@ impl ConvLayer {
         let beta = bn.get(out_c, "bias")?;
         let mean = bn.get(out_c, "running_mean")?;
         let var = bn.get(out_c, "running_var")?;
+        if w.dtype() == DType::F32 && w.device().is_cpu() {
+            let (weight, bias) = fold_bn_f32(&w, [&gamma, &beta, &mean, &var])?;
+            return Self::with_options(weight, Some(bias), stride, padding, relu, opts);
+        }
         // Fold in f64 so the folded weights are the f32 rounding of the exact ones.
         let dt = w.dtype();
         let inv = (var.to_dtype(DType::F64)? + BN_EPS)?.sqrt()?.recip()?;
@@ -190,6 +194,34 @@ impl ConvLayer {
     }
 }
 
+/// [`ConvLayer::load_bn`]'s fold for f32 weights on the CPU, in plain
+/// loops (loading spent most of its time in the tensor ops' f64 copies):
+/// the same f64 operations in the same order, so the same bits.
+fn fold_bn_f32(w: &Tensor, [gamma, beta, mean, var]: [&Tensor; 4]) -> Result<(Tensor, Tensor)> {
+    let v = |t: &Tensor| -> Result<Vec<f64>> { Ok(t.to_dtype(DType::F64)?.to_vec1::<f64>()?) };
+    let (gamma, beta, mean, var) = (v(gamma)?, v(beta)?, v(mean)?, v(var)?);
+    let g: Vec<f64> = gamma
+        .iter()
+        .zip(&var)
+        .map(|(&gm, &vr)| gm * (vr + BN_EPS).sqrt().recip())
+        .collect();
+    let mut wv: Vec<f32> = w.flatten_all()?.to_vec1()?;
+    let per = wv.len() / g.len().max(1);
+    for (row, &gc) in wv.chunks_mut(per.max(1)).zip(&g) {
+        for x in row {
+            *x = (*x as f64 * gc) as f32;
+        }
+    }
+    let bias: Vec<f32> = (beta.iter().zip(&mean).zip(&g))
+        .map(|((&b, &m), &gc)| (b - m * gc) as f32)
+        .collect();
+    let n = bias.len();
+    Ok((
+        Tensor::from_vec(wv, w.shape(), w.device())?,
+        Tensor::from_vec(bias, n, w.device())?,
+    ))
+}
+
 impl Module for ConvLayer {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.forward_impl(x, None)
@@ -201,6 +233,35 @@ mod tests {
     use super::*;
     use candle_core::Device;
     use std::collections::HashMap;
+
+    /// The plain-loop fold gives the bits of the tensor-op fold it replaced.
+    #[test]
+    fn f32_fold_matches_tensor_fold_bit_for_bit() -> Result<()> {
+        let dev = Device::Cpu;
+        let w = Tensor::randn(0f32, 1., (6, 5, 3, 3), &dev)?;
+        let gamma = Tensor::randn(1f32, 0.5, 6, &dev)?;
+        let beta = Tensor::randn(0f32, 0.5, 6, &dev)?;
+        let mean = Tensor::randn(0f32, 0.5, 6, &dev)?;
+        let var = Tensor::rand(0.01f32, 2.0, 6, &dev)?;
+        let (fw, fb) = fold_bn_f32(&w, [&gamma, &beta, &mean, &var])?;
+        let f64s = |t: &Tensor| t.to_dtype(DType::F64);
+        let inv = (f64s(&var)? + BN_EPS)?.sqrt()?.recip()?;
+        let g = (f64s(&gamma)? * inv)?;
+        let want_w = f64s(&w)?
+            .broadcast_mul(&g.reshape((6, 1, 1, 1))?)?
+            .to_dtype(DType::F32)?;
+        let want_b = (f64s(&beta)? - (f64s(&mean)? * g)?)?.to_dtype(DType::F32)?;
+        let bits = |t: &Tensor| -> Result<Vec<u32>> {
+            Ok(t.flatten_all()?
+                .to_vec1::<f32>()?
+                .iter()
+                .map(|v| v.to_bits())
+                .collect())
+        };
+        assert_eq!(bits(&fw)?, bits(&want_w)?);
+        assert_eq!(bits(&fb)?, bits(&want_b)?);
+        Ok(())
+    }
 
     #[test]
     fn bn_fold_matches_conv_then_bn() -> Result<()> {

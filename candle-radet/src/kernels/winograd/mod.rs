@@ -273,28 +273,30 @@ fn transform_weights(tile: Tile, oihw: &[f32], co: usize, ci: usize) -> Vec<f32>
     }
 }
 
+/// Made on the first detection, on all threads: one output channel per
+/// task.
 fn weights<T: Transform<M, A>, const M: usize, const A: usize>(
     oihw: &[f32],
     co: usize,
     ci: usize,
 ) -> Vec<f32> {
     let mut u = vec![0f32; A * A * co * ci];
-    for o in 0..co {
+    let up = SendPtr(u.as_mut_ptr());
+    (0..co).into_par_iter().for_each(|o| {
         for c in 0..ci {
-            let g: Vec<f64> = oihw[(o * ci + c) * 9..][..9]
-                .iter()
-                .map(|&v| v as f64)
-                .collect();
+            let g: [f64; 9] = std::array::from_fn(|i| oihw[(o * ci + c) * 9 + i] as f64);
             // G g per kernel column j, then (G g) Gᵀ per row i.
             let cols: [[f64; A]; 3] = std::array::from_fn(|j| T::g([g[j], g[3 + j], g[6 + j]]));
             for i in 0..A {
                 let row = T::g([cols[0][i], cols[1][i], cols[2][i]]);
                 for (j, &v) in row.iter().enumerate() {
-                    u[((i * A + j) * co + o) * ci + c] = v as f32;
+                    // SAFETY: element (ξ, o, c) of `U` lies within it; only
+                    // this task writes output channel `o`'s elements.
+                    unsafe { *up.get().add(((i * A + j) * co + o) * ci + c) = v as f32 };
                 }
             }
         }
-    }
+    });
     u
 }
 
