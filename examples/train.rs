@@ -182,8 +182,10 @@ struct Args {
     json: Option<PathBuf>,
 }
 
-/// A loss series of the curves and its colour.
-type Series = (fn(&StepStats) -> f32, [u8; 3]);
+/// A loss series of the curves.
+type Series = fn(&StepStats) -> f32;
+/// A validation series of the curves.
+type ValSeries = fn(&ValPoint) -> f64;
 
 /// Validation COCO AP and AP50 after an iteration.
 #[derive(Clone, Copy, Debug)]
@@ -307,75 +309,41 @@ fn truncate_log(path: &Path, iter: u64) -> Result<(Vec<StepStats>, Vec<ValPoint>
 /// largest total) and validation AP (orange) and AP50 (purple) on a 0-1
 /// scale, over iterations, as a PNG line chart.
 fn draw_curves(path: &Path, log: &[StepStats], val: &[ValPoint]) -> Result<()> {
-    let (w, h) = (800u32, 400u32);
-    let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
-    if log.len() >= 2 {
-        let series: [Series; 4] = [
-            (|s| s.total(), [0, 0, 0]),
-            (|s| s.loss_cls, [200, 30, 30]),
-            (|s| s.loss_bbox, [30, 30, 200]),
-            (|s| s.loss_iou, [30, 150, 30]),
-        ];
-        let ymax = log.iter().map(|s| s.total()).fold(0f32, f32::max).max(1e-6);
-        let (first, last) = (log[0].iter as f32, log[log.len() - 1].iter as f32);
-        let span = (last - first).max(1.0);
-        // (iteration, value in 0..1) → pixel.
-        let px = |it: f32, v: f32| {
-            let x = 20.0 + (w as f32 - 40.0) * (it - first) / span;
-            let y = (h as f32 - 20.0) - (h as f32 - 40.0) * v.clamp(0.0, 1.0);
-            (x, y)
-        };
-        let mut line = |pts: &[(f32, f32)], c: [u8; 3]| {
-            for p in pts.windows(2) {
-                let (a, b) = (p[0], p[1]);
-                let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()) as usize).max(1);
-                for t in 0..=steps {
-                    let u = t as f32 / steps as f32;
-                    let (x, y) = (a.0 + (b.0 - a.0) * u, a.1 + (b.1 - a.1) * u);
-                    if x >= 0.0 && y >= 0.0 && (x as u32) < w && (y as u32) < h {
-                        img.put_pixel(x as u32, y as u32, image::Rgb(c));
-                    }
-                }
-            }
-        };
-        for (f, c) in series {
-            let pts: Vec<_> = log.iter().map(|s| px(s.iter as f32, f(s) / ymax)).collect();
-            line(&pts, c);
-        }
-        for (f, c) in [
-            ((|v: &ValPoint| v.ap) as fn(&ValPoint) -> f64, [240, 140, 0]),
-            (|v: &ValPoint| v.ap50, [140, 40, 180]),
-        ] {
-            let pts: Vec<_> = val.iter().map(|v| px(v.iter as f32, f(v) as f32)).collect();
-            line(&pts, c);
-        }
-    }
-    // Legend and axis range.
-    use candle_radet::draw::{draw_text, text_size};
-    let mut x = 24;
-    for (t, c) in [
-        ("loss", [0, 0, 0]),
-        ("cls", [200, 30, 30]),
-        ("bbox", [30, 30, 200]),
-        ("iou", [30, 150, 30]),
-        ("val AP", [240, 140, 0]),
-        ("val AP50", [140, 40, 180]),
-    ] {
-        draw_text(&mut img, x, 4, t, c, 1);
-        x += text_size(t, 1).0 as i32 + 14;
-    }
-    if let (Some(a), Some(b)) = (log.first(), log.last()) {
-        let ymax = log.iter().map(|s| s.total()).fold(0f32, f32::max);
-        let grey = [110, 110, 110];
-        let left = format!("iteration {}", a.iter);
-        draw_text(&mut img, 20, h as i32 - 14, &left, grey, 1);
-        let right = format!("iteration {}", b.iter);
-        let rw = text_size(&right, 1).0 as i32;
-        draw_text(&mut img, w as i32 - 20 - rw, h as i32 - 14, &right, grey, 1);
-        let scale = format!("losses / {ymax:.2}, AP 0-1");
-        let sw = text_size(&scale, 1).0 as i32;
-        draw_text(&mut img, w as i32 - 20 - sw, 4, &scale, grey, 1);
-    }
+    use candle_radet::draw::chart::{line_chart, Chart, Line};
+    let ymax = log.iter().map(|s| s.total()).fold(0f32, f32::max).max(1e-6) as f64;
+    let losses: [(&str, Series, [u8; 3]); 4] = [
+        ("loss", |s| s.total(), [0, 0, 0]),
+        ("cls", |s| s.loss_cls, [200, 30, 30]),
+        ("bbox", |s| s.loss_bbox, [30, 30, 200]),
+        ("iou", |s| s.loss_iou, [30, 150, 30]),
+    ];
+    let mut lines: Vec<Line> = losses
+        .iter()
+        .map(|&(label, f, color)| Line {
+            label: label.into(),
+            color,
+            points: log
+                .iter()
+                .map(|s| (s.iter as f64, f(s) as f64 / ymax))
+                .collect(),
+        })
+        .collect();
+    let aps: [(&str, ValSeries, [u8; 3]); 2] = [
+        ("val AP", |v| v.ap, [240, 140, 0]),
+        ("val AP50", |v| v.ap50, [140, 40, 180]),
+    ];
+    lines.extend(aps.iter().map(|&(label, f, color)| Line {
+        label: label.into(),
+        color,
+        points: val.iter().map(|v| (v.iter as f64, f(v))).collect(),
+    }));
+    let chart = Chart {
+        title: format!("losses / {ymax:.2}, AP 0-1"),
+        x_label: "iteration".into(),
+        y_max: 1.0,
+        lines,
+    };
+    let img = line_chart(&chart, 800, 400);
     let tmp = path.with_extension("png.tmp");
     img.save_with_format(&tmp, image::ImageFormat::Png)
         .with_context(|| format!("writing {}", tmp.display()))?;

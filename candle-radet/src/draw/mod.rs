@@ -12,6 +12,7 @@
 //! assert_eq!(img.get_pixel(8, 30).0, palette(0));
 //! ```
 
+pub mod chart;
 pub mod heatmap;
 
 use image::RgbImage;

@@ -198,7 +198,7 @@ impl ConvLayer {
 /// loops (loading spent most of its time in the tensor ops' f64 copies):
 /// the same f64 operations in the same order, so the same bits.
 fn fold_bn_f32(w: &Tensor, [gamma, beta, mean, var]: [&Tensor; 4]) -> Result<(Tensor, Tensor)> {
-    let v = |t: &Tensor| -> Result<Vec<f64>> { Ok(t.to_dtype(DType::F64)?.to_vec1::<f64>()?) };
+    let v = |t: &Tensor| -> Result<Vec<f64>> { t.to_dtype(DType::F64)?.to_vec1::<f64>() };
     let (gamma, beta, mean, var) = (v(gamma)?, v(beta)?, v(mean)?, v(var)?);
     let g: Vec<f64> = gamma
         .iter()

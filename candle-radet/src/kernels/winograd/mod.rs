@@ -287,8 +287,9 @@ fn weights<T: Transform<M, A>, const M: usize, const A: usize>(
             let g: [f64; 9] = std::array::from_fn(|i| oihw[(o * ci + c) * 9 + i] as f64);
             // G g per kernel column j, then (G g) Gᵀ per row i.
             let cols: [[f64; A]; 3] = std::array::from_fn(|j| T::g([g[j], g[3 + j], g[6 + j]]));
-            for i in 0..A {
-                let row = T::g([cols[0][i], cols[1][i], cols[2][i]]);
+            let rows: [[f64; A]; A] =
+                std::array::from_fn(|i| T::g([cols[0][i], cols[1][i], cols[2][i]]));
+            for (i, row) in rows.iter().enumerate() {
                 for (j, &v) in row.iter().enumerate() {
                     // SAFETY: element (ξ, o, c) of `U` lies within it; only
                     // this task writes output channel `o`'s elements.
