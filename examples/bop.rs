@@ -37,14 +37,15 @@ struct Args {
     /// Converted RADet weights (safetensors with our metadata).
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// BOP dataset folder (holds `<split>/` and `test_targets_bop19.json`).
+    /// BOP dataset folder (holds `<split>/` and its targets file).
     #[arg(long)]
     dataset_dir: Option<PathBuf>,
     /// Split folder (default `test`; with `--merge`, the shards').
     #[arg(long)]
     split: Option<String>,
-    /// Targets file (default `<dataset-dir>/test_targets_bop19.json`; without
-    /// one, every annotated image of the split).
+    /// Targets file (default `<dataset-dir>/<split>_targets_bop19.json`,
+    /// which `synth` writes, else BOP's `<dataset-dir>/test_targets_bop19.json`;
+    /// without either, every annotated image of the split).
     #[arg(long)]
     targets: Option<PathBuf>,
     /// BOP results file to write.
@@ -256,7 +257,12 @@ fn open_dataset(args: &Args, split: &str) -> Result<BopDataset> {
 fn open_split(args: &Args) -> Result<(BopDataset, Vec<(u32, u32)>)> {
     let ds = open_dataset(args, split(args))?;
     let dir = ds.root().to_path_buf();
-    let default_targets = dir.join("test_targets_bop19.json");
+    let own = dir.join(format!("{}_targets_bop19.json", split(args)));
+    let default_targets = if own.is_file() {
+        own
+    } else {
+        dir.join("test_targets_bop19.json")
+    };
     let images = match &args.targets {
         Some(t) => bop::target_images(
             &bop::read_targets(t).with_context(|| format!("targets {}", t.display()))?,

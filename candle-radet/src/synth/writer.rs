@@ -10,8 +10,8 @@
 //! DATASET/SPLIT/{scene:06}/scene_camera.json     nominal intrinsics
 //! DATASET/SPLIT_coco.json                        COCO detection GT (+ RLE masks)
 //! DATASET/SPLIT_targets_bop19.json               instances with visib_fract ≥ 0.1
-//! DATASET/test_targets_bop19.json                the same, for splits named test*
-//!                                                (or when there is none yet)
+//! DATASET/test_targets_bop19.json                the same, for the split `test`
+//!                                                (BOP's name for the test targets)
 //! DATASET/render/SPLIT_{scene:06}_{im:06}.png    pictures of the first K images
 //! ```
 //!
@@ -354,9 +354,8 @@ pub fn write_split(
         &root.join(format!("{}_targets_bop19.json", spec.split)),
         &targets,
     )?;
-    let test_targets = root.join("test_targets_bop19.json");
-    if spec.split.starts_with("test") || !test_targets.exists() {
-        write_json_atomic(&test_targets, &targets)?;
+    if spec.split == "test" {
+        write_json_atomic(&root.join("test_targets_bop19.json"), &targets)?;
     }
     if !objects_json.is_file() {
         write_json_atomic(&objects_json, &entries)?;
