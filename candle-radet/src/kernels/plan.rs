@@ -201,9 +201,10 @@ impl Stacked {
     }
 }
 
-/// Each tower of `towers` on all levels of `x` at once, the towers side
-/// by side (rayon work stealing keeps both cores busy, each mostly on its
-/// own tower, with no fork-join barrier per layer between them).
+/// Each tower of `towers` on all levels of `x` at once, one tower after
+/// the other: each layer's Winograd GEMMs already keep all cores busy, and
+/// towers side by side (`rayon::join`) ran no faster but held two sets of
+/// the largest scratch buffers and feature maps (37 MB more at 640x480).
 pub fn run_towers_levels(x: &Stacked, towers: [&[TowerLayer]; 2]) -> Result<[Stacked; 2]> {
     let tower = |layers: &[TowerLayer]| -> Result<Stacked> {
         let mut y = x.clone();
@@ -214,7 +215,7 @@ pub fn run_towers_levels(x: &Stacked, towers: [&[TowerLayer]; 2]) -> Result<[Sta
         }
         Ok(y)
     };
-    let (a, b) = rayon::join(|| tower(towers[0]), || tower(towers[1]));
+    let (a, b) = (tower(towers[0]), tower(towers[1]));
     Ok([a?, b?])
 }
 
