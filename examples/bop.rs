@@ -257,12 +257,7 @@ fn open_dataset(args: &Args, split: &str) -> Result<BopDataset> {
 fn open_split(args: &Args) -> Result<(BopDataset, Vec<(u32, u32)>)> {
     let ds = open_dataset(args, split(args))?;
     let dir = ds.root().to_path_buf();
-    let own = dir.join(format!("{}_targets_bop19.json", split(args)));
-    let default_targets = if own.is_file() {
-        own
-    } else {
-        dir.join("test_targets_bop19.json")
-    };
+    let default_targets = ds.targets_path();
     let images = match &args.targets {
         Some(t) => bop::target_images(
             &bop::read_targets(t).with_context(|| format!("targets {}", t.display()))?,
@@ -433,7 +428,7 @@ fn detect_split(args: &Args) -> Result<()> {
         for (k, dets) in vis_dets.iter().enumerate() {
             let (scene, im) = images[k];
             let path = dir.join(format!("{scene:06}_{im:06}.png"));
-            draw_vis(
+            let pic = draw_vis(
                 &ds,
                 &load_opts,
                 scene,
@@ -442,9 +437,8 @@ fn detect_split(args: &Args) -> Result<()> {
                 args.vis_max,
                 &gt_opts,
                 &cat_ids,
-            )?
-            .save(&path)
-            .with_context(|| format!("writing {}", path.display()))?;
+            )?;
+            draw::save_png(&pic, &path).with_context(|| format!("writing {}", path.display()))?;
         }
         eprintln!("wrote {n_vis} pictures to {}", dir.display());
     }

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use candle_radet::draw::chart::{line_chart, Chart, Line};
-use candle_radet::draw::palette;
+use candle_radet::draw::{palette, save_png};
 use clap::{Parser, ValueEnum};
 
 #[derive(Parser, Debug)]
@@ -120,15 +120,17 @@ fn main() -> Result<()> {
         lines,
     };
     let img = line_chart(&chart, args.width, args.height);
-    img.save(&args.out)
-        .with_context(|| format!("writing {}", args.out.display()))?;
+    save_png(&img, &args.out).with_context(|| format!("writing {}", args.out.display()))?;
     for (label, pts) in &table {
         let row: Vec<String> = pts.iter().map(|(i, v)| format!("{i:.0}: {v:.3}")).collect();
         println!("{label:>10}  {}", row.join("  "));
     }
     if let Some(j) = &args.json {
-        std::fs::write(j, serde_json::to_string_pretty(&table)?)
-            .with_context(|| format!("writing {}", j.display()))?;
+        candle_radet::fsutil::write_bytes_atomic(
+            j,
+            serde_json::to_string_pretty(&table)?.as_bytes(),
+        )
+        .with_context(|| format!("writing {}", j.display()))?;
     }
     println!("wrote {}", args.out.display());
     Ok(())

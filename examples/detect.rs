@@ -165,11 +165,7 @@ fn main() -> Result<()> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
-        write_atomic(path, |f| {
-            rgb.write_to(f, image::ImageFormat::Png)
-                .map_err(std::io::Error::other)
-        })
-        .with_context(|| format!("writing --out {}", path.display()))?;
+        draw::save_png(&rgb, path).with_context(|| format!("writing --out {}", path.display()))?;
     }
     // Printed last, and without panicking on a closed pipe (`detect … | head`).
     let _ = print_table(&image, w, h, &dets, elapsed);

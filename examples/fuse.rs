@@ -234,11 +234,8 @@ fn draw(image: &Path, out: &Path, fused: &[Fused], c: &Cands, classes: &[String]
         let text = format!("{k}:{name} n={} {:.2}", f.members.len(), f.score);
         draw_label(&mut rgb, f.bbox, &text, palette(k));
     }
-    write_atomic(out, |f| {
-        rgb.write_to(f, image::ImageFormat::Png)
-            .map_err(std::io::Error::other)
-    })
-    .with_context(|| format!("writing {}", out.display()))?;
+    candle_radet::draw::save_png(&rgb, out)
+        .with_context(|| format!("writing {}", out.display()))?;
     Ok(())
 }
 

@@ -343,12 +343,8 @@ fn draw_curves(path: &Path, log: &[StepStats], val: &[ValPoint]) -> Result<()> {
         y_max: 1.0,
         lines,
     };
-    let img = line_chart(&chart, 800, 400);
-    let tmp = path.with_extension("png.tmp");
-    img.save_with_format(&tmp, image::ImageFormat::Png)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    candle_radet::draw::save_png(&line_chart(&chart, 800, 400), path)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// `--bench`: the training step's speed on random data, the counterpart of

@@ -47,11 +47,7 @@ impl From<Mode> for MbdMode {
 
 /// Writes `img` as a PNG atomically.
 fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
-    write_atomic(path, |f| {
-        img.write_to(f, image::ImageFormat::Png)
-            .map_err(std::io::Error::other)
-    })
-    .with_context(|| format!("writing {}", path.display()))
+    draw::save_png(img, path).with_context(|| format!("writing {}", path.display()))
 }
 
 #[derive(Parser, Debug)]

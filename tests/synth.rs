@@ -174,8 +174,8 @@ fn masks_boxes_and_counts_agree_and_the_bop_reader_reads_them() {
     assert_eq!(checked, report.instances);
     assert!(truncated > 0, "some instance should touch the border");
     // Side files.
-    let own = out.join("train_targets_bop19.json");
-    let targets = ds.read_targets(Some(&own)).unwrap();
+    assert_eq!(ds.targets_path(), out.join("train_targets_bop19.json"));
+    let targets = ds.read_targets(None).unwrap();
     let n_targets: u32 = targets.iter().map(|t| t.inst_count).sum();
     assert_eq!(n_targets as usize, report.targets);
     // BOP's test-targets name is for the split `test` only: another split's

@@ -104,7 +104,7 @@ impl Default for GtOptions {
 /// ```no_run
 /// use candle_radet::bop::{BopDataset, GtOptions};
 /// let ds = BopDataset::open("data/lmo", "test")?;
-/// let targets = ds.read_targets(None)?; // test_targets_bop19.json
+/// let targets = ds.read_targets(None)?; // test_targets_bop19.json here
 /// let images = candle_radet::bop::target_images(&targets);
 /// let scene = ds.load_scene(images[0].0)?;
 /// let img = ds.load_image(images[0].0, images[0].1)?;
@@ -301,12 +301,24 @@ impl BopDataset {
             .join(format!("{im_id:06}_{inst:06}.png"))
     }
 
-    /// Reads the targets file (default `<root>/test_targets_bop19.json`).
+    /// The split's targets file: `<root>/<split>_targets_bop19.json` where
+    /// it exists (`synth` writes one per split), else BOP's
+    /// `<root>/test_targets_bop19.json` (which may not exist).
+    pub fn targets_path(&self) -> PathBuf {
+        let split = self.split_dir.file_name().unwrap_or_default();
+        let own = self
+            .root
+            .join(format!("{}_targets_bop19.json", split.to_string_lossy()));
+        if own.is_file() {
+            own
+        } else {
+            self.root.join("test_targets_bop19.json")
+        }
+    }
+
+    /// Reads the targets file (default [`Self::targets_path`]).
     pub fn read_targets(&self, path: Option<&Path>) -> Result<Vec<Target>> {
-        let p = path
-            .map(Path::to_path_buf)
-            .unwrap_or_else(|| self.root.join("test_targets_bop19.json"));
-        read_targets(p)
+        read_targets(path.map_or_else(|| self.targets_path(), Path::to_path_buf))
     }
 
     /// Every annotated image of the split, `(scene, im)` sorted (used when

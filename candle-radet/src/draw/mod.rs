@@ -15,7 +15,18 @@
 pub mod chart;
 pub mod heatmap;
 
+use std::path::Path;
+
 use image::RgbImage;
+
+/// Writes `img` to `path` as a PNG, atomically ([`crate::fsutil::write_atomic`]:
+/// a reader never sees half a picture, and an error leaves `path` as it was).
+pub fn save_png(img: &RgbImage, path: &Path) -> crate::Result<()> {
+    crate::fsutil::write_atomic(path, |f| {
+        img.write_to(f, image::ImageFormat::Png)
+            .map_err(std::io::Error::other)
+    })
+}
 
 /// Glyph advance and line height of the font at scale 1, in pixels.
 pub const GLYPH_W: u32 = 6;

@@ -71,6 +71,26 @@ pub(crate) struct GemmConv {
     panel_bands: bool,
 }
 
+/// OIHW `[Co, Ci, taps]` → the shifted lowering's `[taps, Co, Ci]`, or
+/// back with `back`.
+fn tap_major(src: &[f32], (c_out, c_in, taps): (usize, usize, usize), back: bool) -> Vec<f32> {
+    let mut dst = vec![0f32; src.len()];
+    for co in 0..c_out {
+        for ci in 0..c_in {
+            for t in 0..taps {
+                let (oihw, shifted) = ((co * c_in + ci) * taps + t, (t * c_out + co) * c_in + ci);
+                let (from, to) = if back {
+                    (shifted, oihw)
+                } else {
+                    (oihw, shifted)
+                };
+                dst[to] = src[from];
+            }
+        }
+    }
+    dst
+}
+
 impl GemmConv {
     /// From OIHW weights `[Co, Ci, kh, kw]`.
     pub(crate) fn new(
@@ -88,18 +108,7 @@ impl GemmConv {
             Lowering::Im2col
         };
         let w = match algo {
-            Lowering::Shifted => {
-                let taps = kh * kw;
-                let mut w = vec![0f32; oihw.len()];
-                for co in 0..c_out {
-                    for ci in 0..c_in {
-                        for t in 0..taps {
-                            w[(t * c_out + co) * c_in + ci] = oihw[(co * c_in + ci) * taps + t];
-                        }
-                    }
-                }
-                w
-            }
+            Lowering::Shifted => tap_major(&oihw, (c_out, c_in, kh * kw), false),
             _ => oihw,
         };
         Self {
@@ -121,17 +130,7 @@ impl GemmConv {
     pub(crate) fn oihw(&self) -> Vec<f32> {
         match self.algo {
             Lowering::Shifted => {
-                let taps = self.kh * self.kw;
-                let (co_n, ci_n) = (self.c_out, self.c_in);
-                let mut oihw = vec![0f32; self.w.len()];
-                for co in 0..co_n {
-                    for ci in 0..ci_n {
-                        for t in 0..taps {
-                            oihw[(co * ci_n + ci) * taps + t] = self.w[(t * co_n + co) * ci_n + ci];
-                        }
-                    }
-                }
-                oihw
+                tap_major(&self.w, (self.c_out, self.c_in, self.kh * self.kw), true)
             }
             _ => self.w.clone(),
         }

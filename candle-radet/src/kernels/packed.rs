@@ -129,7 +129,6 @@ impl PackedConv {
         };
         // The GEMM and Winograd lowerings keep the weights in a form they
         // give back exactly; the microkernel's panels do not.
-        #[cfg(target_arch = "x86_64")]
         let keep = !matches!(
             packed,
             Some(Packed {
@@ -137,8 +136,6 @@ impl PackedConv {
                 ..
             })
         );
-        #[cfg(not(target_arch = "x86_64"))]
-        let keep = packed.is_none();
         Ok(Self {
             weight: keep.then(|| weight.clone()),
             bias: bias.cloned(),
@@ -226,6 +223,14 @@ impl PackedConv {
     /// `(Co, Ci, kh, kw)`.
     pub fn dims(&self) -> (usize, usize, usize, usize) {
         (self.c_out, self.c_in, self.kh, self.kw)
+    }
+
+    pub fn stride(&self) -> usize {
+        self.stride
+    }
+
+    pub fn padding(&self) -> usize {
+        self.padding
     }
 
     /// The `[Co]` bias, if any.

@@ -16,11 +16,9 @@ pub const BN_EPS: f64 = 1e-5;
 /// A 2-D convolution with bias, optional fused residual add and ReLU.
 #[derive(Clone, Debug)]
 pub struct ConvLayer {
-    stride: usize,
-    padding: usize,
     relu: bool,
-    /// The same weights packed for the fast CPU path (f32 on a CPU); it runs
-    /// candle's own conv2d everywhere else.
+    /// The weights (packed for the fast CPU path where it runs; candle's
+    /// own conv2d everywhere else) and the geometry.
     packed: PackedConv,
 }
 
@@ -66,12 +64,7 @@ impl ConvLayer {
             }
         }
         let packed = PackedConv::with_options(&weight, bias.as_ref(), stride, padding, opts)?;
-        Ok(Self {
-            stride,
-            padding,
-            relu,
-            packed,
-        })
+        Ok(Self { relu, packed })
     }
 
     /// A plain conv: `vb` holds `weight` (and `bias` when `bias` is true).
@@ -117,20 +110,7 @@ impl ConvLayer {
         let beta = bn.get(out_c, "bias")?;
         let mean = bn.get(out_c, "running_mean")?;
         let var = bn.get(out_c, "running_var")?;
-        if w.dtype() == DType::F32 && w.device().is_cpu() {
-            let (weight, bias) = fold_bn_f32(&w, [&gamma, &beta, &mean, &var])?;
-            return Self::with_options(weight, Some(bias), stride, padding, relu, opts);
-        }
-        // Fold in f64 so the folded weights are the f32 rounding of the exact ones.
-        let dt = w.dtype();
-        let inv = (var.to_dtype(DType::F64)? + BN_EPS)?.sqrt()?.recip()?;
-        let g = (gamma.to_dtype(DType::F64)? * inv)?;
-        let weight = w
-            .to_dtype(DType::F64)?
-            .broadcast_mul(&g.reshape((out_c, 1, 1, 1))?)?
-            .to_dtype(dt)?;
-        let bias =
-            (beta.to_dtype(DType::F64)? - (mean.to_dtype(DType::F64)? * g)?)?.to_dtype(dt)?;
+        let (weight, bias) = fold_bn(&w, [&gamma, &beta, &mean, &var])?;
         Self::with_options(weight, Some(bias), stride, padding, relu, opts)
     }
 
@@ -147,10 +127,10 @@ impl ConvLayer {
         self.packed.bias()
     }
     pub fn stride(&self) -> usize {
-        self.stride
+        self.packed.stride()
     }
     pub fn padding(&self) -> usize {
-        self.padding
+        self.packed.padding()
     }
     pub fn relu(&self) -> bool {
         self.relu
@@ -194,10 +174,12 @@ impl ConvLayer {
     }
 }
 
-/// [`ConvLayer::load_bn`]'s fold for f32 weights on the CPU, in plain
-/// loops (loading spent most of its time in the tensor ops' f64 copies):
-/// the same f64 operations in the same order, so the same bits.
-fn fold_bn_f32(w: &Tensor, [gamma, beta, mean, var]: [&Tensor; 4]) -> Result<(Tensor, Tensor)> {
+/// [`ConvLayer::load_bn`]'s fold, `w·g` and `β − μ·g` with
+/// `g = γ/√(σ²+ε)`, in f64 so the folded weights are the rounding of the
+/// exact ones to `w`'s dtype. Plain loops (the tensor ops' f64 copies were
+/// most of the loading time); f32 weights are scaled in place, other
+/// dtypes through f64.
+fn fold_bn(w: &Tensor, [gamma, beta, mean, var]: [&Tensor; 4]) -> Result<(Tensor, Tensor)> {
     let v = |t: &Tensor| -> Result<Vec<f64>> { t.to_dtype(DType::F64)?.to_vec1::<f64>() };
     let (gamma, beta, mean, var) = (v(gamma)?, v(beta)?, v(mean)?, v(var)?);
     let g: Vec<f64> = gamma
@@ -205,21 +187,26 @@ fn fold_bn_f32(w: &Tensor, [gamma, beta, mean, var]: [&Tensor; 4]) -> Result<(Te
         .zip(&var)
         .map(|(&gm, &vr)| gm * (vr + BN_EPS).sqrt().recip())
         .collect();
-    let mut wv: Vec<f32> = w.flatten_all()?.to_vec1()?;
-    let per = wv.len() / g.len().max(1);
-    for (row, &gc) in wv.chunks_mut(per.max(1)).zip(&g) {
-        for x in row {
-            *x = (*x as f64 * gc) as f32;
+    let per = (w.elem_count() / g.len().max(1)).max(1);
+    let (dt, dev) = (w.dtype(), w.device());
+    let weight = if dt == DType::F32 {
+        let mut wv: Vec<f32> = w.flatten_all()?.to_vec1()?;
+        for (row, &gc) in wv.chunks_mut(per).zip(&g) {
+            row.iter_mut().for_each(|x| *x = (*x as f64 * gc) as f32);
         }
-    }
-    let bias: Vec<f32> = (beta.iter().zip(&mean).zip(&g))
-        .map(|((&b, &m), &gc)| (b - m * gc) as f32)
+        Tensor::from_vec(wv, w.shape(), dev)?
+    } else {
+        let mut wv = v(&w.flatten_all()?)?;
+        for (row, &gc) in wv.chunks_mut(per).zip(&g) {
+            row.iter_mut().for_each(|x| *x *= gc);
+        }
+        Tensor::from_vec(wv, w.shape(), dev)?.to_dtype(dt)?
+    };
+    let bias: Vec<f64> = (beta.iter().zip(&mean).zip(&g))
+        .map(|((&b, &m), &gc)| b - m * gc)
         .collect();
     let n = bias.len();
-    Ok((
-        Tensor::from_vec(wv, w.shape(), w.device())?,
-        Tensor::from_vec(bias, n, w.device())?,
-    ))
+    Ok((weight, Tensor::from_vec(bias, n, dev)?.to_dtype(dt)?))
 }
 
 impl Module for ConvLayer {
@@ -234,32 +221,37 @@ mod tests {
     use candle_core::Device;
     use std::collections::HashMap;
 
-    /// The plain-loop fold gives the bits of the tensor-op fold it replaced.
+    /// The plain-loop fold gives the bits of the tensor-op fold it
+    /// replaced, for f32 and for other dtypes.
     #[test]
-    fn f32_fold_matches_tensor_fold_bit_for_bit() -> Result<()> {
+    fn fold_matches_tensor_fold_bit_for_bit() -> Result<()> {
         let dev = Device::Cpu;
-        let w = Tensor::randn(0f32, 1., (6, 5, 3, 3), &dev)?;
-        let gamma = Tensor::randn(1f32, 0.5, 6, &dev)?;
-        let beta = Tensor::randn(0f32, 0.5, 6, &dev)?;
-        let mean = Tensor::randn(0f32, 0.5, 6, &dev)?;
-        let var = Tensor::rand(0.01f32, 2.0, 6, &dev)?;
-        let (fw, fb) = fold_bn_f32(&w, [&gamma, &beta, &mean, &var])?;
-        let f64s = |t: &Tensor| t.to_dtype(DType::F64);
-        let inv = (f64s(&var)? + BN_EPS)?.sqrt()?.recip()?;
-        let g = (f64s(&gamma)? * inv)?;
-        let want_w = f64s(&w)?
-            .broadcast_mul(&g.reshape((6, 1, 1, 1))?)?
-            .to_dtype(DType::F32)?;
-        let want_b = (f64s(&beta)? - (f64s(&mean)? * g)?)?.to_dtype(DType::F32)?;
-        let bits = |t: &Tensor| -> Result<Vec<u32>> {
-            Ok(t.flatten_all()?
-                .to_vec1::<f32>()?
-                .iter()
-                .map(|v| v.to_bits())
-                .collect())
-        };
-        assert_eq!(bits(&fw)?, bits(&want_w)?);
-        assert_eq!(bits(&fb)?, bits(&want_b)?);
+        for dt in [DType::F32, DType::F64, DType::F16] {
+            let w = Tensor::randn(0f32, 1., (6, 5, 3, 3), &dev)?.to_dtype(dt)?;
+            let gamma = Tensor::randn(1f32, 0.5, 6, &dev)?.to_dtype(dt)?;
+            let beta = Tensor::randn(0f32, 0.5, 6, &dev)?.to_dtype(dt)?;
+            let mean = Tensor::randn(0f32, 0.5, 6, &dev)?.to_dtype(dt)?;
+            let var = Tensor::rand(0.01f32, 2.0, 6, &dev)?.to_dtype(dt)?;
+            let (fw, fb) = fold_bn(&w, [&gamma, &beta, &mean, &var])?;
+            let f64s = |t: &Tensor| t.to_dtype(DType::F64);
+            let inv = (f64s(&var)? + BN_EPS)?.sqrt()?.recip()?;
+            let g = (f64s(&gamma)? * inv)?;
+            let want_w = f64s(&w)?
+                .broadcast_mul(&g.reshape((6, 1, 1, 1))?)?
+                .to_dtype(dt)?;
+            let want_b = (f64s(&beta)? - (f64s(&mean)? * g)?)?.to_dtype(dt)?;
+            // f64 holds every dtype's values exactly: equal f64s, equal bits.
+            let vals = |t: &Tensor| -> Result<Vec<u64>> {
+                Ok(f64s(&t.flatten_all()?)?
+                    .to_vec1::<f64>()?
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect())
+            };
+            assert_eq!(fw.dtype(), dt);
+            assert_eq!(vals(&fw)?, vals(&want_w)?, "{dt:?} weights");
+            assert_eq!(vals(&fb)?, vals(&want_b)?, "{dt:?} bias");
+        }
         Ok(())
     }
 
