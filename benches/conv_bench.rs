@@ -16,7 +16,9 @@ use candle_core::{Device, Tensor};
 use std::collections::HashMap;
 
 use candle_core::DType;
-use candle_radet::kernels::{max_pool2d, FusedGroupNorm, KernelOptions, PackedConv, Winograd};
+use candle_radet::kernels::{
+    max_pool2d, Avx512, FusedGroupNorm, KernelOptions, PackedConv, Winograd,
+};
 use candle_radet::{Config, RadetModel, VarBuilder};
 use clap::Parser;
 
@@ -70,9 +72,11 @@ struct Args {
     #[arg(long)]
     no_amx: bool,
 
-    /// Run as on a CPU without AVX-512 even where it is available.
-    #[arg(long)]
-    no_avx512: bool,
+    /// Where the AVX-512 microkernel (and AMX) runs: `auto` everywhere but
+    /// the head on CPUs without AMX, `on` everywhere, `off` nowhere (the
+    /// `gemm`-crate lowering with Winograd, as on CPUs without AVX-512).
+    #[arg(long, value_enum, default_value_t = Avx512Arg::Auto)]
+    avx512: Avx512Arg,
 
     /// No Winograd on the `gemm`-crate path.
     #[arg(long)]
@@ -102,7 +106,11 @@ impl Args {
         let d = KernelOptions::default();
         KernelOptions {
             amx: !self.no_amx,
-            avx512: !self.no_avx512,
+            avx512: match self.avx512 {
+                Avx512Arg::Auto => Avx512::Auto,
+                Avx512Arg::On => Avx512::On,
+                Avx512Arg::Off => Avx512::Off,
+            },
             winograd: match (self.no_winograd, self.winograd_f2) {
                 (true, _) => Winograd::Off,
                 (false, true) => Winograd::F2,
@@ -466,7 +474,7 @@ fn main() -> Result<()> {
         }
         if args.gemm {
             let gemm = KernelOptions {
-                avx512: false,
+                avx512: Avx512::Off,
                 ..opts.clone()
             };
             let (c, x) = (pack(&gemm)?, &x);
@@ -732,7 +740,7 @@ fn network(
     // The same weights packed for the `gemm`-crate lowering, and for
     // candle's own ops.
     let gemm_opts = KernelOptions {
-        avx512: false,
+        avx512: Avx512::Off,
         ..opts.clone()
     };
     let model_gemm = RadetModel::with_options(&cfg, vb.clone(), &gemm_opts)
@@ -835,4 +843,12 @@ fn network(
         );
     }
     Ok(())
+}
+
+/// `--avx512` ([`Avx512`]).
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum Avx512Arg {
+    Auto,
+    On,
+    Off,
 }

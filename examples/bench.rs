@@ -24,7 +24,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use candle_radet::detector::Detector;
-use candle_radet::kernels::{KernelOptions, LayerTimes, Winograd};
+use candle_radet::kernels::{Avx512, KernelOptions, LayerTimes, Winograd};
 use candle_radet::train::net::{NetOptions, TrainNet};
 use candle_radet::{preprocess, Config};
 use clap::Parser;
@@ -69,10 +69,11 @@ struct Args {
     /// Run the f32 AVX-512 microkernel even where AMX is available.
     #[arg(long)]
     no_amx: bool,
-    /// Run as on a CPU without AVX-512 (the `gemm`-crate lowering) even
-    /// where AVX-512 is available.
-    #[arg(long)]
-    no_avx512: bool,
+    /// Where the AVX-512 microkernel (and AMX) runs: `auto` everywhere but
+    /// the head on CPUs without AMX, `on` everywhere, `off` nowhere (the
+    /// `gemm`-crate lowering with Winograd, as on CPUs without AVX-512).
+    #[arg(long, value_enum, default_value_t = Avx512Arg::Auto)]
+    avx512: Avx512Arg,
     /// On the `gemm`-crate path (CPUs without AVX-512), lower 3x3 convs to
     /// shifted GEMMs instead of Winograd.
     #[arg(long)]
@@ -152,7 +153,11 @@ impl Args {
         KernelOptions {
             fast: !self.candle,
             amx: !self.no_amx,
-            avx512: !self.no_avx512,
+            avx512: match self.avx512 {
+                Avx512Arg::Auto => Avx512::Auto,
+                Avx512Arg::On => Avx512::On,
+                Avx512Arg::Off => Avx512::Off,
+            },
             winograd: match (self.no_winograd, self.winograd_f2) {
                 (true, _) => Winograd::Off,
                 (false, true) => Winograd::F2,
@@ -529,4 +534,12 @@ fn main() -> Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+/// `--avx512` ([`Avx512`]).
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum Avx512Arg {
+    Auto,
+    On,
+    Off,
 }

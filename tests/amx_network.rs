@@ -8,7 +8,7 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use candle_radet::detector::Detector;
-use candle_radet::kernels::{amx_supported, KernelOptions};
+use candle_radet::kernels::{amx_supported, Avx512, KernelOptions};
 use candle_radet::Config;
 
 #[test]
@@ -17,6 +17,7 @@ fn r50_on_amx_matches_the_f32_microkernel() {
     let cfg = Config::with_widths(50, 64, 256, (0..30).map(|i| format!("c{i}")).collect());
     let with = |amx| {
         let opts = KernelOptions {
+            avx512: Avx512::On,
             amx,
             ..Default::default()
         };

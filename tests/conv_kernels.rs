@@ -3,7 +3,7 @@
 //! stride, 7x7, channel counts not divisible by 16, 1xN / Nx1 images, batch 2.
 
 use candle_core::{DType, Device, Tensor};
-use candle_radet::kernels::{KernelOptions, PackedConv, Winograd};
+use candle_radet::kernels::{Avx512, KernelOptions, PackedConv, Winograd};
 
 mod common;
 
@@ -62,12 +62,13 @@ fn expect_amx(amx: bool, co: usize) -> bool {
     amx && co >= 32 && candle_radet::kernels::amx_supported()
 }
 
-/// Runs every epilogue variant of one shape on each default fast path (AMX
+/// Runs every epilogue variant of one shape on each microkernel path (AMX
 /// where the CPU has it, the f32 AVX-512 microkernel where it has that, the
 /// `gemm` lowering elsewhere) and compares with candle.
 fn check(c: &Case) {
     for amx in [true, false] {
         let opts = KernelOptions {
+            avx512: Avx512::On,
             amx,
             ..Default::default()
         };
@@ -78,7 +79,7 @@ fn check(c: &Case) {
 /// The `gemm`-crate lowering, also where AVX-512 is present.
 fn gemm_lowering() -> KernelOptions {
     KernelOptions {
-        avx512: false,
+        avx512: Avx512::Off,
         ..Default::default()
     }
 }
@@ -436,6 +437,7 @@ fn summed_convs_match_candle() {
 
 fn summed_convs_path(amx: bool) {
     let opts = KernelOptions {
+        avx512: Avx512::On,
         amx,
         ..Default::default()
     };
@@ -576,7 +578,16 @@ fn packed_convs_give_their_weights_back_exactly() {
         (16, 3, 7, 2, 3, &winograd),
         (32, 16, 3, 1, 1, &winograd),
     ];
+    // Each case also on the microkernels, where the CPU has AVX-512.
+    let micro = |o: &KernelOptions| KernelOptions {
+        avx512: Avx512::On,
+        ..o.clone()
+    };
+    let cases = cases.into_iter().flat_map(|(co, ci, k, s, p, o)| {
+        [(co, ci, k, s, p, o.clone()), (co, ci, k, s, p, micro(o))]
+    });
     for (co, ci, k, stride, pad, opts) in cases {
+        let opts = &opts;
         let w = Tensor::randn(0f32, 1.0, (co, ci, k, k), &dev).unwrap();
         let b = Tensor::randn(0f32, 1.0, co, &dev).unwrap();
         let conv = PackedConv::with_options(&w, Some(&b), stride, pad, opts).unwrap();

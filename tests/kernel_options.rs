@@ -6,7 +6,8 @@
 use candle_core::{Device, Tensor};
 use candle_radet::detector::Detector;
 use candle_radet::kernels::{
-    path_supported, KernelOptions, KernelPath, LayerTimes, PackedConv, Winograd,
+    path_supported, uses_microkernel, Avx512, KernelOptions, KernelPath, LayerTimes, PackedConv,
+    Winograd,
 };
 use candle_radet::Config;
 
@@ -44,7 +45,7 @@ fn options_take_effect_through_detect() {
     let default = lowerings_run_by_detect(KernelOptions::default());
     assert!(!default.is_empty());
     let any = |v: &[String], s: &str| v.iter().any(|d| d.contains(s));
-    if !path_supported(KernelPath::Avx512) {
+    if !uses_microkernel(&KernelOptions::default()) {
         // The gemm lowering: Winograd for the 3x3 convs, the backbone's
         // block-to-block chaining.
         assert!(any(&default, "winograd-f4"), "{default:?}");
@@ -71,10 +72,23 @@ fn options_take_effect_through_detect() {
             "{default:?}"
         );
         let off = lowerings_run_by_detect(KernelOptions {
-            avx512: false,
+            avx512: Avx512::Off,
             ..Default::default()
         });
         assert!(!any(&off, "micro") && !any(&off, "amx"), "{off:?}");
+    }
+    if path_supported(KernelPath::Avx512) && !path_supported(KernelPath::Amx) {
+        // `Auto` runs the head on the gemm lowering there: Winograd towers.
+        assert!(any(&default, "winograd"), "{default:?}");
+    }
+    if path_supported(KernelPath::Avx512) {
+        // Forced on: no Winograd anywhere.
+        let on = lowerings_run_by_detect(KernelOptions {
+            avx512: Avx512::On,
+            ..Default::default()
+        });
+        assert!(any(&on, "micro") || any(&on, "amx"), "{on:?}");
+        assert!(!any(&on, "winograd"), "{on:?}");
     }
     // candle's own ops: no fast convolution runs at all.
     assert!(lowerings_run_by_detect(KernelOptions::candle()).is_empty());
@@ -160,22 +174,23 @@ fn a_broken_isa_path_falls_back_to_the_portable_one() {
         let (on, portable) = match path {
             KernelPath::WinogradAvx2 => (
                 KernelOptions {
-                    avx512: false,
+                    avx512: Avx512::Off,
                     ..Default::default()
                 },
                 KernelOptions {
-                    avx512: false,
+                    avx512: Avx512::Off,
                     winograd_avx2: false,
                     ..Default::default()
                 },
             ),
             KernelPath::Avx512 => (
                 KernelOptions {
+                    avx512: Avx512::On,
                     amx: false,
                     ..Default::default()
                 },
                 KernelOptions {
-                    avx512: false,
+                    avx512: Avx512::Off,
                     ..Default::default()
                 },
             ),

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use candle_radet::detector::Detector;
-use candle_radet::kernels::{KernelOptions, Winograd};
+use candle_radet::kernels::{Avx512, KernelOptions, Winograd};
 use candle_radet::model::{HeadOutputs, RadetModel};
 use candle_radet::preprocess::load_image;
 use radet_convert::{convert, ConvertOptions};
@@ -116,11 +116,13 @@ fn features_match_reference_on_reference_input() {
     check_features_on("parity-features", KernelOptions::default());
 }
 
-/// The same on the f32 AVX-512 microkernel where the default is AMX (on
-/// CPUs without AMX both tests take the same path).
+/// The same on the f32 AVX-512 microkernel, wherever the CPU has AVX-512
+/// (the default runs AMX where it can and the `gemm`-crate lowering on
+/// other CPUs; on CPUs without AVX-512 this is the default path).
 #[test]
 fn features_match_reference_without_amx() {
     let opts = KernelOptions {
+        avx512: Avx512::On,
         amx: false,
         ..Default::default()
     };
@@ -132,7 +134,7 @@ fn features_match_reference_without_amx() {
 #[test]
 fn features_match_reference_on_the_gemm_lowering() {
     let opts = KernelOptions {
-        avx512: false,
+        avx512: Avx512::Off,
         ..Default::default()
     };
     check_features_on("parity-features-gemm", opts);
@@ -143,7 +145,7 @@ fn features_match_reference_on_the_gemm_lowering() {
 #[test]
 fn features_match_reference_with_winograd_f2_only() {
     let opts = KernelOptions {
-        avx512: false,
+        avx512: Avx512::Off,
         winograd: Winograd::F2,
         ..Default::default()
     };

@@ -511,17 +511,10 @@ impl DetectorBuilder {
         let dev = &self.device;
         match self.source {
             Source::File(path) => {
-                let cfg = weights::check(&path)?;
-                // Memory-mapped: each tensor is read once, straight into its
-                // folded or packed form, and the file's pages are released
-                // when the map is dropped (no copy of the whole file).
-                // SAFETY: the file is only read, while it is mapped; it was
-                // checked just now (header, tensor sizes and offsets), so a
-                // valid file cannot make a tensor read past its end. Like
-                // every memory-mapped reader, this assumes nobody truncates
-                // or rewrites the file during the load (`radet-convert` and
-                // `train` replace files atomically, never in place).
-                let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[&path], DType::F32, dev)? };
+                // Each tensor read when the model asks for it, straight into
+                // its folded or packed form (no map of the whole file).
+                let (cfg, tensors) = weights::open(&path)?;
+                let vb = VarBuilder::from_backend(Box::new(tensors), DType::F32, dev.clone());
                 Detector::with_options(cfg, vb, dev, &self.options)
             }
             Source::Random(cfg, seed) => {

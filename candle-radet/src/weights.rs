@@ -6,7 +6,8 @@
 //!   (what the converter checks against and what the model loads).
 //! - [`read_header`] / [`read_config`]: parse only the header, with every
 //!   declared size checked against the file before anything is allocated.
-//! - [`check`]: header + tensors agree with the configuration.
+//! - [`check`]: header + tensors agree with the configuration; [`open`]
+//!   also gives the tensors to a `VarBuilder` ([`FileTensors`]).
 //! - [`write_safetensors`]: the atomic writer the converter uses
 //!   ([`write_safetensors_with_progress`] reports each tensor written).
 //!
@@ -478,6 +479,132 @@ fn config_from_header(path: &Path, h: &Header) -> Result<Config> {
 /// count of the metadata matches the head. Returns the configuration.
 pub fn check(path: &Path) -> Result<Config> {
     check_header(path, &read_header(path)?)
+}
+
+/// [`check`], and the file's tensors for a `VarBuilder`
+/// ([`FileTensors`]), from one read of the header.
+///
+/// ```no_run
+/// use candle_core::{DType, Device};
+/// let (cfg, tensors) = candle_radet::weights::open("weights/default.safetensors".as_ref())?;
+/// let vb = candle_nn::VarBuilder::from_backend(Box::new(tensors), DType::F32, Device::Cpu);
+/// # let _ = (cfg, vb);
+/// # Ok::<(), candle_radet::Error>(())
+/// ```
+pub fn open(path: &Path) -> Result<(Config, FileTensors)> {
+    let header = read_header(path)?;
+    let cfg = check_header(path, &header)?;
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let tensors = FileTensors {
+        path: path.to_path_buf(),
+        file: std::sync::Mutex::new(file),
+        data_start: header.data_start,
+        tensors: header
+            .tensors
+            .into_iter()
+            .map(|t| (t.name.clone(), t))
+            .collect(),
+    };
+    Ok((cfg, tensors))
+}
+
+/// A safetensors file's tensors, each read from the file when the model
+/// asks for it, as a `VarBuilder` backend (`VarBuilder::from_backend`).
+///
+/// Unlike a memory map, whose pages count in the process's resident set
+/// once read until it is unmapped (the whole file at the end of a load:
+/// 129 MB for R50, on top of the packed weights), this holds one tensor
+/// at a time: the load's peak is the model's weights plus its largest
+/// tensor. The header was checked when it was opened ([`open`]), so every
+/// tensor lies within the file.
+#[derive(Debug)]
+pub struct FileTensors {
+    path: std::path::PathBuf,
+    file: std::sync::Mutex<File>,
+    data_start: u64,
+    tensors: HashMap<String, TensorInfo>,
+}
+
+impl FileTensors {
+    /// Reads tensor `name` into a tensor of its stored dtype.
+    fn load(
+        &self,
+        name: &str,
+        dev: &candle_core::Device,
+    ) -> candle_core::Result<candle_core::Tensor> {
+        use candle_core::Tensor;
+        let t = self.tensors.get(name).ok_or_else(|| {
+            candle_core::Error::CannotFindTensor {
+                path: name.to_string(),
+            }
+            .bt()
+        })?;
+        let (a, b) = t.data_offsets;
+        let mut bytes = vec![0u8; (b - a) as usize];
+        {
+            let mut f = self.file.lock().unwrap_or_else(|e| e.into_inner());
+            f.seek(SeekFrom::Start(self.data_start + a))
+                .and_then(|_| f.read_exact(&mut bytes))
+                .map_err(|e| {
+                    candle_core::Error::Msg(format!(
+                        "{}: reading tensor `{name}`: {e}",
+                        self.path.display()
+                    ))
+                })?;
+        }
+        let shape = t.shape.as_slice();
+        macro_rules! from_le {
+            ($ty:ty, $n:expr) => {{
+                let v: Vec<$ty> = bytes
+                    .chunks_exact($n)
+                    .map(|c| <$ty>::from_le_bytes(c.try_into().expect("element bytes")))
+                    .collect();
+                Tensor::from_vec(v, shape, dev)
+            }};
+        }
+        match t.dtype {
+            Dtype::F32 => from_le!(f32, 4),
+            Dtype::F64 => from_le!(f64, 8),
+            Dtype::I64 => from_le!(i64, 8),
+            Dtype::F16 => from_le!(half::f16, 2),
+            Dtype::BF16 => from_le!(half::bf16, 2),
+        }
+    }
+}
+
+impl candle_nn::var_builder::SimpleBackend for FileTensors {
+    fn get(
+        &self,
+        s: candle_core::Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: candle_core::DType,
+        dev: &candle_core::Device,
+    ) -> candle_core::Result<candle_core::Tensor> {
+        let t = self.load(name, dev)?;
+        if t.shape() != &s {
+            return Err(candle_core::Error::UnexpectedShape {
+                msg: format!("shape mismatch for {name}"),
+                expected: s,
+                got: t.shape().clone(),
+            }
+            .bt());
+        }
+        t.to_dtype(dtype)
+    }
+
+    fn get_unchecked(
+        &self,
+        name: &str,
+        dtype: candle_core::DType,
+        dev: &candle_core::Device,
+    ) -> candle_core::Result<candle_core::Tensor> {
+        self.load(name, dev)?.to_dtype(dtype)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
 }
 
 /// [`check`] on a whole file in memory (`path` only names it in errors).

@@ -514,14 +514,14 @@ impl CustomOp1 for LevelsOp<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::{KernelOptions, Winograd};
+    use crate::kernels::{Avx512, KernelOptions, Winograd};
     use candle_core::Device;
 
     /// The `gemm`-crate lowering also where AVX-512 is present (the
     /// microkernels never accumulate or chain).
     fn gemm_lowering() -> KernelOptions {
         KernelOptions {
-            avx512: false,
+            avx512: Avx512::Off,
             ..Default::default()
         }
     }

@@ -85,7 +85,7 @@ pub fn on_worker<R: Send>(f: impl FnOnce() -> R + Send) -> R {
 }
 
 pub use norm::FusedGroupNorm;
-pub use options::{KernelOptions, KernelPath, LayerTimes, MicroTuning, Winograd};
+pub use options::{Avx512, KernelOptions, KernelPath, LayerTimes, MicroTuning, Winograd};
 pub use packed::PackedConv;
 pub use pool::{max_pool2d, max_pool2d_candle};
 pub use resize::{upsample_nearest, upsample_nearest_candle};
@@ -96,6 +96,20 @@ pub use train_norm::{norm_act, relu_train, Norm, NormOutput};
 /// Whether this CPU can run the AMX kernel (whatever the options say).
 pub fn amx_supported() -> bool {
     path_supported(KernelPath::Amx)
+}
+
+/// Whether `opts` put this CPU's convolutions on the AVX-512 microkernel
+/// (or AMX tiles) rather than the `gemm`-crate lowering ([`Avx512`]),
+/// before the first-use check ([`KernelOptions::self_check`]); the head's
+/// are packed with [`KernelOptions::for_head`].
+pub fn uses_microkernel(opts: &KernelOptions) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return opts.fast && igemm::selected(opts);
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = opts;
+        false
+    }
 }
 
 /// Whether this CPU (and OS) can run `path` (whatever the options say).

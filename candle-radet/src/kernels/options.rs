@@ -32,9 +32,9 @@ pub struct KernelOptions {
     /// Winograd F(4×4)'s input and output transforms in AVX2 intrinsics
     /// where the CPU has AVX2 (default on; off: the portable transforms).
     pub winograd_avx2: bool,
-    /// Our AVX-512 microkernel where the CPU has AVX-512F (default on). Off,
-    /// such CPUs take the path of CPUs without it (and no AMX).
-    pub avx512: bool,
+    /// Where our AVX-512 microkernel (and AMX) runs instead of the
+    /// `gemm`-crate lowering (default [`Avx512::Auto`]).
+    pub avx512: Avx512,
     /// AMX tiles (bf16x6, f32 accuracy) for convolutions of 32+ output
     /// channels where the CPU and OS allow them (default on).
     pub amx: bool,
@@ -75,7 +75,7 @@ impl Default for KernelOptions {
             fast: true,
             winograd: Winograd::F4,
             winograd_avx2: true,
-            avx512: true,
+            avx512: Avx512::Auto,
             amx: true,
             chain: true,
             levels: true,
@@ -99,10 +99,45 @@ impl KernelOptions {
         }
     }
 
+    /// The options the head's convolutions are packed with: these, but
+    /// under [`Avx512::Auto`] on a CPU with AVX-512 and no usable AMX, the
+    /// `gemm`-crate lowering ([`Avx512::Off`]).
+    pub fn for_head(&self) -> KernelOptions {
+        let amx = self.amx && super::path_supported(KernelPath::Amx);
+        if self.avx512 == Avx512::Auto && super::path_supported(KernelPath::Avx512) && !amx {
+            return KernelOptions {
+                avx512: Avx512::Off,
+                ..self.clone()
+            };
+        }
+        self.clone()
+    }
+
     /// Whether `path`'s output is to be corrupted (the test hook).
     pub(crate) fn corrupts(&self, path: KernelPath) -> bool {
         self.corrupt == Some(path)
     }
+}
+
+/// Where convolutions run on our AVX-512 microkernel (or AMX tiles) rather
+/// than on the `gemm`-crate lowering, with Winograd for the 3x3 convs
+/// (whose GEMMs run on AVX-512 too where the CPU has it).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Avx512 {
+    /// Wherever the CPU has AVX-512F, except the head's convolutions on
+    /// CPUs without AMX ([`KernelOptions::for_head`]): there the `gemm`
+    /// lowering runs them, as Winograd on all pyramid levels at once, at
+    /// less than half the microkernel's time (measured on an AMD EPYC Zen 5,
+    /// R50 at 640x480), for 75 MB of transformed weights. The backbone and
+    /// FPN stay on the microkernel, which holds each weight once: all of
+    /// them on Winograd would be another 1.3x faster and 220 MB larger.
+    #[default]
+    Auto,
+    /// Wherever the CPU has AVX-512F, the head too (the leanest path).
+    On,
+    /// Never: the path of CPUs without AVX-512 (and no AMX); on AVX-512
+    /// CPUs without AMX the fastest and largest.
+    Off,
 }
 
 /// How 3x3 stride-1 convolutions are lowered on the `gemm`-crate path.

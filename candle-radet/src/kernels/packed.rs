@@ -24,8 +24,9 @@ use super::winograd::Transformed;
 /// Which lowering runs, chosen when the weights are packed: AMX tiles
 /// (bf16x6, f32 accuracy) where the CPU and OS allow them, else the
 /// AVX-512 microkernel; on CPUs without AVX-512 (AMD Zen 3 and other AVX2
-/// parts, and non-x86) the `gemm`-crate lowering, with Winograd F(4×4, 3×3)
-/// or F(2×2, 3×3) for 3x3 stride-1 convs.
+/// parts, and non-x86), or with [`super::Avx512::Off`], the `gemm`-crate
+/// lowering, with Winograd F(4×4, 3×3) or F(2×2, 3×3) for 3x3 stride-1
+/// convs.
 ///
 /// ```
 /// use candle_core::{Device, Tensor};
@@ -127,15 +128,17 @@ impl PackedConv {
         } else {
             None
         };
-        // The GEMM and Winograd lowerings keep the weights in a form they
-        // give back exactly; the microkernel's panels do not.
-        let keep = !matches!(
-            packed,
+        // The GEMM and Winograd lowerings and the f32 microkernel keep the
+        // weights in a form they give back exactly; AMX's bf16 parts do not.
+        let keep = match &packed {
+            None => true,
+            #[cfg(target_arch = "x86_64")]
             Some(Packed {
-                lowered: Lowered::Gemm(_) | Lowered::Winograd(_),
+                lowered: Lowered::Micro(a),
                 ..
-            })
-        );
+            }) => !a.reversible(),
+            Some(_) => false,
+        };
         Ok(Self {
             weight: keep.then(|| weight.clone()),
             bias: bias.cloned(),
@@ -163,7 +166,7 @@ impl PackedConv {
         #[cfg(target_arch = "x86_64")]
         {
             use super::igemm;
-            if opts.avx512 && igemm::has_avx512() && check::passes(KernelPath::Avx512, opts) {
+            if igemm::selected(opts) && check::passes(KernelPath::Avx512, opts) {
                 let amx = opts.amx
                     && c_out >= igemm::AMX_MIN_CO
                     && igemm::has_amx()
@@ -214,6 +217,13 @@ impl PackedConv {
                 lowered: Lowered::Winograd(t),
                 ..
             }) => t.oihw().to_vec(),
+            #[cfg(target_arch = "x86_64")]
+            Some(Packed {
+                lowered: Lowered::Micro(a),
+                ..
+            }) => a
+                .unpack(self.c_out)
+                .expect("the weight is kept unless a lowering holds it"),
             _ => unreachable!("the weight is kept unless a lowering holds it"),
         };
         let shape = (self.c_out, self.c_in, self.kh, self.kw);

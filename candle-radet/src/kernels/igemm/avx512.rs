@@ -39,6 +39,20 @@ impl Weights {
         Self { data, k }
     }
 
+    /// The `[Co, K]` row-major weights back (the packing is a permutation
+    /// plus zero rows: exact).
+    pub(crate) fn unpack(&self, co: usize) -> Vec<f32> {
+        let k = self.k;
+        let mut w = vec![0f32; co * k];
+        for (c, row) in w.chunks_exact_mut(k.max(1)).enumerate().take(co) {
+            let (b, r) = (c / MR, c % MR);
+            for (kk, v) in row.iter_mut().enumerate() {
+                *v = self.data[b * k * MR + kk * MR + r];
+            }
+        }
+        w
+    }
+
     /// The weights of `[a | b]` (`[Co, K_a + K_b]`) from two packings with
     /// the same `Co`: each block's `[K][MR]` rows of `a`, then those of `b`.
     pub(crate) fn concat(a: &Self, b: &Self) -> Self {

@@ -30,7 +30,7 @@ use std::sync::OnceLock;
 pub(crate) use plan::Part;
 
 use super::epilogue::Epilogue;
-use super::options::{KernelPath, MicroTuning};
+use super::options::{Avx512, KernelOptions, KernelPath, MicroTuning};
 
 /// Fewest output channels a convolution needs to run on AMX: below 32 the
 /// AMX kernel's channel padding and its bf16 split of B cost more than its
@@ -42,6 +42,15 @@ pub(crate) const AMX_MIN_CO: usize = 32;
 pub(crate) fn has_avx512() -> bool {
     static CAPS: OnceLock<bool> = OnceLock::new();
     *CAPS.get_or_init(|| is_x86_feature_detected!("avx512f"))
+}
+
+/// Whether `opts` put convolutions on the microkernels on this CPU
+/// ([`Avx512`]).
+pub(crate) fn selected(opts: &KernelOptions) -> bool {
+    match opts.avx512 {
+        Avx512::Off => false,
+        Avx512::Auto | Avx512::On => has_avx512(),
+    }
 }
 
 /// Whether the CPU and OS can run the AMX kernel.
@@ -103,6 +112,21 @@ impl PackedA {
             weights,
             tune,
             corrupt: corrupt == Some(path),
+        }
+    }
+
+    /// Whether [`Self::unpack`] gives the weights back.
+    pub(crate) fn reversible(&self) -> bool {
+        matches!(self.weights, Weights::Avx512(_))
+    }
+
+    /// The `[Co, K]` weights back, bit for bit, where the packing allows
+    /// it: the f32 kernel's panels (a permutation); `None` for AMX's bf16
+    /// parts.
+    pub(crate) fn unpack(&self, co: usize) -> Option<Vec<f32>> {
+        match &self.weights {
+            Weights::Avx512(w) => Some(w.unpack(co)),
+            Weights::Amx(_) => None,
         }
     }
 

@@ -274,28 +274,39 @@ fn transform_weights(tile: Tile, oihw: &[f32], co: usize, ci: usize) -> Vec<f32>
 }
 
 /// Made on the first detection, on all threads: one output channel per
-/// task.
+/// task, its `A²` rows of `U` formed in a buffer and then copied out as
+/// `A²` contiguous runs (writing each kernel's `A²` values straight into
+/// `U`, `Co·Ci` elements apart, took 3-5x longer: a cache line per value).
 fn weights<T: Transform<M, A>, const M: usize, const A: usize>(
     oihw: &[f32],
     co: usize,
     ci: usize,
 ) -> Vec<f32> {
     let mut u = vec![0f32; A * A * co * ci];
+    if ci == 0 {
+        return u;
+    }
     let up = SendPtr(u.as_mut_ptr());
     (0..co).into_par_iter().for_each(|o| {
+        let mut rows = Scratch::take(SMALL, A * A * ci);
         for c in 0..ci {
             let g: [f64; 9] = std::array::from_fn(|i| oihw[(o * ci + c) * 9 + i] as f64);
             // G g per kernel column j, then (G g) Gᵀ per row i.
             let cols: [[f64; A]; 3] = std::array::from_fn(|j| T::g([g[j], g[3 + j], g[6 + j]]));
-            let rows: [[f64; A]; A] =
+            let tr: [[f64; A]; A] =
                 std::array::from_fn(|i| T::g([cols[0][i], cols[1][i], cols[2][i]]));
-            for (i, row) in rows.iter().enumerate() {
+            for (i, row) in tr.iter().enumerate() {
                 for (j, &v) in row.iter().enumerate() {
-                    // SAFETY: element (ξ, o, c) of `U` lies within it; only
-                    // this task writes output channel `o`'s elements.
-                    unsafe { *up.get().add(((i * A + j) * co + o) * ci + c) = v as f32 };
+                    rows[(i * A + j) * ci + c] = v as f32;
                 }
             }
+        }
+        for (xi, run) in rows.chunks_exact(ci).enumerate() {
+            // SAFETY: row (ξ, o) of `U`, `ci` elements within it; only this
+            // task writes output channel `o`'s rows.
+            unsafe {
+                std::ptr::copy_nonoverlapping(run.as_ptr(), up.get().add((xi * co + o) * ci), ci)
+            };
         }
     });
     u
