@@ -3,13 +3,11 @@
 //!
 //! ```no_run
 //! use candle_core::{DType, Device, Tensor};
-//! use candle_radet::{model::RadetModel, Config};
+//! use candle_radet::model::RadetModel;
 //! # fn main() -> candle_radet::Result<()> {
 //! let dev = Device::Cpu;
-//! let cfg = Config::r50(vec!["obj".into(); 21]);
-//! let vb = unsafe {
-//!     candle_nn::VarBuilder::from_mmaped_safetensors(&["weights/default.safetensors"], DType::F32, &dev)?
-//! };
+//! let (cfg, tensors) = candle_radet::weights::open("weights/default.safetensors".as_ref())?;
+//! let vb = candle_nn::VarBuilder::from_backend(Box::new(tensors), DType::F32, dev.clone());
 //! let model = RadetModel::new(&cfg, vb)?;
 //! let x = Tensor::zeros((1, 3, 480, 640), DType::F32, &dev)?;
 //! let out = model.forward(&x)?; // per-level cls / reg / iou
