@@ -147,8 +147,8 @@ pub fn levels_at_once(towers: &[&[TowerLayer]]) -> bool {
 }
 
 /// Several pyramid levels of `[B, C, h, w]` stored one after another per
-/// image: `[B, Σ C·h·w]`, as [`PackedConv::forward_levels`] reads and
-/// writes them.
+/// image: `[B, Σ C·h·w]`, as the head's Winograd convolutions read and
+/// write them when they run all levels at once.
 #[derive(Clone, Debug)]
 pub struct Stacked {
     pub x: Tensor,
