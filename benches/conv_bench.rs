@@ -75,8 +75,8 @@ struct Args {
     /// Where the AVX-512 microkernel (and AMX) runs: `auto` everywhere but
     /// the head on CPUs without AMX, `on` everywhere, `off` nowhere (the
     /// `gemm`-crate lowering with Winograd, as on CPUs without AVX-512).
-    #[arg(long, value_enum, default_value_t = Avx512Arg::Auto)]
-    avx512: Avx512Arg,
+    #[arg(long, default_value = "auto")]
+    avx512: Avx512,
 
     /// No Winograd on the `gemm`-crate path.
     #[arg(long)]
@@ -106,11 +106,7 @@ impl Args {
         let d = KernelOptions::default();
         KernelOptions {
             amx: !self.no_amx,
-            avx512: match self.avx512 {
-                Avx512Arg::Auto => Avx512::Auto,
-                Avx512Arg::On => Avx512::On,
-                Avx512Arg::Off => Avx512::Off,
-            },
+            avx512: self.avx512,
             winograd: match (self.no_winograd, self.winograd_f2) {
                 (true, _) => Winograd::Off,
                 (false, true) => Winograd::F2,
@@ -843,12 +839,4 @@ fn network(
         );
     }
     Ok(())
-}
-
-/// `--avx512` ([`Avx512`]).
-#[derive(clap::ValueEnum, Clone, Copy, Debug)]
-enum Avx512Arg {
-    Auto,
-    On,
-    Off,
 }

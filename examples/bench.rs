@@ -72,8 +72,8 @@ struct Args {
     /// Where the AVX-512 microkernel (and AMX) runs: `auto` everywhere but
     /// the head on CPUs without AMX, `on` everywhere, `off` nowhere (the
     /// `gemm`-crate lowering with Winograd, as on CPUs without AVX-512).
-    #[arg(long, value_enum, default_value_t = Avx512Arg::Auto)]
-    avx512: Avx512Arg,
+    #[arg(long, default_value = "auto")]
+    avx512: Avx512,
     /// On the `gemm`-crate path (CPUs without AVX-512), lower 3x3 convs to
     /// shifted GEMMs instead of Winograd.
     #[arg(long)]
@@ -153,11 +153,7 @@ impl Args {
         KernelOptions {
             fast: !self.candle,
             amx: !self.no_amx,
-            avx512: match self.avx512 {
-                Avx512Arg::Auto => Avx512::Auto,
-                Avx512Arg::On => Avx512::On,
-                Avx512Arg::Off => Avx512::Off,
-            },
+            avx512: self.avx512,
             winograd: match (self.no_winograd, self.winograd_f2) {
                 (true, _) => Winograd::Off,
                 (false, true) => Winograd::F2,
@@ -534,12 +530,4 @@ fn main() -> Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
-}
-
-/// `--avx512` ([`Avx512`]).
-#[derive(clap::ValueEnum, Clone, Copy, Debug)]
-enum Avx512Arg {
-    Auto,
-    On,
-    Off,
 }

@@ -236,3 +236,18 @@ fn a_broken_isa_path_falls_back_to_the_portable_one() {
     }
     eprintln!("{tested} ISA paths checked");
 }
+
+/// `bench --avx512` parses through `FromStr`; a wrong value says what is
+/// accepted.
+#[test]
+fn avx512_choices_parse() {
+    for (s, want) in [
+        ("auto", Avx512::Auto),
+        ("On", Avx512::On),
+        ("off", Avx512::Off),
+    ] {
+        assert_eq!(s.parse::<Avx512>().unwrap(), want);
+    }
+    let e = "yes".parse::<Avx512>().unwrap_err().to_string();
+    assert!(e.contains("auto, on or off"), "{e}");
+}

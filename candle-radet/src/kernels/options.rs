@@ -140,6 +140,21 @@ pub enum Avx512 {
     Off,
 }
 
+impl std::str::FromStr for Avx512 {
+    type Err = crate::Error;
+    /// `auto`, `on` or `off` (as `bench --avx512` takes them).
+    fn from_str(s: &str) -> crate::Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "auto" => Ok(Self::Auto),
+            "on" => Ok(Self::On),
+            "off" => Ok(Self::Off),
+            _ => Err(crate::Error::InvalidArgument(format!(
+                "unknown AVX-512 choice {s:?} (expected auto, on or off)"
+            ))),
+        }
+    }
+}
+
 /// How 3x3 stride-1 convolutions are lowered on the `gemm`-crate path.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Winograd {
