@@ -81,6 +81,10 @@ struct Args {
     /// On the `gemm`-crate path, Winograd F(2x2, 3x3) instead of F(4x4, 3x3).
     #[arg(long)]
     winograd_f2: bool,
+    /// On the `gemm`-crate path, keep each Winograd conv's transformed
+    /// weights once made (faster, larger) instead of making them per call.
+    #[arg(long)]
+    keep_winograd: bool,
     /// On the `gemm`-crate path, run the head's towers level by level
     /// instead of on all pyramid levels at once.
     #[arg(long)]
@@ -159,6 +163,7 @@ impl Args {
                 (false, true) => Winograd::F2,
                 (false, false) => Winograd::F4,
             },
+            keep_winograd: self.keep_winograd,
             levels: !self.no_levels,
             threads: self.threads,
             micro: candle_radet::kernels::MicroTuning {

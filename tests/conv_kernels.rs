@@ -609,3 +609,41 @@ fn packed_convs_give_their_weights_back_exactly() {
         assert!(d < 1e-5, "{co}x{ci}x{k}x{k}/{stride}: fast vs candle {d}");
     }
 }
+
+/// Winograd's transformed weights made per call (the default) and kept
+/// between calls give the same outputs bit for bit: on both tile sizes,
+/// with a residual and on a batch (the weights made once for its images),
+/// called twice each (levels run as one convolution: the unit tests).
+#[test]
+fn winograd_weights_made_per_call_equal_kept_ones() {
+    let dev = Device::Cpu;
+    let (co, ci) = (24, 13);
+    let w = Tensor::randn(0f32, 1.0, (co, ci, 3, 3), &dev).unwrap();
+    let b = Tensor::randn(0f32, 1.0, co, &dev).unwrap();
+    let made = |keep: bool| {
+        let opts = KernelOptions {
+            keep_winograd: keep,
+            ..gemm_lowering()
+        };
+        PackedConv::with_options(&w, Some(&b), 1, 1, &opts).unwrap()
+    };
+    let (per_call, kept) = (made(false), made(true));
+    assert!(per_call.uses_winograd() && kept.uses_winograd());
+    let bits = |t: &Tensor| -> Vec<u32> {
+        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        v.iter().map(|x| x.to_bits()).collect()
+    };
+    for (n, h, wd) in [(3, 6, 7), (2, 40, 36)] {
+        let x = Tensor::randn(0f32, 1.0, (n, ci, h, wd), &dev).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (n, co, h, wd), &dev).unwrap();
+        for _ in 0..2 {
+            let (a, k) = (
+                per_call.forward(&x, true, Some(&r)).unwrap(),
+                kept.forward(&x, true, Some(&r)).unwrap(),
+            );
+            assert_eq!(bits(&a), bits(&k), "{n}x{ci}x{h}x{wd}");
+            let want = kept.forward_candle(&x, true, Some(&r)).unwrap();
+            assert!(rel_diff(&a, &want) < 1e-5, "{n}x{ci}x{h}x{wd} vs candle");
+        }
+    }
+}

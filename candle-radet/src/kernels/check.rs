@@ -109,7 +109,7 @@ fn run_path(
 ) {
     match path {
         KernelPath::WinogradAvx2 => {
-            let tr = super::winograd::Transformed::new(wt.to_vec(), true, true, corrupt);
+            let tr = super::winograd::Transformed::new(wt, (co, ci), true, true, false, corrupt);
             // SAFETY: `out` holds the `co·h·w` outputs and aliases nothing.
             unsafe { super::winograd::conv_image(&tr, x, (ci, h, w), co, out.as_mut_ptr(), epi) };
         }

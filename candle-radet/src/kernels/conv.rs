@@ -22,7 +22,7 @@ use super::cpu::{contiguous_f32, cpu_f32};
 use super::epilogue::Epilogue;
 use super::im2col::{band, band_count, GemmConv};
 use super::packed::PackedConv;
-use super::ptr::{per_image_output, SendPtr};
+use super::ptr::{per_image_output, uninit_output, SendPtr};
 use super::winograd::Level;
 
 impl PackedConv {
@@ -235,6 +235,36 @@ impl ConvOp<'_> {
         let out_shape = Shape::from((b, c.c_out, ho, wo));
         let (in_img, out_img) = (ci * h * w, c.c_out * ho * wo);
         let t = c.clock();
+        if let Some(tr) = c.transformed() {
+            // Winograd: its weights transformed once for the batch.
+            let level = [Level { x: 0, out: 0, h, w }];
+            let epi = |i: usize| Epilogue {
+                bias: p.bias.as_deref(),
+                residual: residual.map(|(r, _)| &r[i * out_img..(i + 1) * out_img]),
+                relu: self.relu,
+                n: ho * wo,
+            };
+            // SAFETY: `conv_batch` writes all `out_img` elements of each
+            // image, a fresh buffer aliasing neither the input nor the
+            // residual (stride 1, padding 1: `Ho, Wo = H, W`).
+            let out = unsafe {
+                uninit_output(b * out_img, |dst| {
+                    super::winograd::conv_batch(
+                        tr,
+                        (x, in_img),
+                        ci,
+                        &level,
+                        c.c_out,
+                        (dst.get(), out_img),
+                        b,
+                        epi,
+                    )
+                })
+            };
+            let how = if residual.is_some() { "+residual" } else { "" };
+            c.record(&[], (h, w), (ho, wo), how, t);
+            return Ok((CpuStorage::F32(out), out_shape));
+        }
         // SAFETY: `run_image` writes all `out_img` elements of its image,
         // a fresh buffer aliasing neither the input nor the residual.
         let out = unsafe {
@@ -481,18 +511,19 @@ impl CustomOp1 for LevelsOp<'_> {
             relu: self.relu,
             n: 0,
         };
-        // SAFETY: `conv_levels` writes every level's output, which together
-        // are the image's `oo` elements; the inputs lie within the image.
+        // SAFETY: `conv_batch` writes every level's output, which together
+        // are each image's `oo` elements; the inputs lie within the image.
         let out = unsafe {
-            per_image_output(b, oo, |i, dst| {
-                super::winograd::conv_levels(
+            uninit_output(b * oo, |dst| {
+                super::winograd::conv_batch(
                     tr,
-                    &x[i * xo..(i + 1) * xo],
+                    (x, xo),
                     c.c_in,
                     &levels,
                     c.c_out,
-                    dst.get(),
-                    &epi,
+                    (dst.get(), oo),
+                    b,
+                    |_| epi,
                 )
             })
         };
@@ -681,8 +712,23 @@ mod tests {
                 .map(|x| x.flatten_from(1))
                 .collect::<Result<_>>()?;
             let x = Tensor::cat(&flat, 1)?;
+            let kept = KernelOptions {
+                keep_winograd: true,
+                ..opts.clone()
+            };
+            let kept = PackedConv::with_options(&wt, Some(&bias), 1, (k - 1) / 2, &kept)?;
             for relu in [false, true] {
                 let got = conv.forward_levels(&x, levels, relu)?;
+                // Weights transformed per call and kept: the same bits.
+                let bits = |t: &Tensor| -> Result<Vec<u32>> {
+                    Ok(t.flatten_all()?
+                        .to_vec1::<f32>()?
+                        .iter()
+                        .map(|v| v.to_bits())
+                        .collect())
+                };
+                let again = kept.forward_levels(&x, levels, relu)?;
+                assert_eq!(bits(&got)?, bits(&again)?, "{label}: kept U");
                 let per: usize = levels.iter().map(|&(h, w)| co * h * w).sum();
                 assert_eq!(got.dims(), [b, per], "{label}");
                 let mut off = 0;

@@ -29,6 +29,13 @@ pub struct KernelOptions {
     /// small ones ([`Winograd::F4`], the default), F(2×2) only, or shifted
     /// GEMMs ([`Winograd::Off`]).
     pub winograd: Winograd,
+    /// Keep each Winograd conv's transformed weights once made (default
+    /// off): they are 16/9 (F(2×2)) or 4 (F(4×4)) times the weight's size,
+    /// 189 MB for a whole R50 at 640x480. Off, each call (once per batch)
+    /// transforms the weights again, in a scratch buffer: R50 took 1.05x
+    /// the time on a Zen 3 CPU, at 0.29 GB peak RSS instead of 0.46. The
+    /// results are the same bits either way.
+    pub keep_winograd: bool,
     /// Winograd F(4×4)'s input and output transforms in AVX2 intrinsics
     /// where the CPU has AVX2 (default on; off: the portable transforms).
     pub winograd_avx2: bool,
@@ -74,6 +81,7 @@ impl Default for KernelOptions {
         Self {
             fast: true,
             winograd: Winograd::F4,
+            keep_winograd: false,
             winograd_avx2: true,
             avx512: Avx512::Auto,
             amx: true,
@@ -127,10 +135,11 @@ pub enum Avx512 {
     /// Wherever the CPU has AVX-512F, except the head's convolutions on
     /// CPUs without AMX ([`KernelOptions::for_head`]): there the `gemm`
     /// lowering runs them, as Winograd on all pyramid levels at once, at
-    /// less than half the microkernel's time (measured on an AMD EPYC Zen 5,
-    /// R50 at 640x480), for 75 MB of transformed weights. The backbone and
-    /// FPN stay on the microkernel, which holds each weight once: all of
-    /// them on Winograd would be another 1.3x faster and 220 MB larger.
+    /// less than half the microkernel's time (an AMD EPYC Zen 5, R50 at
+    /// 640x480, the transformed weights kept:
+    /// [`KernelOptions::keep_winograd`]). The backbone and FPN stay on the
+    /// microkernel: all of them on Winograd was another 1.3x faster and,
+    /// with the transformed weights kept, 220 MB larger.
     #[default]
     Auto,
     /// Wherever the CPU has AVX-512F, the head too (the leanest path).

@@ -191,7 +191,10 @@ impl PackedConv {
                 && super::cpu::has_avx2()
                 && check::passes(KernelPath::WinogradAvx2, opts);
             let f4 = opts.winograd == Winograd::F4;
-            return Lowered::Winograd(Transformed::new(oihw, f4, avx2, opts.corrupt));
+            let keep = opts.keep_winograd;
+            let (co, ci) = (c_out, c_in);
+            let tr = Transformed::new(&oihw, (co, ci), f4, avx2, keep, opts.corrupt);
+            return Lowered::Winograd(tr);
         }
         Lowered::Gemm(GemmConv::new(
             oihw,
@@ -216,7 +219,7 @@ impl PackedConv {
             Some(Packed {
                 lowered: Lowered::Winograd(t),
                 ..
-            }) => t.oihw().to_vec(),
+            }) => t.oihw(),
             #[cfg(target_arch = "x86_64")]
             Some(Packed {
                 lowered: Lowered::Micro(a),

@@ -27,14 +27,26 @@ pub(crate) unsafe fn per_image_output(
     per: usize,
     mut fill: impl FnMut(usize, SendPtr),
 ) -> Vec<f32> {
-    let len = b * per;
-    let mut out = Vec::<f32>::with_capacity(len);
-    let base = out.spare_capacity_mut().as_mut_ptr() as *mut f32;
-    for i in 0..b {
-        // SAFETY: image `i` lies within the allocation of `len` elements.
-        fill(i, SendPtr(unsafe { base.add(i * per) }));
+    // SAFETY: image `i` lies within the `b · per` elements; the caller's
+    // promise that each is written.
+    unsafe {
+        uninit_output(b * per, |base| {
+            for i in 0..b {
+                fill(i, SendPtr(base.get().add(i * per)));
+            }
+        })
     }
-    // SAFETY: `fill` wrote every image (the caller's promise).
+}
+
+/// An output of `len` elements, filled by `fill(its first element)`, not
+/// zeroed first ([`per_image_output`]).
+///
+/// # Safety
+/// `fill` must write all `len` elements.
+pub(crate) unsafe fn uninit_output(len: usize, fill: impl FnOnce(SendPtr)) -> Vec<f32> {
+    let mut out = Vec::<f32>::with_capacity(len);
+    fill(SendPtr(out.spare_capacity_mut().as_mut_ptr() as *mut f32));
+    // SAFETY: `fill` wrote every element (the caller's promise).
     unsafe { out.set_len(len) };
     out
 }

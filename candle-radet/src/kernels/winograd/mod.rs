@@ -66,8 +66,8 @@ impl Tile {
 trait Transform<const M: usize, const A: usize> {
     /// Which F(m, 3) this is.
     const TILE: Tile;
-    /// `G g` for one 3-tap kernel (in f64: the weights are transformed once).
-    fn g(g: [f64; 3]) -> [f64; A];
+    /// `G g` for one 3-tap kernel (in f64, on one kernel or on several).
+    fn g<X: Real>(g: [X; 3]) -> [X; A];
     /// `Bᵀ d`.
     fn bt(d: [f32; A]) -> [f32; A];
     /// `Aᵀ m`.
@@ -117,11 +117,12 @@ impl Transform<2, 4> for F2 {
     const TILE: Tile = Tile::F2;
 
     /// `G = [[1, 0, 0], [½, ½, ½], [½, −½, ½], [0, 0, 1]]`.
-    fn g(g: [f64; 3]) -> [f64; 4] {
+    #[inline(always)]
+    fn g<X: Real>(g: [X; 3]) -> [X; 4] {
         [
             g[0],
-            0.5 * (g[0] + g[1] + g[2]),
-            0.5 * (g[0] - g[1] + g[2]),
+            (g[0] + g[1] + g[2]) * 0.5,
+            (g[0] - g[1] + g[2]) * 0.5,
             g[2],
         ]
     }
@@ -144,14 +145,15 @@ impl Transform<4, 6> for F4 {
 
     /// `G = [[1, 0, 0], [⅓, ⅓, ⅓], [−⅓, ⅓, −⅓], [−16⁄15, −8⁄15, −4⁄15],
     /// [1⁄15, −2⁄15, 4⁄15], [0, 0, 1]]`.
-    fn g(g: [f64; 3]) -> [f64; 6] {
+    #[inline(always)]
+    fn g<X: Real>(g: [X; 3]) -> [X; 6] {
         let (s, d) = (g[0] + g[2], g[1]);
         [
             g[0],
             (s + d) / 3.0,
             (d - s) / 3.0,
-            -(16.0 * g[0] + 8.0 * g[1] + 4.0 * g[2]) / 15.0,
-            (g[0] - 2.0 * g[1] + 4.0 * g[2]) / 15.0,
+            -(g[0] * 16.0 + g[1] * 8.0 + g[2] * 4.0) / 15.0,
+            (g[0] - g[1] * 2.0 + g[2] * 4.0) / 15.0,
             g[2],
         ]
     }
@@ -196,8 +198,15 @@ const F4_MIN_TILES: usize = 64;
 /// See [`F4_MIN_TILES`].
 const F4_MIN_CO: usize = 16;
 
-/// One conv's transformed weights, made on first use for each tile size (the
+/// One conv's weights for Winograd, held once: the weights (tap-major),
+/// and their transforms `U` for each tile size only if
+/// [`super::KernelOptions::keep_winograd`] is set (made on first use; the
 /// head's convs run on five pyramid levels, large and small).
+///
+/// `U` is 16/9 (F(2×2)) or 4 (F(4×4)) times the weight's size: kept, the
+/// transforms of a whole R50 hold 189 MB. Not kept, each call makes `U` in
+/// a scratch buffer of the calling thread (sized to the model's largest,
+/// 17 MB for R50) and multiplies by it while it is still in cache.
 #[derive(Debug, Clone)]
 pub(crate) struct Transformed {
     /// Whether F(4×4, 3×3) may be used ([`super::Winograd::F4`]).
@@ -208,30 +217,54 @@ pub(crate) struct Transformed {
     /// Test hook: the AVX2 transforms' output is corrupted
     /// ([`super::KernelOptions::corrupt`]).
     corrupt: bool,
-    /// The OIHW weights `[Co, Ci, 3, 3]`, the one copy the conv keeps
-    /// (each `U` is made from them on first use).
-    oihw: Vec<f32>,
-    /// `U` for [`Tile::F2`] and [`Tile::F4`].
-    u: [OnceLock<Vec<f32>>; 2],
+    /// The weights tap-major, `[Co, 9, Ci]` (so that the weight transform
+    /// reads consecutive input channels as vectors).
+    taps: Vec<f32>,
+    co: usize,
+    ci: usize,
+    /// Whether each `U` is kept once made.
+    keep: bool,
+    /// `U` for [`Tile::F2`] and [`Tile::F4`], when kept.
+    kept: [OnceLock<Vec<f32>>; 2],
 }
 
 impl Transformed {
-    /// `avx2`: the AVX2 transforms, where the CPU has AVX2; `corrupt`: the
-    /// test hook that corrupts their output.
-    pub(crate) fn new(oihw: Vec<f32>, f4: bool, avx2: bool, corrupt: Option<KernelPath>) -> Self {
+    /// `avx2`: the AVX2 transforms, where the CPU has AVX2; `keep`: keep
+    /// each `U` once made; `corrupt`: the test hook that corrupts the AVX2
+    /// transforms' output.
+    pub(crate) fn new(
+        oihw: &[f32],
+        (co, ci): (usize, usize),
+        f4: bool,
+        avx2: bool,
+        keep: bool,
+        corrupt: Option<KernelPath>,
+    ) -> Self {
         let avx2 = avx2 && super::cpu::has_avx2();
         Self {
             f4,
             avx2,
             corrupt: avx2 && corrupt == Some(KernelPath::WinogradAvx2),
-            oihw,
-            u: Default::default(),
+            taps: tap_major(oihw, co, ci),
+            co,
+            ci,
+            keep,
+            kept: Default::default(),
         }
     }
 
-    /// The OIHW weights.
-    pub(crate) fn oihw(&self) -> &[f32] {
-        &self.oihw
+    /// The OIHW weights `[Co, Ci, 3, 3]`.
+    pub(crate) fn oihw(&self) -> Vec<f32> {
+        let (co, ci) = (self.co, self.ci);
+        let mut oihw = vec![0f32; co * ci * 9];
+        for o in 0..co {
+            for k in 0..9 {
+                for c in 0..ci {
+                    oihw[(o * ci + c) * 9 + k] = self.taps[(o * 9 + k) * ci + c];
+                }
+            }
+        }
+        oihw
     }
 
     /// Whether the transforms run as AVX2 code.
@@ -258,58 +291,238 @@ impl Transformed {
         }
     }
 
-    /// `U` for `tile`, made from the OIHW weights on first use.
-    fn u(&self, tile: Tile, co: usize, ci: usize) -> &[f32] {
-        self.u[tile as usize].get_or_init(|| transform_weights(tile, &self.oihw, co, ci))
+    /// Runs `f` on `U` for `tile`: the kept one (made now if this is its
+    /// first use), or one made now in scratch. A caller that runs several
+    /// images (a batch) runs them all in `f`, so that it is made once.
+    pub(crate) fn with_u<R>(&self, tile: Tile, f: impl FnOnce(&[f32]) -> R) -> R {
+        let (co, ci, avx2) = (self.co, self.ci, self.avx2);
+        let a = tile.m() + 2;
+        let len = a * a * co * ci;
+        if self.keep {
+            let u = self.kept[tile as usize].get_or_init(|| {
+                let mut u = vec![0f32; len];
+                transform_weights(tile, &self.taps, (co, ci), avx2, &mut u);
+                u
+            });
+            return f(u);
+        }
+        let mut u = Scratch::take(WEIGHTS, len);
+        transform_weights(tile, &self.taps, (co, ci), avx2, &mut u);
+        f(&u)
     }
 }
 
-/// `U[ξ][Co][Ci] = (G g Gᵀ)[ξ]` for every `[3, 3]` kernel `g` of the OIHW
-/// weights.
-fn transform_weights(tile: Tile, oihw: &[f32], co: usize, ci: usize) -> Vec<f32> {
+/// The scratch slot of `U` made per call (the largest operands' slot
+/// apart from V's and M's, not used during a Winograd convolution).
+const WEIGHTS: usize = 1;
+
+/// `[Co, 9, Ci]` from `[Co, Ci, 3, 3]`.
+fn tap_major(oihw: &[f32], co: usize, ci: usize) -> Vec<f32> {
+    let mut taps = vec![0f32; co * ci * 9];
+    for o in 0..co {
+        for c in 0..ci {
+            for k in 0..9 {
+                taps[(o * 9 + k) * ci + c] = oihw[(o * ci + c) * 9 + k];
+            }
+        }
+    }
+    taps
+}
+
+/// `u = U` from the tap-major weights `taps` (`[Co, 9, Ci]`); `avx2`:
+/// compiled for AVX2 (the same values). `u` (`A²·Co·Ci` elements, stale
+/// contents) is written whole.
+fn transform_weights(tile: Tile, taps: &[f32], co_ci: (usize, usize), avx2: bool, u: &mut [f32]) {
     match tile {
-        Tile::F2 => weights::<F2, 2, 4>(oihw, co, ci),
-        Tile::F4 => weights::<F4, 4, 6>(oihw, co, ci),
+        Tile::F2 => all_rows::<F2, 2, 4>(u, taps, co_ci, avx2),
+        Tile::F4 => all_rows::<F4, 4, 6>(u, taps, co_ci, avx2),
     }
 }
 
-/// Made on the first detection, on all threads: one output channel per
-/// task, its `A²` rows of `U` formed in a buffer and then copied out as
-/// `A²` contiguous runs (writing each kernel's `A²` values straight into
-/// `U`, `Co·Ci` elements apart, took 3-5x longer: a cache line per value).
-fn weights<T: Transform<M, A>, const M: usize, const A: usize>(
-    oihw: &[f32],
-    co: usize,
-    ci: usize,
-) -> Vec<f32> {
-    let mut u = vec![0f32; A * A * co * ci];
-    if ci == 0 {
-        return u;
-    }
+/// On all threads: one output channel per task, its `A²` rows of `U`
+/// formed in a buffer and then copied out as `A²` contiguous runs (writing
+/// each kernel's `A²` values straight into `U`, `Co·Ci` elements apart,
+/// took 3-5x longer: a cache line per value).
+fn all_rows<T: Transform<M, A>, const M: usize, const A: usize>(
+    u: &mut [f32],
+    taps: &[f32],
+    (co, ci): (usize, usize),
+    avx2: bool,
+) {
+    assert_eq!(u.len(), A * A * co * ci);
+    debug_assert_eq!(taps.len(), 9 * co * ci);
     let up = SendPtr(u.as_mut_ptr());
     (0..co).into_par_iter().for_each(|o| {
         let mut rows = Scratch::take(SMALL, A * A * ci);
-        for c in 0..ci {
-            let g: [f64; 9] = std::array::from_fn(|i| oihw[(o * ci + c) * 9 + i] as f64);
-            // G g per kernel column j, then (G g) Gᵀ per row i.
-            let cols: [[f64; A]; 3] = std::array::from_fn(|j| T::g([g[j], g[3 + j], g[6 + j]]));
-            let tr: [[f64; A]; A] =
-                std::array::from_fn(|i| T::g([cols[0][i], cols[1][i], cols[2][i]]));
-            for (i, row) in tr.iter().enumerate() {
-                for (j, &v) in row.iter().enumerate() {
-                    rows[(i * A + j) * ci + c] = v as f32;
-                }
-            }
+        let g = &taps[o * ci * 9..(o + 1) * ci * 9];
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: `avx2` only where the CPU has it.
+            unsafe { kernel_rows_avx2::<T, M, A>(g, &mut rows) };
+        } else {
+            kernel_rows::<T, M, A>(g, &mut rows);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = avx2;
+            kernel_rows::<T, M, A>(g, &mut rows);
         }
         for (xi, run) in rows.chunks_exact(ci).enumerate() {
-            // SAFETY: row (ξ, o) of `U`, `ci` elements within it; only this
-            // task writes output channel `o`'s rows.
+            // SAFETY: row (ξ, o) of `U`, `ci` elements within its
+            // allocation; only this task writes output channel `o`'s rows.
             unsafe {
                 std::ptr::copy_nonoverlapping(run.as_ptr(), up.get().add((xi * co + o) * ci), ci)
             };
         }
     });
-    u
+}
+
+/// The 9 taps of input channels `c..c + 4` from tap-major weights `g`
+/// (`[9, ci]`).
+#[inline(always)]
+fn load4(g: &[f32], ci: usize, c: usize) -> [F64x4; 9] {
+    let mut k = [F64x4([0.0; 4]); 9];
+    for (t, k) in k.iter_mut().enumerate() {
+        let v: &[f32; 4] = g[t * ci + c..][..4].try_into().unwrap();
+        *k = F64x4([v[0] as f64, v[1] as f64, v[2] as f64, v[3] as f64]);
+    }
+    k
+}
+
+/// The 9 taps of input channel `c`.
+#[inline(always)]
+fn load1(g: &[f32], ci: usize, c: usize) -> [f64; 9] {
+    let mut k = [0f64; 9];
+    for (t, k) in k.iter_mut().enumerate() {
+        *k = g[t * ci + c] as f64;
+    }
+    k
+}
+
+/// `dst[..4] = v` rounded to f32.
+#[inline(always)]
+fn store4(dst: &mut [f32], v: F64x4) {
+    let (dst, v): (&mut [f32; 4], _) = ((&mut dst[..4]).try_into().unwrap(), v.0);
+    *dst = [v[0] as f32, v[1] as f32, v[2] as f32, v[3] as f32];
+}
+
+/// [`kernel_rows`] compiled for AVX2 (four kernels per vector).
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn kernel_rows_avx2<T: Transform<M, A>, const M: usize, const A: usize>(
+    g: &[f32],
+    rows: &mut [f32],
+) {
+    kernel_rows::<T, M, A>(g, rows)
+}
+
+/// `rows[ξ][c] = (G g_c Gᵀ)[ξ]` for the kernels `g` of one output channel,
+/// tap-major (`[9, Ci]`), four input channels at a time. (No
+/// `array::from_fn` here: it is not inlined, so it would run without AVX2,
+/// and slowly.)
+#[inline(always)]
+fn kernel_rows<T: Transform<M, A>, const M: usize, const A: usize>(g: &[f32], rows: &mut [f32]) {
+    let ci = g.len() / 9;
+    let mut c = 0;
+    while c + 4 <= ci {
+        let cols = columns::<T, M, A, F64x4>(load4(g, ci, c));
+        for i in 0..A {
+            // Row i of G g Gᵀ, stored as soon as it is formed.
+            let u = T::g([cols[0][i], cols[1][i], cols[2][i]]);
+            for (j, v) in u.iter().enumerate() {
+                store4(&mut rows[(i * A + j) * ci + c..], *v);
+            }
+        }
+        c += 4;
+    }
+    for c in c..ci {
+        let u = kernel::<T, M, A, f64>(load1(g, ci, c));
+        for (xi, &v) in u.iter().flatten().enumerate() {
+            rows[xi * ci + c] = v as f32;
+        }
+    }
+}
+
+/// `G g Gᵀ` for one 3x3 kernel `g` (row-major): `G` on each column
+/// ([`columns`]), then on each row of the result.
+#[inline(always)]
+fn kernel<T: Transform<M, A>, const M: usize, const A: usize, X: Real>(g: [X; 9]) -> [[X; A]; A] {
+    let cols = columns::<T, M, A, X>(g);
+    let mut out = [[g[0]; A]; A];
+    for (i, row) in out.iter_mut().enumerate() {
+        *row = T::g([cols[0][i], cols[1][i], cols[2][i]]);
+    }
+    out
+}
+
+/// `G g` for each column of a 3x3 kernel `g` (row-major).
+#[inline(always)]
+fn columns<T: Transform<M, A>, const M: usize, const A: usize, X: Real>(g: [X; 9]) -> [[X; A]; 3] {
+    [
+        T::g([g[0], g[3], g[6]]),
+        T::g([g[1], g[4], g[7]]),
+        T::g([g[2], g[5], g[8]]),
+    ]
+}
+
+/// The arithmetic of the weight transform ([`Transform::g`]): `f64`, or
+/// four of them at once ([`F64x4`], lane by lane the same operations, so
+/// the same values).
+trait Real:
+    Copy
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Neg<Output = Self>
+    + std::ops::Mul<f64, Output = Self>
+    + std::ops::Div<f64, Output = Self>
+{
+}
+
+impl Real for f64 {}
+
+/// Four `f64` lanes (one vector of AVX2).
+#[derive(Clone, Copy)]
+struct F64x4([f64; 4]);
+
+impl Real for F64x4 {}
+
+/// `F64x4 op F64x4` and `F64x4 op f64`, lane by lane.
+macro_rules! lanewise {
+    ($tr:ident, $f:ident, $op:tt) => {
+        impl std::ops::$tr for F64x4 {
+            type Output = F64x4;
+            #[inline(always)]
+            fn $f(self, rhs: F64x4) -> F64x4 {
+                let (a, b) = (self.0, rhs.0);
+                F64x4([a[0] $op b[0], a[1] $op b[1], a[2] $op b[2], a[3] $op b[3]])
+            }
+        }
+        impl std::ops::$tr<f64> for F64x4 {
+            type Output = F64x4;
+            #[inline(always)]
+            fn $f(self, b: f64) -> F64x4 {
+                let a = self.0;
+                F64x4([a[0] $op b, a[1] $op b, a[2] $op b, a[3] $op b])
+            }
+        }
+    };
+}
+
+lanewise!(Add, add, +);
+lanewise!(Sub, sub, -);
+lanewise!(Mul, mul, *);
+lanewise!(Div, div, /);
+
+impl std::ops::Neg for F64x4 {
+    type Output = F64x4;
+    #[inline(always)]
+    fn neg(self) -> F64x4 {
+        let a = self.0;
+        F64x4([-a[0], -a[1], -a[2], -a[3]])
+    }
 }
 
 /// One image of a set that runs as one Winograd convolution (a pyramid
@@ -364,10 +577,68 @@ pub(crate) unsafe fn conv_levels(
     out: *mut f32,
     epi: &Epilogue,
 ) {
+    let tile = tr.tile_levels(co, levels);
+    // SAFETY: the caller's promise.
+    tr.with_u(tile, |u| unsafe {
+        conv_levels_u(tr, (tile, u), x, ci, levels, co, out, epi)
+    })
+}
+
+/// [`conv_levels`] on each of `b` images: image `i`'s levels start at
+/// element `i·per_in` of `x`, its outputs at `i·per_out` of `out`, and its
+/// epilogue is `epi(i)`. `U` is made once for all of them.
+///
+/// # Safety
+/// As [`conv_levels`], for every image.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn conv_batch<'e>(
+    tr: &Transformed,
+    (x, per_in): (&[f32], usize),
+    ci: usize,
+    levels: &[Level],
+    co: usize,
+    (out, per_out): (*mut f32, usize),
+    b: usize,
+    epi: impl Fn(usize) -> Epilogue<'e>,
+) {
+    let tile = tr.tile_levels(co, levels);
+    tr.with_u(tile, |u| {
+        for i in 0..b {
+            let x = &x[i * per_in..(i + 1) * per_in];
+            // SAFETY: the caller's promise for image `i`.
+            unsafe {
+                conv_levels_u(
+                    tr,
+                    (tile, u),
+                    x,
+                    ci,
+                    levels,
+                    co,
+                    out.add(i * per_out),
+                    &epi(i),
+                )
+            }
+        }
+    })
+}
+
+/// [`conv_levels`] with `U` for `tile` made.
+///
+/// # Safety
+/// As [`conv_levels`]; `u` is `U` for `tile`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn conv_levels_u(
+    tr: &Transformed,
+    (tile, u): (Tile, &[f32]),
+    x: &[f32],
+    ci: usize,
+    levels: &[Level],
+    co: usize,
+    out: *mut f32,
+    epi: &Epilogue,
+) {
     debug_assert!(levels.len() == 1 || epi.residual.is_none());
     debug_assert!(levels.iter().all(|l| l.x + ci * l.h * l.w <= x.len()));
-    let tile = tr.tile_levels(co, levels);
-    let u = tr.u(tile, co, ci);
     let avx2 = tr.avx2;
     // SAFETY: the caller's promise; `avx2` only where the CPU has it.
     unsafe {
@@ -808,7 +1079,20 @@ mod tests {
             .into_iter()
             .flat_map(|t| isas.iter().map(move |a| (t, a)))
         {
-            let u = transform_weights(tile, &g, co, ci);
+            let (taps, mut u) = (
+                tap_major(&g, co, ci),
+                vec![0f32; (tile.m() + 2).pow(2) * co * ci],
+            );
+            transform_weights(tile, &taps, (co, ci), avx2, &mut u);
+            // On one thread and on 16 (the GEMMs split by output channels).
+            let pools: Vec<_> = [1, 16]
+                .map(|t| {
+                    rayon::ThreadPoolBuilder::new()
+                        .num_threads(t)
+                        .build()
+                        .unwrap()
+                })
+                .into();
             for run in &runs {
                 let (mut x, mut levels, mut n_out) = (Vec::new(), Vec::new(), 0);
                 for &l in run {
@@ -828,18 +1112,29 @@ mod tests {
                     relu: false,
                     n: 0,
                 };
-                let mut out = vec![f32::NAN; n_out];
-                // SAFETY: `out` holds every level's co·h·w elements.
-                unsafe {
-                    match tile {
-                        Tile::F2 => {
-                            conv::<F2, 2, 4>(avx2, &u, &x, ci, &levels, co, out.as_mut_ptr(), &epi)
+                let run_on = |pool: &rayon::ThreadPool| {
+                    let mut out = vec![f32::NAN; n_out];
+                    let dst = SendPtr(out.as_mut_ptr());
+                    // SAFETY: `out` holds every level's co·h·w elements.
+                    pool.install(|| unsafe {
+                        match tile {
+                            Tile::F2 => {
+                                conv::<F2, 2, 4>(avx2, &u, &x, ci, &levels, co, dst.get(), &epi)
+                            }
+                            Tile::F4 => {
+                                conv::<F4, 4, 6>(avx2, &u, &x, ci, &levels, co, dst.get(), &epi)
+                            }
                         }
-                        Tile::F4 => {
-                            conv::<F4, 4, 6>(avx2, &u, &x, ci, &levels, co, out.as_mut_ptr(), &epi)
-                        }
-                    }
+                    });
+                    out
                 };
+                let out = run_on(&pools[0]);
+                let same =
+                    (out.iter().zip(&run_on(&pools[1]))).all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(
+                    same,
+                    "{tile:?} avx2 {avx2} {run:?}: 1 and 16 threads differ"
+                );
                 for (lv, &l) in levels.iter().zip(run) {
                     let (h, w, xl) = (lv.h, lv.w, &inputs[l]);
                     for o in 0..co {
