@@ -318,12 +318,12 @@ const WEIGHTS: usize = 1;
 
 /// `[Co, 9, Ci]` from `[Co, Ci, 3, 3]`.
 fn tap_major(oihw: &[f32], co: usize, ci: usize) -> Vec<f32> {
-    let mut taps = vec![0f32; co * ci * 9];
+    // Written in order; each output channel's reads lie within 9·Ci values.
+    let mut taps = Vec::with_capacity(co * ci * 9);
     for o in 0..co {
-        for c in 0..ci {
-            for k in 0..9 {
-                taps[(o * 9 + k) * ci + c] = oihw[(o * ci + c) * 9 + k];
-            }
+        let g = &oihw[o * ci * 9..(o + 1) * ci * 9];
+        for k in 0..9 {
+            taps.extend((0..ci).map(|c| g[c * 9 + k]));
         }
     }
     taps
