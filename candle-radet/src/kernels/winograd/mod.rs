@@ -10,7 +10,7 @@
 //! direct convolution's multiply-adds.
 //!
 //! Several images of different sizes can run as one convolution
-//! ([`conv_levels`]): their tiles are the columns of one set of GEMMs. The
+//! ([`conv_batch`]): their tiles are the columns of one set of GEMMs. The
 //! head runs its shared-weight towers that way on all five pyramid levels,
 //! so P5-P7 (80, 20 and 6 tiles at 640x480) are no longer GEMMs too narrow
 //! to pay for a pass over the weights each.
@@ -554,42 +554,22 @@ pub(crate) unsafe fn conv_image(
 ) {
     let level = [Level { x: 0, out: 0, h, w }];
     // SAFETY: the caller's promise.
-    unsafe { conv_levels(tr, x, ci, &level, co, out, epi) }
+    unsafe { conv_batch(tr, (x, x.len()), ci, &level, co, (out, 0), 1, |_| *epi) }
 }
 
-/// [`conv_image`] for several images of different sizes at once: their
-/// tiles are the columns of one set of GEMMs, so the small ones (the head's
-/// P5-P7) cost their share of the multiply-adds instead of a pass over the
-/// weights each. The tile size is [`Transformed::tile_levels`]'s. `epi`
-/// may have a residual only for a single level.
+/// [`conv_image`] for several images of different sizes at once (levels),
+/// on each of `b` batch images. A batch image's levels' tiles are the
+/// columns of one set of GEMMs, so the small ones (the head's P5-P7) cost
+/// their share of the multiply-adds instead of a pass over the weights
+/// each; the tile size is [`Transformed::tile_levels`]'s. Batch image
+/// `i`'s levels start at element `i·per_in` of `x`, its outputs at
+/// `i·per_out` of `out`, and its epilogue is `epi(i)` (with a residual only
+/// for a single level). `U` is made once for the batch.
 ///
 /// # Safety
 /// Every level's input must lie within `x`, and its output within `out`
 /// (written whole, possibly uninitialised before); the outputs must not
 /// overlap each other, `x` or the residual.
-#[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn conv_levels(
-    tr: &Transformed,
-    x: &[f32],
-    ci: usize,
-    levels: &[Level],
-    co: usize,
-    out: *mut f32,
-    epi: &Epilogue,
-) {
-    let tile = tr.tile_levels(co, levels);
-    // SAFETY: the caller's promise.
-    tr.with_u(tile, |u| unsafe {
-        conv_levels_u(tr, (tile, u), x, ci, levels, co, out, epi)
-    })
-}
-
-/// [`conv_levels`] on each of `b` images: image `i`'s levels start at
-/// element `i·per_in` of `x`, its outputs at `i·per_out` of `out`, and its
-/// epilogue is `epi(i)`. `U` is made once for all of them.
-///
-/// # Safety
-/// As [`conv_levels`], for every image.
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn conv_batch<'e>(
     tr: &Transformed,
@@ -622,10 +602,10 @@ pub(crate) unsafe fn conv_batch<'e>(
     })
 }
 
-/// [`conv_levels`] with `U` for `tile` made.
+/// [`conv_batch`] for one batch image, with `U` for `tile` made.
 ///
 /// # Safety
-/// As [`conv_levels`]; `u` is `U` for `tile`.
+/// As [`conv_batch`]; `u` is `U` for `tile`.
 #[allow(clippy::too_many_arguments)]
 unsafe fn conv_levels_u(
     tr: &Transformed,
@@ -666,12 +646,12 @@ struct Placed {
     col: usize,
 }
 
-/// [`conv_levels`] for one F(M, 3), `A = M + 2`; `avx2`: whether the
+/// [`conv_levels_u`] for one F(M, 3), `A = M + 2`; `avx2`: whether the
 /// transforms use AVX2 (false runs the portable code, as on CPUs without
 /// it).
 ///
 /// # Safety
-/// As [`conv_levels`]; with `avx2`, the CPU must have AVX2.
+/// As [`conv_batch`]; with `avx2`, the CPU must have AVX2.
 #[allow(clippy::too_many_arguments)]
 unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     avx2: bool,
