@@ -192,8 +192,55 @@ fn part(i: usize, parts: usize, len: usize) -> (usize, usize) {
     (i * len / parts, (i + 1) * len / parts)
 }
 
+/// Whether `g` runs as Winograd, as in inference: 3x3, stride 1, padding
+/// 1, 8+ channels each way.
+fn winograd_geom(g: &Geom) -> bool {
+    (g.k, g.stride, g.pad) == (3, 1, 1) && g.c >= 8 && g.o >= 8
+}
+
+/// `y = conv3x3(x, oihw)` (stride 1, padding 1) for `[N, Ci, H, W]` `x`
+/// as Winograd (the weights transformed for this call), `[N, Co, H, W]`.
+fn winograd(
+    x: &[f32],
+    oihw: &[f32],
+    (n, ci, co, h, w): (usize, usize, usize, usize, usize),
+) -> Vec<f32> {
+    let opts = super::KernelOptions::default();
+    let avx2 = opts.winograd_avx2
+        && super::cpu::has_avx2()
+        && super::check::passes(super::KernelPath::WinogradAvx2, &opts);
+    let tr = super::winograd::Transformed::new(oihw, (co, ci), true, avx2, false, None);
+    let level = [super::winograd::Level { x: 0, out: 0, h, w }];
+    let epi = |_| super::epilogue::Epilogue {
+        bias: None,
+        residual: None,
+        relu: false,
+        n: h * w,
+    };
+    let (per_in, per_out) = (ci * h * w, co * h * w);
+    // SAFETY: `conv_batch` writes each image's `per_out` outputs; the
+    // inputs are `n` images of `per_in`.
+    unsafe {
+        super::ptr::uninit_output(n * per_out, |dst| {
+            super::winograd::conv_batch(
+                &tr,
+                (x, per_in),
+                ci,
+                &level,
+                co,
+                (dst.get(), per_out),
+                n,
+                epi,
+            )
+        })
+    }
+}
+
 /// `Y[n] = W · cols(X[n])`, `[N, O, Ho·Wo]`.
 fn forward(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
+    if winograd_geom(g) {
+        return winograd(x, w, (g.n, g.c, g.o, g.h, g.w));
+    }
     let (l, kd) = (g.l(), g.kdim());
     let bands = g.split(g.ho);
     let mut y = vec![0f32; g.n * g.o * l];
@@ -227,6 +274,19 @@ fn forward(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
 
 /// `dX[n] = col2im(Wᵀ · dY[n])`, `[N, C, H, W]`.
 fn grad_input(dy: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
+    if winograd_geom(g) {
+        // The conv of dY with the kernels transposed and flipped.
+        let (o, c) = (g.o, g.c);
+        let mut wt = vec![0f32; c * o * 9];
+        for oo in 0..o {
+            for cc in 0..c {
+                for k in 0..9 {
+                    wt[(cc * o + oo) * 9 + 8 - k] = w[(oo * c + cc) * 9 + k];
+                }
+            }
+        }
+        return winograd(dy, &wt, (g.n, o, c, g.h, g.w));
+    }
     let (l, kd, kk) = (g.l(), g.kdim(), g.kk());
     let blocks = g.split(g.c);
     let plane = g.h * g.w;
@@ -645,6 +705,9 @@ mod tests {
         check(2, 6, 9, 8, 3, 1, 2, 0);
         check(1, 4, 5, 6, 2, 3, 1, 0);
         check(3, 2, 1, 1, 3, 3, 1, 1);
+        // Winograd (3x3, stride 1, 8+ channels): F(2×2) and F(4×4) tiles.
+        check(2, 9, 20, 18, 12, 3, 1, 1);
+        check(1, 8, 36, 40, 16, 3, 1, 1);
     }
 
     #[test]
@@ -680,7 +743,10 @@ mod tests {
                 let dev = Device::Cpu;
                 let x = Var::from_vec(rand(3 * 8 * 12 * 10, 3), (3, 8, 12, 10), &dev).unwrap();
                 let w = Var::from_vec(rand(16 * 8 * 9, 4), (16, 8, 3, 3), &dev).unwrap();
+                // Strided (im2col), then stride 1 (Winograd).
                 let y = conv2d_train(x.as_tensor(), w.as_tensor(), 2, 1).unwrap();
+                let w2 = Var::from_vec(rand(8 * 16 * 9, 5), (8, 16, 3, 3), &dev).unwrap();
+                let y = conv2d_train(&y, w2.as_tensor(), 1, 1).unwrap();
                 let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
                 let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
                 (
