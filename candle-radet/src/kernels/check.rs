@@ -111,7 +111,7 @@ fn run_path(
         KernelPath::WinogradAvx2 => {
             let tr = super::winograd::Transformed::new(wt, (co, ci), true, true, false, corrupt);
             // SAFETY: `out` holds the `co·h·w` outputs and aliases nothing.
-            unsafe { super::winograd::conv_image(&tr, x, (ci, h, w), co, out.as_mut_ptr(), epi) };
+            unsafe { super::winograd::conv_image(&tr, x, (h, w), out.as_mut_ptr(), epi) };
         }
         #[cfg(target_arch = "x86_64")]
         KernelPath::Avx512 | KernelPath::Amx => {

@@ -252,9 +252,7 @@ impl ConvOp<'_> {
                     super::winograd::conv_batch(
                         tr,
                         (x, in_img),
-                        ci,
                         &level,
-                        c.c_out,
                         (dst.get(), out_img),
                         b,
                         epi,
@@ -515,20 +513,11 @@ impl CustomOp1 for LevelsOp<'_> {
         // are each image's `oo` elements; the inputs lie within the image.
         let out = unsafe {
             uninit_output(b * oo, |dst| {
-                super::winograd::conv_batch(
-                    tr,
-                    (x, xo),
-                    c.c_in,
-                    &levels,
-                    c.c_out,
-                    (dst.get(), oo),
-                    b,
-                    |_| epi,
-                )
+                super::winograd::conv_batch(tr, (x, xo), &levels, (dst.get(), oo), b, |_| epi)
             })
         };
         if let (Some(times), Some(t)) = (&c.opts.profile, t) {
-            let tile = tr.tile_levels(c.c_out, &levels).m();
+            let tile = tr.tile_levels(&levels).m();
             let (h, w) = self.levels.first().copied().unwrap_or_default();
             let what = format!(
                 "3x3/1 {}->{} @{h}x{w} winograd-f{tile} {} levels",
@@ -697,7 +686,7 @@ mod tests {
                     .iter()
                     .map(|&(h, w)| Level { x: 0, out: 0, h, w })
                     .collect();
-                let tile = conv.transformed().map(|t| t.tile_levels(co, &wl).m());
+                let tile = conv.transformed().map(|t| t.tile_levels(&wl).m());
                 let one = levels.iter().map(|&(h, w)| conv.winograd_tile(h, w)).max();
                 if f4 && co >= 32 && levels.len() > 1 {
                     assert_eq!((tile, one), (Some(4), Some(Some(2))), "{label}");

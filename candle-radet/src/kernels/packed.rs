@@ -187,13 +187,7 @@ impl PackedConv {
         }
         let winograd = (kh, kw, stride, padding) == (3, 3, 1, 1) && c_in >= 8 && c_out >= 8;
         if winograd && opts.winograd != Winograd::Off {
-            let avx2 = opts.winograd_avx2
-                && super::cpu::has_avx2()
-                && check::passes(KernelPath::WinogradAvx2, opts);
-            let f4 = opts.winograd == Winograd::F4;
-            let keep = opts.keep_winograd;
-            let (co, ci) = (c_out, c_in);
-            let tr = Transformed::new(&oihw, (co, ci), f4, avx2, keep, opts.corrupt);
+            let tr = Transformed::with_options(&oihw, (c_out, c_in), opts);
             return Lowered::Winograd(tr);
         }
         Lowered::Gemm(GemmConv::new(
@@ -274,7 +268,7 @@ impl PackedConv {
     /// tests and benchmarks.
     #[doc(hidden)]
     pub fn winograd_tile(&self, h: usize, w: usize) -> Option<usize> {
-        self.transformed().map(|t| t.tile(self.c_out, h, w).m())
+        self.transformed().map(|t| t.tile(h, w).m())
     }
 
     /// Whether the fast path runs this conv on AMX tiles (bf16x6). For
@@ -363,7 +357,7 @@ impl PackedConv {
             None => "candle",
             Some(p) => match &p.lowered {
                 Lowered::Gemm(g) => g.algo.name(),
-                Lowered::Winograd(t) => match t.tile(self.c_out, h, w).m() {
+                Lowered::Winograd(t) => match t.tile(h, w).m() {
                     4 => "winograd-f4",
                     _ => "winograd-f2",
                 },
@@ -457,16 +451,7 @@ impl PackedConv {
                 debug_assert!(!accumulate);
                 // SAFETY: the caller's promise (stride 1, padding 1: `Ho, Wo
                 // = H, W`).
-                unsafe {
-                    super::winograd::conv_image(
-                        tr,
-                        x,
-                        (self.c_in, h, w),
-                        self.c_out,
-                        out.get(),
-                        &epi,
-                    )
-                };
+                unsafe { super::winograd::conv_image(tr, x, (h, w), out.get(), &epi) };
             }
             // SAFETY: the caller's promise.
             Lowered::Gemm(g) => unsafe { g.run_image(x, (h, w), out, (ho, wo), &epi, accumulate) },

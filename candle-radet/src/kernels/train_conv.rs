@@ -206,10 +206,7 @@ fn winograd(
     (n, ci, co, h, w): (usize, usize, usize, usize, usize),
 ) -> Vec<f32> {
     let opts = super::KernelOptions::default();
-    let avx2 = opts.winograd_avx2
-        && super::cpu::has_avx2()
-        && super::check::passes(super::KernelPath::WinogradAvx2, &opts);
-    let tr = super::winograd::Transformed::new(oihw, (co, ci), true, avx2, false, None);
+    let tr = super::winograd::Transformed::with_options(oihw, (co, ci), &opts);
     let level = [super::winograd::Level { x: 0, out: 0, h, w }];
     let epi = |_| super::epilogue::Epilogue {
         bias: None,
@@ -222,16 +219,7 @@ fn winograd(
     // inputs are `n` images of `per_in`.
     unsafe {
         super::ptr::uninit_output(n * per_out, |dst| {
-            super::winograd::conv_batch(
-                &tr,
-                (x, per_in),
-                ci,
-                &level,
-                co,
-                (dst.get(), per_out),
-                n,
-                epi,
-            )
+            super::winograd::conv_batch(&tr, (x, per_in), &level, (dst.get(), per_out), n, epi)
         })
     }
 }

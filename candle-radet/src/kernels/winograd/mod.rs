@@ -30,7 +30,7 @@ use std::sync::OnceLock;
 use rayon::prelude::*;
 
 use super::epilogue::Epilogue;
-use super::options::KernelPath;
+use super::options::{KernelOptions, KernelPath};
 use super::ptr::SendPtr;
 use super::scratch::{with_scratch, Scratch, SMALL};
 use super::sgemm::sgemm;
@@ -253,6 +253,17 @@ impl Transformed {
         }
     }
 
+    /// The Winograd weights of `oihw` (`[Co, Ci, 3, 3]`) as `opts` ask for
+    /// them: F(4×4) allowed, kept, the AVX2 transforms only where the CPU
+    /// has them and they passed their first-use check.
+    pub(crate) fn with_options(oihw: &[f32], co_ci: (usize, usize), opts: &KernelOptions) -> Self {
+        let avx2 = opts.winograd_avx2
+            && super::cpu::has_avx2()
+            && super::check::passes(KernelPath::WinogradAvx2, opts);
+        let f4 = opts.winograd == super::Winograd::F4;
+        Self::new(oihw, co_ci, f4, avx2, opts.keep_winograd, opts.corrupt)
+    }
+
     /// The OIHW weights `[Co, Ci, 3, 3]`.
     pub(crate) fn oihw(&self) -> Vec<f32> {
         let (co, ci) = (self.co, self.ci);
@@ -272,19 +283,19 @@ impl Transformed {
         self.avx2
     }
 
-    /// The tile size for an `h × w` image with `co` output channels.
-    pub(crate) fn tile(&self, co: usize, h: usize, w: usize) -> Tile {
-        self.tile_levels(co, &[Level { x: 0, out: 0, h, w }])
+    /// The tile size for an `h × w` image.
+    pub(crate) fn tile(&self, h: usize, w: usize) -> Tile {
+        self.tile_levels(&[Level { x: 0, out: 0, h, w }])
     }
 
     /// The tile size for `levels` run as one convolution: what
     /// [`Self::tile`] picks for one image of their total 4×4 tile count.
-    pub(crate) fn tile_levels(&self, co: usize, levels: &[Level]) -> Tile {
+    pub(crate) fn tile_levels(&self, levels: &[Level]) -> Tile {
         let tiles: usize = levels
             .iter()
             .map(|l| l.h.div_ceil(4) * l.w.div_ceil(4))
             .sum();
-        if self.f4 && co >= F4_MIN_CO && tiles >= F4_MIN_TILES {
+        if self.f4 && self.co >= F4_MIN_CO && tiles >= F4_MIN_TILES {
             Tile::F4
         } else {
             Tile::F2
@@ -547,14 +558,13 @@ pub(crate) struct Level {
 pub(crate) unsafe fn conv_image(
     tr: &Transformed,
     x: &[f32],
-    (ci, h, w): (usize, usize, usize),
-    co: usize,
+    (h, w): (usize, usize),
     out: *mut f32,
     epi: &Epilogue,
 ) {
     let level = [Level { x: 0, out: 0, h, w }];
     // SAFETY: the caller's promise.
-    unsafe { conv_batch(tr, (x, x.len()), ci, &level, co, (out, 0), 1, |_| *epi) }
+    unsafe { conv_batch(tr, (x, x.len()), &level, (out, 0), 1, |_| *epi) }
 }
 
 /// [`conv_image`] for several images of different sizes at once (levels),
@@ -570,34 +580,20 @@ pub(crate) unsafe fn conv_image(
 /// Every level's input must lie within `x`, and its output within `out`
 /// (written whole, possibly uninitialised before); the outputs must not
 /// overlap each other, `x` or the residual.
-#[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn conv_batch<'e>(
     tr: &Transformed,
     (x, per_in): (&[f32], usize),
-    ci: usize,
     levels: &[Level],
-    co: usize,
     (out, per_out): (*mut f32, usize),
     b: usize,
     epi: impl Fn(usize) -> Epilogue<'e>,
 ) {
-    let tile = tr.tile_levels(co, levels);
+    let tile = tr.tile_levels(levels);
     tr.with_u(tile, |u| {
         for i in 0..b {
             let x = &x[i * per_in..(i + 1) * per_in];
             // SAFETY: the caller's promise for image `i`.
-            unsafe {
-                conv_levels_u(
-                    tr,
-                    (tile, u),
-                    x,
-                    ci,
-                    levels,
-                    co,
-                    out.add(i * per_out),
-                    &epi(i),
-                )
-            }
+            unsafe { conv_levels_u(tr, (tile, u), x, levels, out.add(i * per_out), &epi(i)) }
         }
     })
 }
@@ -606,17 +602,15 @@ pub(crate) unsafe fn conv_batch<'e>(
 ///
 /// # Safety
 /// As [`conv_batch`]; `u` is `U` for `tile`.
-#[allow(clippy::too_many_arguments)]
 unsafe fn conv_levels_u(
     tr: &Transformed,
     (tile, u): (Tile, &[f32]),
     x: &[f32],
-    ci: usize,
     levels: &[Level],
-    co: usize,
     out: *mut f32,
     epi: &Epilogue,
 ) {
+    let (ci, co) = (tr.ci, tr.co);
     debug_assert!(levels.len() == 1 || epi.residual.is_none());
     debug_assert!(levels.iter().all(|l| l.x + ci * l.h * l.w <= x.len()));
     let avx2 = tr.avx2;
