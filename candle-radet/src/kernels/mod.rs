@@ -32,7 +32,7 @@
 //! - `train_norm`: its BatchNorm / GroupNorm (+ ReLU) and their backward
 //!   ([`norm_act`]).
 
-mod cpu;
+pub(crate) mod cpu;
 mod levels;
 mod options;
 
@@ -91,7 +91,7 @@ pub use pool::{max_pool2d, max_pool2d_candle};
 pub use resize::{upsample_nearest, upsample_nearest_candle};
 pub use sum::PackedConvSum;
 pub use train_conv::{add_bias, conv2d_train};
-pub use train_norm::{norm_act, relu_train, Norm, NormOutput};
+pub use train_norm::{add_relu_train, norm_act, relu_train, Norm, NormOutput};
 
 /// Whether this CPU can run the AMX kernel (whatever the options say).
 pub fn amx_supported() -> bool {

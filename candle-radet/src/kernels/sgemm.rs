@@ -6,16 +6,19 @@
 /// thread (callers split the work).
 ///
 /// The sum over `k` runs in blocks of at most [`GEMM_KC`], each one call of
-/// the `gemm` crate, so the rounding does not depend on `m` and `n`: the
-/// crate runs products of at most 64×64 in K blocks of 512, and larger ones
-/// with K split evenly into blocks no longer than a size it derives from
-/// the L1 cache and never sets below 512, so a K of at most 512 is one block
-/// on either path. So a narrow band or channel slice
-/// of a conv gives the same bits as the same columns of the whole product,
-/// which is what one image gets on the batch path (one image per core,
-/// unbanded). The blocks are the crate's own even split where its block is
-/// 512 (a 32 KB, 8-way L1 data cache, as on Zen 3), so there a large
-/// product keeps the bits it had as one call.
+/// the `gemm` crate, so the blocking of the sum does not depend on `m` and
+/// `n`: the crate runs products of at most 64×64 in K blocks of 512, and
+/// larger ones with K split evenly into blocks no longer than a size it
+/// derives from the L1 cache and never sets below 512, so a K of at most
+/// 512 is one block on either path. The blocks are the crate's own even
+/// split where its block is 512 (a 32 KB, 8-way L1 data cache, as on Zen
+/// 3), so there a large product keeps the bits it had as one call.
+///
+/// Within a block, a narrow band of columns of a row-major `b` gives the
+/// same bits as the same columns of the whole product, and so do rows
+/// split at multiples of [`ROW_BLOCK`] ([`row_part`]); other splits need
+/// not (a single row runs as a matrix-vector product, and the columns of
+/// a transposed `b` ([`sgemm_strided`]) round with the product's width).
 ///
 /// # Safety
 /// The pointers must cover the described matrices.
@@ -106,3 +109,18 @@ pub(crate) unsafe fn sgemm_strided(
 
 /// The longest sum [`sgemm`] hands to the `gemm` crate in one call.
 const GEMM_KC: usize = 512;
+
+/// Rows `[lo, hi)` of part `i` of `parts` over `m` rows, split at multiples
+/// of 16 (the `gemm` kernels' row block). A GEMM's rows come out the same
+/// whatever rows run with them in one call only when the calls split at
+/// such multiples (a single row runs as a matrix-vector product, and odd
+/// edges round differently); its columns do not. So work split this way
+/// keeps its bits whatever the number of threads.
+pub(crate) fn row_part(i: usize, parts: usize, m: usize) -> (usize, usize) {
+    let blocks = m.div_ceil(ROW_BLOCK);
+    let (a, b) = (i * blocks / parts, (i + 1) * blocks / parts);
+    ((a * ROW_BLOCK).min(m), (b * ROW_BLOCK).min(m))
+}
+
+/// See [`row_part`].
+pub(crate) const ROW_BLOCK: usize = 16;

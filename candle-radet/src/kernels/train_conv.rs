@@ -1,25 +1,32 @@
 //! The convolution of the training network: forward, input gradient and
-//! weight gradient, each as im2col GEMMs on the blocked [`sgemm`], in one
-//! candle op whose backward candle's autograd calls ([`conv2d_train`]).
+//! weight gradient, in one candle op whose backward candle's autograd calls
+//! ([`conv2d_train`]).
 //!
 //! Candle's own conv backward runs the input gradient as a direct
 //! transposed convolution and the weight gradient as a convolution whose
 //! kernel is the whole output; here the three products are
 //! `Y = W·cols(X)`, `dcols = Wᵀ·dY` (scattered back by col2im) and
-//! `dW = Σₙ dYₙ·cols(Xₙ)ᵀ`. The columns are rebuilt in the backward pass
-//! instead of kept, so a layer holds only its input, as with candle's op.
+//! `dW = Σₙ dYₙ·cols(Xₙ)ᵀ`, as im2col GEMMs on the blocked [`sgemm`]. The
+//! columns are rebuilt in the backward pass instead of kept, so a layer
+//! holds only its input, as with candle's op. The 3x3 stride-1 convs run
+//! all three as Winograd instead: the forward and the input gradient (a
+//! conv with the transposed, flipped kernels) on the inference kernels,
+//! the weight gradient on [`super::winograd::grad_weight`].
 //!
-//! Work splits into items of whole images and row bands (forward) or
-//! channel blocks (backward), and each element's sum runs in an order fixed
-//! by the shapes alone (`sgemm` blocks `k` the same way whatever the item
-//! size; the weight gradient sums per-image parts in image order), so the
-//! bits do not depend on the number of threads.
+//! Work splits into items of whole images and row bands (forward), channel
+//! blocks (input gradient) or output-channel blocks (weight gradient), at
+//! splits that leave each GEMM's bits as they are ([`row_part`]); each
+//! element's sum runs in an order fixed by the shapes alone (`sgemm` blocks
+//! `k` the same way whatever the item size; the weight gradient sums
+//! bands and per-image parts in order), so the bits do not depend on the
+//! number of threads.
 
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::ptr::SendPtr;
-use super::sgemm::{sgemm, sgemm_strided};
+use super::scratch::{Scratch, SMALL};
+use super::sgemm::{row_part, sgemm, sgemm_strided, ROW_BLOCK};
 
 /// The geometry of one square-kernel convolution over a batch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -115,6 +122,12 @@ fn valid_cols(g: &Geom, kx: usize) -> (usize, usize) {
 /// The column matrix of channels `c0..c1` of one image `x` (`[C, H, W]`)
 /// for output rows `oy0..oy1`: row `(c−c0)·k² + ky·k + kx`, column
 /// `(oy−oy0)·Wo + ox`.
+///
+/// With a stride `s` above 1, the input rows the band reads are first
+/// split into their `s` column phases (`x[s·j + r]` at `[r][j]`), so that
+/// every kernel column copies one contiguous run of a phase instead of
+/// gathering every `s`-th element (the stem's 7x7 stride-2 columns: 15 MB
+/// per 320x320 image).
 fn im2col(
     x: &[f32],
     g: &Geom,
@@ -124,29 +137,56 @@ fn im2col(
 ) {
     let cols = (oy1 - oy0) * g.wo;
     debug_assert_eq!(out.len(), (c1 - c0) * g.kk() * cols);
+    let s = g.stride;
+    // Input rows iy0..iy1 feed output rows oy0..oy1.
+    let iy0 = (oy0 * s).saturating_sub(g.pad).min(g.h);
+    let iy1 = ((oy1.max(1) - 1) * s + g.k)
+        .saturating_sub(g.pad)
+        .min(g.h)
+        .max(iy0);
+    let pw = g.w.div_ceil(s);
+    let mut phases = if s > 1 {
+        vec![0f32; s * (iy1 - iy0) * pw]
+    } else {
+        Vec::new()
+    };
     let mut rows = out.chunks_exact_mut(cols.max(1));
     for c in c0..c1 {
         let plane = &x[c * g.h * g.w..(c + 1) * g.h * g.w];
+        if s > 1 {
+            for (iy, ph) in (iy0..iy1).zip(phases.chunks_exact_mut(s * pw)) {
+                let line = &plane[iy * g.w..(iy + 1) * g.w];
+                for (r, dst) in ph.chunks_exact_mut(pw).enumerate() {
+                    for (d, &v) in dst.iter_mut().zip(line.iter().skip(r).step_by(s)) {
+                        *d = v;
+                    }
+                }
+            }
+        }
         for ky in 0..g.k {
             for kx in 0..g.k {
                 let row = rows.next().expect("sized rows");
                 let (lo, hi) = valid_cols(g, kx);
+                // Input column s·ox + t = s·(ox + q) + r.
+                let t = kx as isize - g.pad as isize;
+                let (q, r) = (t.div_euclid(s as isize), t.rem_euclid(s as isize) as usize);
                 for (oy, dst) in (oy0..oy1).zip(row.chunks_exact_mut(g.wo)) {
                     let Some(iy) = src(oy, ky, g, g.h) else {
                         dst.fill(0.0);
                         continue;
                     };
-                    let line = &plane[iy * g.w..(iy + 1) * g.w];
                     dst[..lo].fill(0.0);
                     dst[hi..].fill(0.0);
-                    if g.stride == 1 {
-                        let s0 = lo + kx - g.pad;
-                        dst[lo..hi].copy_from_slice(&line[s0..s0 + (hi - lo)]);
-                    } else {
-                        for (ox, d) in (lo..hi).zip(&mut dst[lo..hi]) {
-                            *d = line[ox * g.stride + kx - g.pad];
-                        }
+                    if hi == lo {
+                        continue;
                     }
+                    let (run, j0) = if s == 1 {
+                        (&plane[iy * g.w..(iy + 1) * g.w], lo + kx - g.pad)
+                    } else {
+                        let ph = &phases[((iy - iy0) * s + r) * pw..][..pw];
+                        (ph, (lo as isize + q) as usize)
+                    };
+                    dst[lo..hi].copy_from_slice(&run[j0..j0 + (hi - lo)]);
                 }
             }
         }
@@ -187,6 +227,13 @@ fn col2im(cols: &[f32], g: &Geom, (c0, c1): (usize, usize), dx: &mut [f32]) {
     }
 }
 
+/// Output rows per band of the im2col GEMMs: whole rows of about 1 MB of
+/// columns (the stem's 7x7 columns of a 320x320 image are 15 MB), fixed by
+/// the shape alone, since the weight gradient sums band by band.
+fn band_rows(g: &Geom) -> usize {
+    ((1 << 18) / (g.kdim() * g.wo).max(1)).clamp(1, g.ho.max(1))
+}
+
 /// Start and end of part `i` of `parts` over `0..len`.
 fn part(i: usize, parts: usize, len: usize) -> (usize, usize) {
     (i * len / parts, (i + 1) * len / parts)
@@ -196,6 +243,20 @@ fn part(i: usize, parts: usize, len: usize) -> (usize, usize) {
 /// 1, 8+ channels each way.
 fn winograd_geom(g: &Geom) -> bool {
     (g.k, g.stride, g.pad) == (3, 1, 1) && g.c >= 8 && g.o >= 8
+}
+
+/// The tile size the weight gradient of `g` runs on as Winograd, if it
+/// does: images of 64+ pixels (on smaller ones the im2col GEMM was as fast
+/// or faster), F(4×4) from 128 of its tiles over the batch (the length of
+/// its GEMMs' sums; below it, F(2×2)'s longer sums won, 20 against 29 ms at
+/// 8 × 10x10 × 256 channels), F(2×2) below.
+fn winograd_grad_tile(g: &Geom) -> Option<super::winograd::Tile> {
+    use super::winograd::Tile;
+    if !winograd_geom(g) || g.h * g.w < 64 {
+        return None;
+    }
+    let tiles = g.n * g.h.div_ceil(4) * g.w.div_ceil(4);
+    Some(if tiles >= 128 { Tile::F4 } else { Tile::F2 })
 }
 
 /// `y = conv3x3(x, oihw)` (stride 1, padding 1) for `[N, Ci, H, W]` `x`
@@ -230,34 +291,37 @@ fn forward(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
         return winograd(x, w, (g.n, g.c, g.o, g.h, g.w));
     }
     let (l, kd) = (g.l(), g.kdim());
-    let bands = g.split(g.ho);
-    let mut y = vec![0f32; g.n * g.o * l];
-    let yp = SendPtr(y.as_mut_ptr());
-    (0..g.n * bands).into_par_iter().for_each(|item| {
-        let (img, band) = (item / bands, item % bands);
-        let (oy0, oy1) = part(band, bands, g.ho);
-        if oy0 == oy1 {
-            return;
-        }
-        let xi = &x[img * g.c * g.h * g.w..(img + 1) * g.c * g.h * g.w];
-        let cols_n = (oy1 - oy0) * g.wo;
-        let mut buf = Vec::new();
-        let (b, ldb) = if g.pointwise() {
-            (xi[oy0 * g.wo..].as_ptr(), l)
-        } else {
-            buf.resize(kd * cols_n, 0.0);
-            im2col(xi, g, (0, g.c), (oy0, oy1), &mut buf);
-            (buf.as_ptr(), cols_n)
-        };
-        // SAFETY: item (img, band) writes only columns oy0·Wo..oy1·Wo of
-        // image img's rows of `y`, which no other item writes; `w` is
-        // [O, K] and `b` covers K rows of `ldb` from `cols_n` columns.
-        unsafe {
-            let dst = yp.get().add(img * g.o * l + oy0 * g.wo);
-            sgemm(g.o, cols_n, kd, dst, l, false, w.as_ptr(), kd, 1, b, ldb);
-        }
-    });
-    y
+    let bands = g.split(g.ho).max(g.ho.div_ceil(band_rows(g)));
+    let fill = |yp: SendPtr| {
+        (0..g.n * bands).into_par_iter().for_each(|item| {
+            let (img, band) = (item / bands, item % bands);
+            let (oy0, oy1) = part(band, bands, g.ho);
+            if oy0 == oy1 {
+                return;
+            }
+            let xi = &x[img * g.c * g.h * g.w..(img + 1) * g.c * g.h * g.w];
+            let cols_n = (oy1 - oy0) * g.wo;
+            // The columns, in a reused buffer (written whole).
+            let mut buf = (!g.pointwise()).then(|| Scratch::take(SMALL, kd * cols_n));
+            let (b, ldb) = match &mut buf {
+                None => (xi[oy0 * g.wo..].as_ptr(), l),
+                Some(buf) => {
+                    im2col(xi, g, (0, g.c), (oy0, oy1), buf);
+                    (buf.as_ptr(), cols_n)
+                }
+            };
+            // SAFETY: item (img, band) writes only columns oy0·Wo..oy1·Wo of
+            // image img's rows of `y`, which no other item writes; `w` is
+            // [O, K] and `b` covers K rows of `ldb` from `cols_n` columns.
+            unsafe {
+                let dst = yp.get().add(img * g.o * l + oy0 * g.wo);
+                sgemm(g.o, cols_n, kd, dst, l, false, w.as_ptr(), kd, 1, b, ldb);
+            }
+        })
+    };
+    // SAFETY: the bands cover every output row of every image, and each
+    // GEMM writes its columns of all `O` rows.
+    unsafe { super::ptr::uninit_output(g.n * g.o * l, fill) }
 }
 
 /// `dX[n] = col2im(Wᵀ · dY[n])`, `[N, C, H, W]`.
@@ -276,13 +340,15 @@ fn grad_input(dy: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
         return winograd(dy, &wt, (g.n, o, c, g.h, g.w));
     }
     let (l, kd, kk) = (g.l(), g.kdim(), g.kk());
-    let blocks = g.split(g.c);
+    // Channel blocks of multiples of 16, so that the GEMMs split their
+    // rows (`k²` per channel) at multiples of 16 ([`row_part`]).
+    let blocks = g.split(g.c.div_ceil(ROW_BLOCK));
     let plane = g.h * g.w;
     let mut dx = vec![0f32; g.n * g.c * plane];
     let dxp = SendPtr(dx.as_mut_ptr());
     (0..g.n * blocks).into_par_iter().for_each(|item| {
         let (img, blk) = (item / blocks, item % blocks);
-        let (c0, c1) = part(blk, blocks, g.c);
+        let (c0, c1) = row_part(blk, blocks, g.c);
         if c0 == c1 {
             return;
         }
@@ -297,55 +363,77 @@ fn grad_input(dy: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
         let m = (c1 - c0) * kk;
         // Wᵀ rows c0·k²..c1·k²: element (r, o) at w[o·K + r].
         let a = w[c0 * kk..].as_ptr();
-        // A pointwise conv's columns are the gradient itself.
-        let mut cols = Vec::new();
-        let dst = if g.pointwise() {
-            out.as_mut_ptr()
-        } else {
-            cols.resize(m * l, 0.0);
-            cols.as_mut_ptr()
+        // A pointwise conv's columns are the gradient itself; the others
+        // go to a reused buffer (written whole by the GEMM).
+        let mut cols = (!g.pointwise()).then(|| Scratch::take(SMALL, m * l));
+        let dst = match &mut cols {
+            None => out.as_mut_ptr(),
+            Some(cols) => cols.as_mut_ptr(),
         };
         // SAFETY: `dst` is [m, L]; `a` is read at strides (1, K) for m rows
         // and O columns, `dyi` is [O, L].
         unsafe { sgemm(m, l, g.o, dst, l, false, a, 1, kd, dyi.as_ptr(), l) };
-        if !g.pointwise() {
-            col2im(&cols, g, (c0, c1), out);
+        if let Some(cols) = &cols {
+            col2im(cols, g, (c0, c1), out);
         }
     });
     dx
 }
 
 /// `dW = Σₙ dY[n] · cols(X[n])ᵀ`, `[O, K]`, the images summed in order.
+///
+/// Items are whole images, split by output channels when there are fewer
+/// images than twice the threads (each part rebuilds the image's columns):
+/// rows of a GEMM come out the same whatever rows it runs with, while
+/// splitting its columns (the input channels) changed the `gemm` crate's
+/// rounding, which made the bits depend on the thread count. The sum over
+/// pixels runs in bands of output rows ([`band_rows`]), in order.
 fn grad_weight(x: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
-    let (l, kd, kk) = (g.l(), g.kdim(), g.kk());
-    let blocks = g.split(g.c);
-    let mut parts = vec![0f32; g.n * g.o * kd];
-    let pp = SendPtr(parts.as_mut_ptr());
-    (0..g.n * blocks).into_par_iter().for_each(|item| {
-        let (img, blk) = (item / blocks, item % blocks);
-        let (c0, c1) = part(blk, blocks, g.c);
-        if c0 == c1 {
-            return;
-        }
-        let xi = &x[img * g.c * g.h * g.w..(img + 1) * g.c * g.h * g.w];
-        let dyi = &dy[img * g.o * l..(img + 1) * g.o * l];
-        let cols_m = (c1 - c0) * kk;
-        let mut buf = Vec::new();
-        let b = if g.pointwise() {
-            xi[c0 * l..].as_ptr()
-        } else {
-            buf.resize(cols_m * l, 0.0);
-            im2col(xi, g, (c0, c1), (0, g.ho), &mut buf);
-            buf.as_ptr()
-        };
-        // SAFETY: item (img, blk) writes columns c0·k²..c1·k² of image
-        // img's part, which no other item writes; `b` is cols [cols_m, L]
-        // read transposed at strides (1, L).
-        unsafe {
-            let dst = pp.get().add(img * g.o * kd + c0 * kk);
-            sgemm_strided(g.o, cols_m, l, dst, kd, false, dyi.as_ptr(), l, 1, b, 1, l);
-        }
-    });
+    if let Some(tile) = winograd_grad_tile(g) {
+        let avx2 = super::winograd::avx2_allowed(&super::KernelOptions::default());
+        return super::winograd::grad_weight(x, dy, (g.n, g.c, g.o, g.h, g.w), tile, avx2);
+    }
+    let (l, kd) = (g.l(), g.kdim());
+    let blocks = g.split(g.o.div_ceil(ROW_BLOCK));
+    let rows = band_rows(g);
+    let fill = |pp: SendPtr| {
+        (0..g.n * blocks).into_par_iter().for_each(|item| {
+            let (img, blk) = (item / blocks, item % blocks);
+            let (o0, o1) = row_part(blk, blocks, g.o);
+            if o0 == o1 {
+                return;
+            }
+            let xi = &x[img * g.c * g.h * g.w..(img + 1) * g.c * g.h * g.w];
+            let dyi = &dy[img * g.o * l..(img + 1) * g.o * l];
+            // A band's columns, in a reused buffer (written whole).
+            let mut buf = (!g.pointwise()).then(|| Scratch::take(SMALL, kd * rows * g.wo));
+            for oy0 in (0..g.ho).step_by(rows) {
+                let oy1 = (oy0 + rows).min(g.ho);
+                let cols_n = (oy1 - oy0) * g.wo;
+                let (b, ldb) = match &mut buf {
+                    None => (xi[oy0 * g.wo..].as_ptr(), l),
+                    Some(buf) => {
+                        let buf = &mut buf[..kd * cols_n];
+                        im2col(xi, g, (0, g.c), (oy0, oy1), buf);
+                        (buf.as_ptr(), cols_n)
+                    }
+                };
+                // SAFETY: item (img, blk) writes rows o0..o1 of image img's
+                // part, which no other item writes; `dyi` is [O, L] read from
+                // column oy0·Wo, `b` is the band's columns [K, cols_n] (row
+                // stride `ldb`) read transposed at strides (1, ldb).
+                unsafe {
+                    let dst = pp.get().add((img * g.o + o0) * kd);
+                    let a = dyi[o0 * l + oy0 * g.wo..].as_ptr();
+                    sgemm_strided(o1 - o0, kd, cols_n, dst, kd, oy0 > 0, a, l, 1, b, 1, ldb);
+                }
+            }
+        })
+    };
+    // SAFETY: the blocks cover every output channel of every image, and
+    // the first band's GEMM (there is at least one output row) writes all
+    // `K` columns of its rows.
+    let parts = unsafe { super::ptr::uninit_output(g.n * g.o * kd, fill) };
     let per = g.o * kd;
     let mut dw = parts[..per].to_vec();
     dw.par_chunks_mut(4096).enumerate().for_each(|(i, chunk)| {
@@ -696,6 +784,8 @@ mod tests {
         // Winograd (3x3, stride 1, 8+ channels): F(2×2) and F(4×4) tiles.
         check(2, 9, 20, 18, 12, 3, 1, 1);
         check(1, 8, 36, 40, 16, 3, 1, 1);
+        // The weight gradient as F(4×4): 128+ of its tiles over the batch.
+        check(3, 8, 37, 42, 9, 3, 1, 1);
     }
 
     #[test]
@@ -729,24 +819,30 @@ mod tests {
         let run = |t: usize| {
             crate::train::in_pool(t, || {
                 let dev = Device::Cpu;
-                let x = Var::from_vec(rand(3 * 8 * 12 * 10, 3), (3, 8, 12, 10), &dev).unwrap();
+                let x = Var::from_vec(rand(3 * 8 * 34 * 32, 3), (3, 8, 34, 32), &dev).unwrap();
                 let w = Var::from_vec(rand(16 * 8 * 9, 4), (16, 8, 3, 3), &dev).unwrap();
-                // Strided (im2col), then stride 1 (Winograd).
-                let y = conv2d_train(x.as_tensor(), w.as_tensor(), 2, 1).unwrap();
-                let w2 = Var::from_vec(rand(8 * 16 * 9, 5), (8, 16, 3, 3), &dev).unwrap();
-                let y = conv2d_train(&y, w2.as_tensor(), 1, 1).unwrap();
+                // Stride 1 (Winograd; the weight gradient on F(4×4)),
+                // strided (im2col), stride 1 again (the weight gradient on
+                // F(2×2)).
+                let y = conv2d_train(x.as_tensor(), w.as_tensor(), 1, 1).unwrap();
+                let w2 = Var::from_vec(rand(40 * 16 * 9, 5), (40, 16, 3, 3), &dev).unwrap();
+                let y = conv2d_train(&y, w2.as_tensor(), 2, 1).unwrap();
+                let w3 = Var::from_vec(rand(8 * 40 * 9, 6), (8, 40, 3, 3), &dev).unwrap();
+                let y = conv2d_train(&y, w3.as_tensor(), 1, 1).unwrap();
                 let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
                 let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
                 (
                     v(&y),
                     v(g.get(x.as_tensor()).unwrap()),
-                    v(g.get(w.as_tensor()).unwrap()),
+                    [w, w2, w3].map(|w| v(g.get(w.as_tensor()).unwrap())),
                 )
             })
         };
         let one = run(1);
-        for t in [2, 3, 5] {
-            assert_eq!(run(t), one, "{t} threads");
+        // 40 threads: more than the Winograd weight gradient's 36 GEMMs, so
+        // they split by output channels, and the im2col ones split theirs.
+        for t in [2, 3, 5, 40] {
+            assert!(run(t) == one, "{t} threads");
         }
     }
 }

@@ -116,6 +116,77 @@ pub fn relu_train(x: &Tensor) -> candle_core::Result<Tensor> {
     }
 }
 
+/// `relu(a + b)` (a residual connection) in one pass each way for f32 on
+/// the CPU: candle's add runs on its own thread pool, which then spins
+/// beside ours; composed otherwise.
+pub fn add_relu_train(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    if a.shape() != b.shape() {
+        candle_core::bail!("add_relu_train: shapes {:?} and {:?}", a.shape(), b.shape());
+    }
+    if a.dtype() == DType::F32 && b.dtype() == DType::F32 && a.device().is_cpu() {
+        a.contiguous()?.apply_op2(&b.contiguous()?, AddRelu)
+    } else {
+        relu_train(&(a + b)?)
+    }
+}
+
+struct AddRelu;
+
+impl candle_core::CustomOp2 for AddRelu {
+    fn name(&self) -> &'static str {
+        "radet-train-add-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (a, b) = (slice(s1, l1, "input")?, slice(s2, l2, "residual")?);
+        let y = a
+            .par_chunks(1 << 14)
+            .zip(b.par_chunks(1 << 14))
+            .flat_map_iter(|(a, b)| {
+                a.iter().zip(b).map(|(&u, &v)| {
+                    let t = u + v;
+                    if t > 0.0 || t.is_nan() {
+                        t
+                    } else {
+                        0.0
+                    }
+                })
+            })
+            .collect();
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _a: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        dy: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        // The output is positive exactly where the sum is (a NaN is not).
+        let g = with_f32(res, "output", |y| {
+            with_f32(dy, "gradient", |dy| -> Vec<f32> {
+                y.par_chunks(1 << 14)
+                    .zip(dy.par_chunks(1 << 14))
+                    .flat_map_iter(|(y, d)| {
+                        y.iter()
+                            .zip(d)
+                            .map(|(&v, &g)| if v > 0.0 { g } else { 0.0 })
+                    })
+                    .collect()
+            })
+        })??;
+        let g = Tensor::from_vec(g, res.shape(), res.device())?;
+        Ok((Some(g.clone()), Some(g)))
+    }
+}
+
 #[derive(Clone, Debug)]
 enum Kind {
     Batch,
@@ -230,36 +301,98 @@ fn with_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> R) -> candle_co
     Ok(f(slice(s, l, what)?))
 }
 
-/// Per plane `p` of `hw` elements, `(Σ a, Σ b)` over `f(p, i)` for the
-/// plane's flat indices `i`, in f64, in parallel over planes. Each plane
-/// sums in eight interleaved lanes combined in a fixed order (fast, and
-/// independent of the thread count).
-fn plane_sums(
+/// Per plane `p` of `hw` elements, `(Σ a, Σ b)` over `f(p, v)` for the
+/// plane's elements `v` of each source (`[planes × hw]` each), in f64, in
+/// parallel over planes. Each plane sums in eight interleaved lanes
+/// combined in a fixed order (fast, and independent of the thread count),
+/// compiled for AVX2 where the CPU has it (the same operations in the same
+/// order, so the same bits).
+fn plane_sums<const K: usize>(
     planes: usize,
     hw: usize,
-    f: impl Fn(usize, usize) -> (f64, f64) + Sync,
+    srcs: [&[f32]; K],
+    f: impl Fn(usize, [f32; K]) -> (f64, f64) + Sync,
 ) -> Vec<(f64, f64)> {
+    let avx2 = super::cpu::has_avx2();
     (0..planes)
         .into_par_iter()
         .map(|p| {
-            let (mut a, mut b) = ([0f64; 8], [0f64; 8]);
-            let base = p * hw;
-            let full = hw / 8 * 8;
-            for j in (0..full).step_by(8) {
-                for l in 0..8 {
-                    let (u, v) = f(p, base + j + l);
-                    a[l] += u;
-                    b[l] += v;
-                }
+            let s = srcs.map(|s| &s[p * hw..(p + 1) * hw]);
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the CPU has AVX2.
+                return unsafe { plane_sum_avx2(p, s, &f) };
             }
-            for (l, j) in (full..hw).enumerate() {
-                let (u, v) = f(p, base + j);
-                a[l] += u;
-                b[l] += v;
-            }
-            (a.iter().sum(), b.iter().sum())
+            plane_sum(p, s, &f)
         })
         .collect()
+}
+
+/// [`plane_sum`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn plane_sum_avx2<const K: usize>(
+    p: usize,
+    s: [&[f32]; K],
+    f: &impl Fn(usize, [f32; K]) -> (f64, f64),
+) -> (f64, f64) {
+    plane_sum(p, s, f)
+}
+
+/// One plane of [`plane_sums`] (`s`: its elements of each source).
+#[inline(always)]
+fn plane_sum<const K: usize>(
+    p: usize,
+    s: [&[f32]; K],
+    f: &impl Fn(usize, [f32; K]) -> (f64, f64),
+) -> (f64, f64) {
+    let hw = s.first().map_or(0, |s| s.len());
+    let (mut a, mut b) = ([0f64; 8], [0f64; 8]);
+    let full = hw / 8 * 8;
+    for j in (0..full).step_by(8) {
+        let blk: [&[f32; 8]; K] = s.map(|s| s[j..j + 8].try_into().expect("a block"));
+        for l in 0..8 {
+            let (u, v) = f(p, std::array::from_fn(|k| blk[k][l]));
+            a[l] += u;
+            b[l] += v;
+        }
+    }
+    for (l, j) in (full..hw).enumerate() {
+        let (u, v) = f(p, std::array::from_fn(|k| s[k][j]));
+        a[l] += u;
+        b[l] += v;
+    }
+    (a.iter().sum(), b.iter().sum())
+}
+
+/// `f(plane)` on each plane (`hw` elements of `out`) in parallel, compiled
+/// for AVX2 where the CPU has it.
+fn per_plane(out: &mut [f32], hw: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    if hw == 0 {
+        return;
+    }
+    let avx2 = super::cpu::has_avx2();
+    out.par_chunks_mut(hw).enumerate().for_each(|(p, o)| {
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: the CPU has AVX2.
+            return unsafe { plane_avx2(p, o, &f) };
+        }
+        f(p, o)
+    });
+}
+
+/// One plane of [`per_plane`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn plane_avx2(p: usize, o: &mut [f32], f: &impl Fn(usize, &mut [f32])) {
+    f(p, o)
 }
 
 impl NormAct {
@@ -267,8 +400,8 @@ impl NormAct {
         let (mean, var) = match &self.kind {
             Kind::Frozen(m, v) => (m.clone(), v.clone()),
             kind => {
-                let sums = plane_sums(n * c, hw, |_, i| {
-                    let v = x[i] as f64;
+                let sums = plane_sums(n * c, hw, [x], |_, [v]| {
+                    let v = v as f64;
                     (v, v * v)
                 });
                 let mut acc = vec![(0f64, 0f64); kind.stats_len(n, c)];
@@ -315,19 +448,17 @@ impl CustomOp3 for NormAct {
         let beta = slice(s3, l3, "β")?;
         let st = self.stats(x, (n, c, hw));
         let mut y = vec![0f32; x.len()];
-        if hw > 0 {
-            y.par_chunks_mut(hw).enumerate().for_each(|(p, out)| {
-                let (ni, ci) = (p / c, p % c);
-                let s = self.kind.stat(ni, ci, c);
-                let a = st.inv[s] * gamma[ci] as f64;
-                let b = beta[ci] as f64 - st.mean[s] * a;
-                let (a, b) = (a as f32, b as f32);
-                for (o, &v) in out.iter_mut().zip(&x[p * hw..(p + 1) * hw]) {
-                    let t = v * a + b;
-                    *o = if self.relu && t <= 0.0 { 0.0 } else { t };
-                }
-            });
-        }
+        per_plane(&mut y, hw, |p, out| {
+            let (ni, ci) = (p / c, p % c);
+            let s = self.kind.stat(ni, ci, c);
+            let a = st.inv[s] * gamma[ci] as f64;
+            let b = beta[ci] as f64 - st.mean[s] * a;
+            let (a, b) = (a as f32, b as f32);
+            for (o, &v) in out.iter_mut().zip(&x[p * hw..(p + 1) * hw]) {
+                let t = v * a + b;
+                *o = if self.relu && t <= 0.0 { 0.0 } else { t };
+            }
+        });
         // A repeated forward of the same op (not done by candle) keeps the first.
         let _ = self.stats.set(st);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
@@ -377,12 +508,12 @@ impl NormAct {
         let relu = self.relu;
         let kind = &self.kind;
         // The gradient reaching the normalised value.
-        let g = |i: usize| {
-            let passes = y[i] > 0.0;
+        let g = |y: f32, dy: f32| {
+            let passes = y > 0.0;
             if relu && !passes {
                 0.0
             } else {
-                dy[i] as f64
+                dy as f64
             }
         };
         // Per plane: its statistic's mean and 1/σ.
@@ -392,9 +523,9 @@ impl NormAct {
                 (st.mean[s], st.inv[s])
             })
             .collect();
-        let sums = plane_sums(n * c, hw, |p, i| {
-            let gi = g(i);
-            (gi, gi * (x[i] as f64 - pm[p].0) * pm[p].1)
+        let sums = plane_sums(n * c, hw, [x, y, dy], |p, [x, y, dy]| {
+            let gi = g(y, dy);
+            (gi, gi * (x as f64 - pm[p].0) * pm[p].1)
         });
         let mut dbeta = vec![0f64; c];
         let mut dgamma = vec![0f64; c];
@@ -432,28 +563,26 @@ impl NormAct {
             }
         };
         let mut dx = vec![0f32; x.len()];
-        if hw > 0 {
-            dx.par_chunks_mut(hw).enumerate().for_each(|(p, out)| {
-                let ci = p % c;
-                let s = kind.stat(p / c, ci, c);
-                let (mean, inv) = pm[p];
-                // dx = inv·(γ·g − ma − x̂·mb), linear in g and (x − μ).
-                let ka = (inv * gamma[ci] as f64) as f32;
-                let kb = (-inv * inv * mb[s]) as f32;
-                let kc = (-inv * ma[s]) as f32;
-                let mean = mean as f32;
-                let r = p * hw..(p + 1) * hw;
-                for ((o, (&xv, &yv)), &d) in out
-                    .iter_mut()
-                    .zip(x[r.clone()].iter().zip(&y[r.clone()]))
-                    .zip(&dy[r])
-                {
-                    let passes = yv > 0.0;
-                    let gi = if relu && !passes { 0.0 } else { d };
-                    *o = ka * gi + kb * (xv - mean) + kc;
-                }
-            });
-        }
+        per_plane(&mut dx, hw, |p, out| {
+            let ci = p % c;
+            let s = kind.stat(p / c, ci, c);
+            let (mean, inv) = pm[p];
+            // dx = inv·(γ·g − ma − x̂·mb), linear in g and (x − μ).
+            let ka = (inv * gamma[ci] as f64) as f32;
+            let kb = (-inv * inv * mb[s]) as f32;
+            let kc = (-inv * ma[s]) as f32;
+            let mean = mean as f32;
+            let r = p * hw..(p + 1) * hw;
+            for ((o, (&xv, &yv)), &d) in out
+                .iter_mut()
+                .zip(x[r.clone()].iter().zip(&y[r.clone()]))
+                .zip(&dy[r])
+            {
+                let passes = yv > 0.0;
+                let gi = if relu && !passes { 0.0 } else { d };
+                *o = ka * gi + kb * (xv - mean) + kc;
+            }
+        });
         let f = |v: Vec<f64>| v.into_iter().map(|a| a as f32).collect();
         Ok((dx, f(dgamma), f(dbeta)))
     }
@@ -612,6 +741,32 @@ mod tests {
         assert_eq!(
             g.get(x.as_tensor()).unwrap().to_vec1::<f32>()?,
             [0.0, 0.0, 1.0]
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn add_relu_matches_add_then_relu() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let a = Var::new(&[-1f32, 0.5, 2.0, -3.0, 1.0, f32::NAN], &dev)?;
+        let b = Var::new(&[0.5f32, -0.5, 1.0, 4.0, -2.0, 1.0], &dev)?;
+        let r = Tensor::new(&[1f32, 2.0, 3.0, 4.0, 5.0, 6.0], &dev)?;
+        let fused = add_relu_train(a.as_tensor(), b.as_tensor())?;
+        let composed = relu_train(&(a.as_tensor() + b.as_tensor())?)?;
+        let bits = |t: &Tensor| -> candle_core::Result<Vec<u32>> {
+            Ok(t.to_vec1::<f32>()?.iter().map(|v| v.to_bits()).collect())
+        };
+        assert_eq!(bits(&fused)?, bits(&composed)?);
+        let g1 = (&fused * &r)?.sum_all()?.backward()?;
+        let g2 = (&composed * &r)?.sum_all()?.backward()?;
+        for v in [a.as_tensor(), b.as_tensor()] {
+            let (p, q) = (g1.get(v).unwrap(), g2.get(v).unwrap());
+            assert_eq!(p.to_vec1::<f32>()?, q.to_vec1::<f32>()?);
+        }
+        // Zero where the sum is not positive (0 at exactly 0, and at the NaN).
+        assert_eq!(
+            g1.get(a.as_tensor()).unwrap().to_vec1::<f32>()?,
+            [0.0, 0.0, 3.0, 4.0, 0.0, 0.0]
         );
         Ok(())
     }

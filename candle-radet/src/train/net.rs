@@ -371,7 +371,7 @@ impl TrainNet {
         } else {
             x.clone()
         };
-        relu(&(y + short)?).map_err(Into::into)
+        crate::kernels::add_relu_train(&y, &short).map_err(Into::into)
     }
 
     /// BatchNorm `pre` (then ReLU if `relu`): batch statistics when training
@@ -648,26 +648,34 @@ pub fn upsample_nearest(x: &Tensor, h: usize, w: usize) -> candle_core::Result<T
 /// Max-pool 3x3, stride 2, padding 1 (the ResNet stem), with a backward
 /// that routes each output's gradient to its first maximum (PyTorch's).
 pub fn max_pool_3x3_s2(x: &Tensor) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op1(MaxPool3x3S2)
+    x.contiguous()?.apply_op1(MaxPool3x3S2::default())
 }
 
-struct MaxPool3x3S2;
+/// The op, holding where each output's maximum was (per plane) from its
+/// forward for its backward.
+#[derive(Default)]
+struct MaxPool3x3S2 {
+    argmax: std::sync::OnceLock<Vec<u32>>,
+}
 
 fn pool_dims(h: usize, w: usize) -> (usize, usize) {
     ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1)
 }
 
 /// For every output of one `h × w` plane, the index in the plane of its
-/// maximum (the first; a NaN wins, as in PyTorch).
-fn pool_argmax<T: PartialOrd + Copy>(x: &[T], h: usize, w: usize) -> Vec<usize> {
+/// maximum (the first; a NaN wins, as in PyTorch), into `out`.
+#[inline(always)]
+fn pool_argmax<T: PartialOrd + Copy>(x: &[T], h: usize, w: usize, out: &mut [u32]) {
     let (oh, ow) = pool_dims(h, w);
-    let mut out = Vec::with_capacity(oh * ow);
+    debug_assert_eq!(out.len(), oh * ow);
     // The window of output o covers inputs 2o-1 ..= 2o+1, clipped.
     let span = |o: usize, n: usize| ((2 * o).saturating_sub(1), (2 * o + 1).min(n - 1));
+    let mut out = out.iter_mut();
     for oy in 0..oh {
         let (y0, y1) = span(oy, h);
         for ox in 0..ow {
             let (x0, x1) = span(ox, w);
+            let o = out.next().expect("sized output");
             if (y1 - y0, x1 - x0) == (2, 2) {
                 // A whole window, unrolled: 0.8x the loop's time below.
                 let b = y0 * w + x0;
@@ -691,7 +699,7 @@ fn pool_argmax<T: PartialOrd + Copy>(x: &[T], h: usize, w: usize) -> Vec<usize> 
                     bi = if take { k } else { bi };
                     top = if take { v } else { top };
                 }
-                out.push(at[bi]);
+                *o = at[bi] as u32;
                 continue;
             }
             // A window clipped by the border.
@@ -706,46 +714,69 @@ fn pool_argmax<T: PartialOrd + Copy>(x: &[T], h: usize, w: usize) -> Vec<usize> 
                     top = [top, v][take as usize];
                 }
             }
-            out.push(best);
+            *o = best as u32;
         }
     }
-    out
 }
 
-/// The pooled planes of `x` (`planes × h × w`), in parallel over planes.
+/// [`pool_argmax`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn pool_argmax_avx2<T: PartialOrd + Copy>(x: &[T], h: usize, w: usize, out: &mut [u32]) {
+    pool_argmax(x, h, w, out)
+}
+
+/// The pooled planes of `x` (`planes × h × w`) and where each maximum was
+/// in its plane, in parallel over planes.
 fn pool_forward<T: PartialOrd + Copy + Send + Sync + Default>(
     x: &[T],
     h: usize,
     w: usize,
-) -> Vec<T> {
+) -> (Vec<T>, Vec<u32>) {
     let (oh, ow) = pool_dims(h, w);
-    let mut y = vec![T::default(); x.len() / (h * w).max(1) * oh * ow];
+    let planes = x.len() / (h * w).max(1);
+    let mut y = vec![T::default(); planes * oh * ow];
+    let mut at = vec![0u32; planes * oh * ow];
     if oh * ow > 0 {
+        let avx2 = crate::kernels::cpu::has_avx2();
         y.par_chunks_mut(oh * ow)
+            .zip(at.par_chunks_mut(oh * ow))
             .zip(x.par_chunks(h * w))
-            .for_each(|(out, plane)| {
-                for (o, i) in out.iter_mut().zip(pool_argmax(plane, h, w)) {
-                    *o = plane[i];
+            .for_each(|((out, at), plane)| {
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY: the CPU has AVX2.
+                    unsafe { pool_argmax_avx2(plane, h, w, at) };
+                } else {
+                    pool_argmax(plane, h, w, at);
+                }
+                #[cfg(not(target_arch = "x86_64"))]
+                pool_argmax(plane, h, w, at);
+                for (o, &i) in out.iter_mut().zip(at.iter()) {
+                    *o = plane[i as usize];
                 }
             });
     }
-    y
+    (y, at)
 }
 
-/// Each output's gradient routed to its maximum, in parallel over planes.
-fn pool_backward<T, G>(x: &[T], g: &[G], h: usize, w: usize) -> Vec<G>
+/// Each output's gradient routed to its maximum (`at`, from the forward),
+/// in parallel over planes.
+fn pool_backward<G>(at: &[u32], g: &[G], (h, w): (usize, usize)) -> Vec<G>
 where
-    T: PartialOrd + Copy + Send + Sync,
     G: Copy + Default + Send + Sync + std::ops::AddAssign,
 {
     let (oh, ow) = pool_dims(h, w);
-    let mut gi = vec![G::default(); x.len()];
+    let mut gi = vec![G::default(); g.len() / (oh * ow).max(1) * h * w];
     if oh * ow > 0 {
         gi.par_chunks_mut(h * w)
-            .zip(x.par_chunks(h * w).zip(g.par_chunks(oh * ow)))
-            .for_each(|(out, (plane, go))| {
-                for (o, i) in pool_argmax(plane, h, w).into_iter().enumerate() {
-                    out[i] += go[o];
+            .zip(at.par_chunks(oh * ow).zip(g.par_chunks(oh * ow)))
+            .for_each(|(out, (at, go))| {
+                for (&i, &v) in at.iter().zip(go) {
+                    out[i as usize] += v;
                 }
             });
     }
@@ -761,17 +792,20 @@ impl CustomOp1 for MaxPool3x3S2 {
         let (n, c, h, w) = l.shape().dims4()?;
         let (oh, ow) = pool_dims(h, w);
         let shape = Shape::from((n, c, oh, ow));
-        match s {
-            CpuStorage::F32(v) => Ok((
-                CpuStorage::F32(pool_forward(&contiguous(v, l)?, h, w)),
-                shape,
-            )),
-            CpuStorage::F64(v) => Ok((
-                CpuStorage::F64(pool_forward(&contiguous(v, l)?, h, w)),
-                shape,
-            )),
+        let (y, at) = match s {
+            CpuStorage::F32(v) => {
+                let (y, at) = pool_forward(contiguous(v, l)?, h, w);
+                (CpuStorage::F32(y), at)
+            }
+            CpuStorage::F64(v) => {
+                let (y, at) = pool_forward(contiguous(v, l)?, h, w);
+                (CpuStorage::F64(y), at)
+            }
             _ => candle_core::bail!("max_pool_3x3_s2: f32 or f64 input"),
-        }
+        };
+        // A repeated forward of the same op (not done by candle) keeps the first.
+        let _ = self.argmax.set(at);
+        Ok((y, shape))
     }
 
     fn bwd(
@@ -781,16 +815,17 @@ impl CustomOp1 for MaxPool3x3S2 {
         grad_res: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
         let (_, _, h, w) = arg.dims4()?;
+        let at = self.argmax.get().ok_or_else(|| {
+            candle_core::Error::Msg("max_pool_3x3_s2: backward before forward".into())
+        })?;
         let gi = match arg.dtype() {
             DType::F32 => {
-                let x: Vec<f32> = arg.flatten_all()?.to_vec1()?;
                 let g: Vec<f32> = grad_res.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-                Tensor::from_vec(pool_backward(&x, &g, h, w), arg.shape(), arg.device())?
+                Tensor::from_vec(pool_backward(at, &g, (h, w)), arg.shape(), arg.device())?
             }
             _ => {
-                let x: Vec<f64> = arg.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
                 let g: Vec<f64> = grad_res.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
-                Tensor::from_vec(pool_backward(&x, &g, h, w), arg.shape(), arg.device())?
+                Tensor::from_vec(pool_backward(at, &g, (h, w)), arg.shape(), arg.device())?
                     .to_dtype(arg.dtype())?
             }
         };
@@ -798,9 +833,9 @@ impl CustomOp1 for MaxPool3x3S2 {
     }
 }
 
-fn contiguous<T: Copy>(v: &[T], l: &Layout) -> candle_core::Result<Vec<T>> {
+fn contiguous<'a, T: Copy>(v: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
     match l.contiguous_offsets() {
-        Some((a, b)) => Ok(v[a..b].to_vec()),
+        Some((a, b)) => Ok(&v[a..b]),
         None => candle_core::bail!("max_pool_3x3_s2: non-contiguous input"),
     }
 }
@@ -877,10 +912,20 @@ mod tests {
                             }
                         }
                     }
-                    want.push(best.unwrap());
+                    want.push(best.unwrap() as u32);
                 }
             }
-            assert_eq!(pool_argmax(&x, h, w), want, "{h}x{w}");
+            let mut got = vec![0u32; oh * ow];
+            pool_argmax(&x, h, w, &mut got);
+            assert_eq!(got, want, "{h}x{w}");
+            // The AVX2 build and the forward's recorded maxima agree.
+            let (y, at) = pool_forward(&x, h, w);
+            assert_eq!(at, want, "{h}x{w}");
+            let picked: Vec<f32> = want.iter().map(|&i| x[i as usize]).collect();
+            assert_eq!(
+                y.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                picked.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            );
         }
     }
 

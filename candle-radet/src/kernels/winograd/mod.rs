@@ -33,10 +33,13 @@ use super::epilogue::Epilogue;
 use super::options::{KernelOptions, KernelPath};
 use super::ptr::SendPtr;
 use super::scratch::{with_scratch, Scratch, SMALL};
-use super::sgemm::sgemm;
+use super::sgemm::{row_part, sgemm, ROW_BLOCK};
 
 #[cfg(target_arch = "x86_64")]
 mod f4_avx2;
+mod grad;
+
+pub(crate) use grad::grad_weight;
 
 /// The output tile size.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -72,6 +75,11 @@ trait Transform<const M: usize, const A: usize> {
     fn bt(d: [f32; A]) -> [f32; A];
     /// `Aᵀ m`.
     fn at(m: [f32; A]) -> [f32; M];
+    /// `A y`, the transpose of [`Self::at`] (the weight gradient's
+    /// transform of output-gradient tiles, [`grad`]).
+    fn a(y: [f32; M]) -> [f32; A];
+    /// `Gᵀ m`, the transpose of [`Self::g`] (the weight gradient's way back).
+    fn gt<X: Real>(m: [X; A]) -> [X; 3];
 }
 
 /// `dst[·][k] = f(src[·][k])` for `k < n`, [`LANES`] at a time: all loads
@@ -138,6 +146,16 @@ impl Transform<2, 4> for F2 {
     fn at([m0, m1, m2, m3]: [f32; 4]) -> [f32; 2] {
         [m0 + m1 + m2, m1 - m2 - m3]
     }
+
+    #[inline(always)]
+    fn a([y0, y1]: [f32; 2]) -> [f32; 4] {
+        [y0, y0 + y1, y0 - y1, -y1]
+    }
+
+    #[inline(always)]
+    fn gt<X: Real>([m0, m1, m2, m3]: [X; 4]) -> [X; 3] {
+        [m0 + (m1 + m2) * 0.5, (m1 - m2) * 0.5, (m1 + m2) * 0.5 + m3]
+    }
 }
 
 impl Transform<4, 6> for F4 {
@@ -183,6 +201,29 @@ impl Transform<4, 6> for F4 {
             d12 + 0.5 * m3 - 2.0 * m4,
             s12 + 0.25 * m3 + 4.0 * m4,
             d12 + 0.125 * m3 - 8.0 * m4 + m5,
+        ]
+    }
+
+    #[inline(always)]
+    fn a([y0, y1, y2, y3]: [f32; 4]) -> [f32; 6] {
+        let (s02, s13) = (y0 + y2, y1 + y3);
+        [
+            y0,
+            s02 + s13,
+            s02 - s13,
+            y0 + 0.5 * y1 + 0.25 * y2 + 0.125 * y3,
+            y0 - 2.0 * y1 + 4.0 * y2 - 8.0 * y3,
+            y3,
+        ]
+    }
+
+    #[inline(always)]
+    fn gt<X: Real>([m0, m1, m2, m3, m4, m5]: [X; 6]) -> [X; 3] {
+        let (s, d) = (m1 + m2, m1 - m2);
+        [
+            m0 + d / 3.0 - (m3 * 16.0 - m4) / 15.0,
+            s / 3.0 - (m3 * 8.0 + m4 * 2.0) / 15.0,
+            d / 3.0 - (m3 * 4.0 - m4 * 4.0) / 15.0 + m5,
         ]
     }
 }
@@ -257,11 +298,15 @@ impl Transformed {
     /// them: F(4×4) allowed, kept, the AVX2 transforms only where the CPU
     /// has them and they passed their first-use check.
     pub(crate) fn with_options(oihw: &[f32], co_ci: (usize, usize), opts: &KernelOptions) -> Self {
-        let avx2 = opts.winograd_avx2
-            && super::cpu::has_avx2()
-            && super::check::passes(KernelPath::WinogradAvx2, opts);
         let f4 = opts.winograd == super::Winograd::F4;
-        Self::new(oihw, co_ci, f4, avx2, opts.keep_winograd, opts.corrupt)
+        Self::new(
+            oihw,
+            co_ci,
+            f4,
+            avx2_allowed(opts),
+            opts.keep_winograd,
+            opts.corrupt,
+        )
     }
 
     /// The OIHW weights `[Co, Ci, 3, 3]`.
@@ -321,6 +366,14 @@ impl Transformed {
         transform_weights(tile, &self.taps, (co, ci), avx2, &mut u);
         f(&u)
     }
+}
+
+/// Whether the transforms run as AVX2 code under `opts`: the CPU has AVX2,
+/// and the options and the first-use self-check allow it.
+pub(crate) fn avx2_allowed(opts: &KernelOptions) -> bool {
+    opts.winograd_avx2
+        && super::cpu::has_avx2()
+        && super::check::passes(KernelPath::WinogradAvx2, opts)
 }
 
 /// The scratch slot of `U` made per call (the largest operands' slot
@@ -658,38 +711,7 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     epi: &Epilogue,
 ) {
     let p = A * A;
-    // Each level's tiles follow the previous level's. A level's transforms
-    // run `tv` tiles per row: its last row writes up to `tv − tw` columns
-    // past its tiles, over the next level's first ones (written after it,
-    // by the same task) or into the padding.
-    let (mut t, mut written) = (0, 0);
-    let placed: Vec<Placed> = levels
-        .iter()
-        .map(|&level| {
-            let (th, tw) = (level.h.div_ceil(M), level.w.div_ceil(M));
-            // Rows of at least one vector are padded to whole vectors; shorter
-            // ones (pyramid levels of 4x5 and 8x10) ran faster unpadded in the
-            // portable transforms, and padded in F(4×4)'s AVX ones.
-            let tv = if tw >= LANES || (T::TILE == Tile::F4 && avx2) {
-                tw.next_multiple_of(LANES)
-            } else {
-                tw
-            };
-            let (h, w) = (level.h, level.w);
-            let pl = Placed {
-                x: level.x,
-                out: level.out,
-                g: Grid { h, w, th, tv },
-                tw,
-                col: t,
-            };
-            if th > 0 {
-                written = written.max(t + th * tw + tv - tw);
-            }
-            t += th * tw;
-            pl
-        })
-        .collect();
+    let (placed, t, written) = place::<T, M, A>(levels, avx2);
     if t == 0 || co == 0 {
         return;
     }
@@ -701,54 +723,19 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     let ts = written.max(tn);
     with_scratch(0, p * ci * ts, |v| {
         let vp = SendPtr(v.as_mut_ptr());
-        // Input transform, one channel per task: V[ξ][c][tile].
-        (0..ci).into_par_iter().for_each(|c| {
-            for pl in &placed {
-                let (h, w) = (pl.g.h, pl.g.w);
-                let plane = &x[pl.x + c * h * w..][..h * w];
-                // SAFETY: rows (ξ, c) of V from the level's tile row `ty`,
-                // `tv` tiles: within the row and its padding; the tasks own
-                // their channel, and `input_plane` uses one such slice at a
-                // time.
-                let vrow = |xi: usize, ty: usize| unsafe {
-                    std::slice::from_raw_parts_mut(
-                        vp.get().add((xi * ci + c) * ts + pl.col + ty * pl.tw),
-                        pl.g.tv,
-                    )
-                };
-                #[cfg(target_arch = "x86_64")]
-                if avx2 {
-                    // SAFETY: the CPU has AVX2.
-                    unsafe { input_plane_avx2::<T, M, A>(plane, &pl.g, vrow) };
-                    continue;
-                }
-                input_plane::<T, M, A>(plane, &pl.g, vrow)
-            }
-            // Columns the GEMMs read past the last tile row's blocks: zeros
-            // (their products land in columns of M nobody reads).
-            if tn > written {
-                for xi in 0..p {
-                    // SAFETY: columns written..tn of row (ξ, c) of V, owned by
-                    // this task.
-                    unsafe {
-                        std::slice::from_raw_parts_mut(
-                            vp.get().add((xi * ci + c) * ts + written),
-                            tn - written,
-                        )
-                    }
-                    .fill(0.0);
-                }
-            }
-        });
+        // SAFETY: V holds `p · ci` rows of `ts`; the levels lie within `x`.
+        unsafe { transform_inputs::<T, M, A>(avx2, x, ci, &placed, (ts, tn, written), vp) };
         with_scratch(2, p * co * ts, |m| {
             let mp = SendPtr(m.as_mut_ptr());
             // The A² GEMMs, split further by output channels only when there
             // are more threads than GEMMs (each split packs V[ξ] again):
             // M[ξ][Co][tile].
-            let chunks = rayon::current_num_threads().div_ceil(p).clamp(1, co);
+            let chunks = rayon::current_num_threads()
+                .div_ceil(p)
+                .clamp(1, co.div_ceil(ROW_BLOCK));
             (0..p * chunks).into_par_iter().for_each(|i| {
                 let (xi, ch) = (i / chunks, i % chunks);
-                let (o0, o1) = (co * ch / chunks, co * (ch + 1) / chunks);
+                let (o0, o1) = row_part(ch, chunks, co);
                 // SAFETY: U[ξ], V[ξ] and rows o0..o1 of M[ξ] lie within their
                 // buffers; tasks write disjoint rows.
                 unsafe {
@@ -796,6 +783,101 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
                 }
             });
         });
+    });
+}
+
+/// The levels' places among the GEMMs' columns, each level's tiles after
+/// the previous level's: the places, the tile count and how many columns
+/// the transforms write (a level's transforms run `tv` tiles per row: its
+/// last row writes up to `tv − tw` columns past its tiles, over the next
+/// level's first ones, written after it by the same task, or into the
+/// padding).
+fn place<T: Transform<M, A>, const M: usize, const A: usize>(
+    levels: &[Level],
+    avx2: bool,
+) -> (Vec<Placed>, usize, usize) {
+    let (mut t, mut written) = (0, 0);
+    let placed = levels
+        .iter()
+        .map(|&level| {
+            let (th, tw) = (level.h.div_ceil(M), level.w.div_ceil(M));
+            // Rows of at least one vector are padded to whole vectors; shorter
+            // ones (pyramid levels of 4x5 and 8x10) ran faster unpadded in the
+            // portable transforms, and padded in F(4×4)'s AVX ones.
+            let tv = if tw >= LANES || (T::TILE == Tile::F4 && avx2) {
+                tw.next_multiple_of(LANES)
+            } else {
+                tw
+            };
+            let (h, w) = (level.h, level.w);
+            let pl = Placed {
+                x: level.x,
+                out: level.out,
+                g: Grid { h, w, th, tv },
+                tw,
+                col: t,
+            };
+            if th > 0 {
+                written = written.max(t + th * tw + tv - tw);
+            }
+            t += th * tw;
+            pl
+        })
+        .collect();
+    (placed, t, written)
+}
+
+/// `V[ξ][c][tile]` (rows of `ts`) for every placed level of `x`, one input
+/// channel per task; columns `written..tn` are zeros.
+///
+/// # Safety
+/// `v` must hold `A² · ci` rows of `ts ≥ max(written, tn)`, and every level
+/// lie within `x`; with `avx2`, the CPU must have AVX2.
+unsafe fn transform_inputs<T: Transform<M, A>, const M: usize, const A: usize>(
+    avx2: bool,
+    x: &[f32],
+    ci: usize,
+    placed: &[Placed],
+    (ts, tn, written): (usize, usize, usize),
+    vp: SendPtr,
+) {
+    let p = A * A;
+    (0..ci).into_par_iter().for_each(|c| {
+        for pl in placed {
+            let (h, w) = (pl.g.h, pl.g.w);
+            let plane = &x[pl.x + c * h * w..][..h * w];
+            // SAFETY: rows (ξ, c) of V from the level's tile row `ty`, `tv`
+            // tiles: within the row and its padding; the tasks own their
+            // channel, and `input_plane` uses one such slice at a time.
+            let vrow = |xi: usize, ty: usize| unsafe {
+                std::slice::from_raw_parts_mut(
+                    vp.get().add((xi * ci + c) * ts + pl.col + ty * pl.tw),
+                    pl.g.tv,
+                )
+            };
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the CPU has AVX2.
+                unsafe { input_plane_avx2::<T, M, A>(plane, &pl.g, vrow) };
+                continue;
+            }
+            input_plane::<T, M, A>(plane, &pl.g, vrow)
+        }
+        // Columns the GEMMs read past the last tile row's blocks: zeros
+        // (their products land in columns of M nobody reads).
+        if tn > written {
+            for xi in 0..p {
+                // SAFETY: columns written..tn of row (ξ, c) of V, owned by
+                // this task.
+                unsafe {
+                    std::slice::from_raw_parts_mut(
+                        vp.get().add((xi * ci + c) * ts + written),
+                        tn - written,
+                    )
+                }
+                .fill(0.0);
+            }
+        }
     });
 }
 
