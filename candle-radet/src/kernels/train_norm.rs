@@ -170,19 +170,7 @@ impl candle_core::CustomOp2 for AddRelu {
         dy: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         // The output is positive exactly where the sum is (a NaN is not).
-        let g = with_f32(res, "output", |y| {
-            with_f32(dy, "gradient", |dy| -> Vec<f32> {
-                y.par_chunks(1 << 14)
-                    .zip(dy.par_chunks(1 << 14))
-                    .flat_map_iter(|(y, d)| {
-                        y.iter()
-                            .zip(d)
-                            .map(|(&v, &g)| if v > 0.0 { g } else { 0.0 })
-                    })
-                    .collect()
-            })
-        })??;
-        let g = Tensor::from_vec(g, res.shape(), res.device())?;
+        let g = pass_where_positive(res, dy)?;
         Ok((Some(g.clone()), Some(g)))
     }
 }
@@ -608,20 +596,25 @@ impl CustomOp1 for Relu {
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, dy: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        let g = with_f32(x, "input", |x| {
-            with_f32(dy, "gradient", |dy| -> Vec<f32> {
-                x.par_chunks(1 << 14)
-                    .zip(dy.par_chunks(1 << 14))
-                    .flat_map_iter(|(x, d)| {
-                        x.iter()
-                            .zip(d)
-                            .map(|(&v, &g)| if v > 0.0 { g } else { 0.0 })
-                    })
-                    .collect()
-            })
-        })??;
-        Ok(Some(Tensor::from_vec(g, x.shape(), x.device())?))
+        Ok(Some(pass_where_positive(x, dy)?))
     }
+}
+
+/// The gradient `dy` where `v` is positive, zero elsewhere (at 0 and NaN).
+fn pass_where_positive(v: &Tensor, dy: &Tensor) -> candle_core::Result<Tensor> {
+    let g = with_f32(v, "input", |v| {
+        with_f32(dy, "gradient", |dy| -> Vec<f32> {
+            v.par_chunks(1 << 14)
+                .zip(dy.par_chunks(1 << 14))
+                .flat_map_iter(|(v, d)| {
+                    v.iter()
+                        .zip(d)
+                        .map(|(&v, &g)| if v > 0.0 { g } else { 0.0 })
+                })
+                .collect()
+        })
+    })??;
+    Tensor::from_vec(g, v.shape(), v.device())
 }
 
 #[cfg(test)]

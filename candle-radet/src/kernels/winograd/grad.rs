@@ -18,8 +18,10 @@ use rayon::prelude::*;
 
 use super::super::ptr::SendPtr;
 use super::super::scratch::{with_scratch, Scratch, SMALL};
-use super::super::sgemm::{row_part, sgemm_strided, ROW_BLOCK};
-use super::{lanes, place, transform_inputs, Grid, Level, Tile, Transform, F2, F4, LANES};
+use super::super::sgemm::sgemm_strided;
+use super::{
+    lanes, par_gemms, place, transform_inputs, Grid, Level, Tile, Transform, F2, F4, LANES,
+};
 
 /// `dW` `[Co, Ci, 3, 3]` of the 3x3 stride-1 padding-1 convolution of the
 /// `n` images `x` (`[n, Ci, h, w]`) whose output gradient is `dy`
@@ -98,13 +100,8 @@ fn grad<T: Transform<M, A>, const M: usize, const A: usize>(
             });
             // M[ξ] = D[ξ] · V[ξ]ᵀ, `[Co × Ci]`, split by output channels
             // only when there are more threads than GEMMs.
-            let chunks = rayon::current_num_threads()
-                .div_ceil(p)
-                .clamp(1, co.div_ceil(ROW_BLOCK));
             let mp = SendPtr(prods.spare_capacity_mut().as_mut_ptr() as *mut f32);
-            (0..p * chunks).into_par_iter().for_each(|i| {
-                let (xi, ch) = (i / chunks, i % chunks);
-                let (o0, o1) = row_part(ch, chunks, co);
+            par_gemms(p, co, |xi, o0, o1| {
                 // SAFETY: rows o0..o1 of D[ξ] and all of V[ξ] (read
                 // transposed, strides (1, ts)) hold `t` columns; tasks write
                 // disjoint rows of M.

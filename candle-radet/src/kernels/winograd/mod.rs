@@ -730,12 +730,7 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
             // The A² GEMMs, split further by output channels only when there
             // are more threads than GEMMs (each split packs V[ξ] again):
             // M[ξ][Co][tile].
-            let chunks = rayon::current_num_threads()
-                .div_ceil(p)
-                .clamp(1, co.div_ceil(ROW_BLOCK));
-            (0..p * chunks).into_par_iter().for_each(|i| {
-                let (xi, ch) = (i / chunks, i % chunks);
-                let (o0, o1) = row_part(ch, chunks, co);
+            par_gemms(p, co, |xi, o0, o1| {
                 // SAFETY: U[ξ], V[ξ] and rows o0..o1 of M[ξ] lie within their
                 // buffers; tasks write disjoint rows.
                 unsafe {
@@ -878,6 +873,20 @@ unsafe fn transform_inputs<T: Transform<M, A>, const M: usize, const A: usize>(
                 .fill(0.0);
             }
         }
+    });
+}
+
+/// `f(ξ, o0, o1)` for the `p` GEMMs of rows `0..co` each, in parallel,
+/// split further by rows (at multiples of 16, [`row_part`], which keeps
+/// their bits) only when there are more threads than GEMMs.
+fn par_gemms(p: usize, co: usize, f: impl Fn(usize, usize, usize) + Sync) {
+    let chunks = rayon::current_num_threads()
+        .div_ceil(p)
+        .clamp(1, co.div_ceil(ROW_BLOCK));
+    (0..p * chunks).into_par_iter().for_each(|i| {
+        let (xi, ch) = (i / chunks, i % chunks);
+        let (o0, o1) = row_part(ch, chunks, co);
+        f(xi, o0, o1)
     });
 }
 
