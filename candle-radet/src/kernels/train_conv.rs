@@ -261,6 +261,10 @@ fn winograd_grad_tile(g: &Geom) -> Option<super::winograd::Tile> {
 
 /// `y = conv3x3(x, oihw)` (stride 1, padding 1) for `[N, Ci, H, W]` `x`
 /// as Winograd (the weights transformed for this call), `[N, Co, H, W]`.
+/// The images run as the levels of one convolution: their tiles are the
+/// columns of one set of GEMMs (and pick the tile size together), which
+/// made the step 1.07x faster than a set per image (median of six pairs;
+/// the small maps' GEMMs were a few dozen tiles wide).
 fn winograd(
     x: &[f32],
     oihw: &[f32],
@@ -268,19 +272,26 @@ fn winograd(
 ) -> Vec<f32> {
     let opts = super::KernelOptions::default();
     let tr = super::winograd::Transformed::with_options(oihw, (co, ci), &opts);
-    let level = [super::winograd::Level { x: 0, out: 0, h, w }];
+    let (per_in, per_out) = (ci * h * w, co * h * w);
+    let levels: Vec<super::winograd::Level> = (0..n)
+        .map(|i| super::winograd::Level {
+            x: i * per_in,
+            out: i * per_out,
+            h,
+            w,
+        })
+        .collect();
     let epi = |_| super::epilogue::Epilogue {
         bias: None,
         residual: None,
         relu: false,
         n: h * w,
     };
-    let (per_in, per_out) = (ci * h * w, co * h * w);
-    // SAFETY: `conv_batch` writes each image's `per_out` outputs; the
-    // inputs are `n` images of `per_in`.
+    // SAFETY: `conv_batch` writes every level's (image's) outputs, which
+    // tile the `n · per_out` elements; the inputs are `n` images of `per_in`.
     unsafe {
         super::ptr::uninit_output(n * per_out, |dst| {
-            super::winograd::conv_batch(&tr, (x, per_in), &level, (dst.get(), per_out), n, epi)
+            super::winograd::conv_batch(&tr, (x, n * per_in), &levels, (dst.get(), 0), 1, epi)
         })
     }
 }
