@@ -263,8 +263,9 @@ fn winograd_grad_tile(g: &Geom) -> Option<super::winograd::Tile> {
 /// as Winograd (the weights transformed for this call), `[N, Co, H, W]`.
 /// The images run as the levels of one convolution: their tiles are the
 /// columns of one set of GEMMs (and pick the tile size together), which
-/// made the step 1.07x faster than a set per image (median of six pairs;
-/// the small maps' GEMMs were a few dozen tiles wide).
+/// made the step 1.08x faster than a set per image (median of 19 pairs,
+/// 0.76–1.34 on a noisy machine; the small maps' GEMMs were a few dozen
+/// tiles wide).
 fn winograd(
     x: &[f32],
     oihw: &[f32],
