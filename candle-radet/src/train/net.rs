@@ -746,15 +746,12 @@ fn pool_forward<T: PartialOrd + Copy + Send + Sync + Default>(
             .zip(at.par_chunks_mut(oh * ow))
             .zip(x.par_chunks(h * w))
             .for_each(|((out, at), plane)| {
-                #[cfg(target_arch = "x86_64")]
-                if avx2 {
+                match avx2 {
                     // SAFETY: the CPU has AVX2.
-                    unsafe { pool_argmax_avx2(plane, h, w, at) };
-                } else {
-                    pool_argmax(plane, h, w, at);
+                    #[cfg(target_arch = "x86_64")]
+                    true => unsafe { pool_argmax_avx2(plane, h, w, at) },
+                    _ => pool_argmax(plane, h, w, at),
                 }
-                #[cfg(not(target_arch = "x86_64"))]
-                pool_argmax(plane, h, w, at);
                 for (o, &i) in out.iter_mut().zip(at.iter()) {
                     *o = plane[i as usize];
                 }

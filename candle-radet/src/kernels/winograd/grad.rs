@@ -26,7 +26,7 @@ use super::{
 /// `dW` `[Co, Ci, 3, 3]` of the 3x3 stride-1 padding-1 convolution of the
 /// `n` images `x` (`[n, Ci, h, w]`) whose output gradient is `dy`
 /// (`[n, Co, h, w]`), on `tile`; `avx2`: the transforms compiled for AVX2
-/// (the CPU must have it).
+/// where the CPU has it.
 pub(crate) fn grad_weight(
     x: &[f32],
     dy: &[f32],
