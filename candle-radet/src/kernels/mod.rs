@@ -27,10 +27,13 @@
 //!   per-image dispatch), `conv` (the custom ops), `sum`
 //!   ([`PackedConvSum`]), `plan` (how a model's layers are scheduled);
 //! - `norm`, `pool`, `resize`: the other layers' kernels;
-//! - `train_conv`: the training network's convolution and its backward
-//!   ([`conv2d_train`]).
-//! - `train_norm`: its BatchNorm / GroupNorm (+ ReLU) and their backward
-//!   ([`norm_act`]).
+//! - the training network's kernels: `train_conv` (its convolution and
+//!   backward, [`conv2d_train`], with a bias [`conv2d_bias_train`]),
+//!   `train_norm` (BatchNorm / GroupNorm (+ ReLU) and their backward,
+//!   [`norm_act`]), `train_pool` (the stem's max pool,
+//!   [`max_pool_3x3_s2`]), `train_fused` (a conv with the norm, ReLU and
+//!   pool after it as one op, [`conv_norm_act`]), `train_upsample` (the
+//!   FPN's top-down sum, [`add_upsampled`]).
 
 pub(crate) mod cpu;
 mod levels;
@@ -58,7 +61,10 @@ mod norm;
 mod pool;
 mod resize;
 mod train_conv;
+mod train_fused;
 mod train_norm;
+mod train_pool;
+mod train_upsample;
 
 /// Runs `f` on a thread of rayon's global pool (directly if already on one).
 ///
@@ -90,8 +96,11 @@ pub use packed::PackedConv;
 pub use pool::{max_pool2d, max_pool2d_candle};
 pub use resize::{upsample_nearest, upsample_nearest_candle};
 pub use sum::PackedConvSum;
-pub use train_conv::{add_bias, conv2d_train};
+pub use train_conv::{add_bias, conv2d_bias_train, conv2d_train};
+pub use train_fused::{conv_norm_act, ConvNorm};
 pub use train_norm::{add_relu_train, norm_act, relu_train, Norm, NormOutput};
+pub use train_pool::max_pool_3x3_s2;
+pub use train_upsample::add_upsampled;
 
 /// Whether this CPU can run the AMX kernel (whatever the options say).
 pub fn amx_supported() -> bool {

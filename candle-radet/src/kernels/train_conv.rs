@@ -30,21 +30,21 @@ use super::sgemm::{row_part, sgemm, sgemm_strided, ROW_BLOCK};
 
 /// The geometry of one square-kernel convolution over a batch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Geom {
-    n: usize,
-    c: usize,
-    h: usize,
-    w: usize,
-    o: usize,
+pub(super) struct Geom {
+    pub(super) n: usize,
+    pub(super) c: usize,
+    pub(super) h: usize,
+    pub(super) w: usize,
+    pub(super) o: usize,
     k: usize,
     stride: usize,
     pad: usize,
-    ho: usize,
-    wo: usize,
+    pub(super) ho: usize,
+    pub(super) wo: usize,
 }
 
 impl Geom {
-    fn new(
+    pub(super) fn new(
         (n, c, h, w): (usize, usize, usize, usize),
         o: usize,
         k: usize,
@@ -298,7 +298,7 @@ fn winograd(
 }
 
 /// `Y[n] = W · cols(X[n])`, `[N, O, Ho·Wo]`.
-fn forward(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
+pub(super) fn forward(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
     if winograd_geom(g) {
         return winograd(x, w, (g.n, g.c, g.o, g.h, g.w));
     }
@@ -337,7 +337,7 @@ fn forward(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
 }
 
 /// `dX[n] = col2im(Wᵀ · dY[n])`, `[N, C, H, W]`.
-fn grad_input(dy: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
+pub(super) fn grad_input(dy: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
     if winograd_geom(g) {
         // The conv of dY with the kernels transposed and flipped.
         let (o, c) = (g.o, g.c);
@@ -400,7 +400,7 @@ fn grad_input(dy: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
 /// splitting its columns (the input channels) changed the `gemm` crate's
 /// rounding, which made the bits depend on the thread count. The sum over
 /// pixels runs in bands of output rows ([`band_rows`]), in order.
-fn grad_weight(x: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
+pub(super) fn grad_weight(x: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
     if let Some(tile) = winograd_grad_tile(g) {
         let avx2 = super::winograd::avx2_allowed(&super::KernelOptions::default());
         return super::winograd::grad_weight(x, dy, (g.n, g.c, g.o, g.h, g.w), tile, avx2);
@@ -505,7 +505,19 @@ impl CustomOp2 for ConvTrain {
         _res: &Tensor,
         dy: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let dy = dy.contiguous()?;
+        self.grads(x, w, &dy.contiguous()?)
+    }
+}
+
+impl ConvTrain {
+    /// The input's and the weight's gradients (for those that track one)
+    /// from the contiguous output gradient `dy`.
+    fn grads(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        dy: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let dx = if x.track_op() {
             Some(dy.apply_op2_no_bwd(
                 w,
@@ -519,7 +531,7 @@ impl CustomOp2 for ConvTrain {
         };
         let dw = if w.track_op() {
             Some(x.apply_op2_no_bwd(
-                &dy,
+                dy,
                 &GradWeight {
                     fwd: self,
                     w: w.shape().clone(),
@@ -642,6 +654,117 @@ pub fn conv2d_train(
         .conv2d(w, 0, stride, 1, 1)
 }
 
+/// The bias gradient of a contiguous `[n, c, hw]` output gradient: a
+/// per-plane sum in f64, summed over images in order.
+fn bias_grad(g: &Tensor, (n, c, hw): (usize, usize, usize)) -> candle_core::Result<Tensor> {
+    let (st, l) = g.storage_and_layout();
+    let candle_core::Storage::Cpu(st) = &*st else {
+        candle_core::bail!("add_bias: the gradient must be on the CPU");
+    };
+    let d = f32s(st, l, "gradient")?;
+    let sums: Vec<f64> = d
+        .par_chunks(hw.max(1))
+        .map(|plane| plane.iter().map(|&v| v as f64).sum())
+        .collect();
+    let mut db = vec![0f64; c];
+    for (p, v) in sums.iter().enumerate().take(n * c) {
+        db[p % c] += v;
+    }
+    let db: Vec<f32> = db.into_iter().map(|v| v as f32).collect();
+    Tensor::from_vec(db, c, g.device())
+}
+
+/// `y += b` per channel of `[·, c, hw]` `y`.
+fn add_bias_in_place(y: &mut [f32], b: &[f32], c: usize, hw: usize) {
+    if hw > 0 {
+        y.par_chunks_mut(hw).enumerate().for_each(|(p, plane)| {
+            let v = b[p % c];
+            plane.iter_mut().for_each(|o| *o += v);
+        });
+    }
+}
+
+/// The conv with its bias as one op, `(x, w, b) → y`: the bias's own op
+/// would give candle's autograd one more output-sized tensor to zero and
+/// add a gradient into.
+struct ConvBiasTrain(ConvTrain);
+
+impl candle_core::CustomOp3 for ConvBiasTrain {
+    fn name(&self) -> &'static str {
+        "radet-train-conv2d-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let g = self.0.geom(l1.shape(), l2.shape())?;
+        let b = f32s(s3, l3, "bias")?;
+        if b.len() != g.o {
+            candle_core::bail!("conv2d_train: {} outputs but a bias of {}", g.o, b.len());
+        }
+        let mut y = forward(f32s(s1, l1, "input")?, f32s(s2, l2, "weight")?, &g);
+        add_bias_in_place(&mut y, b, g.o, g.l());
+        Ok((CpuStorage::F32(y), Shape::from((g.n, g.o, g.ho, g.wo))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        dy: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dy = dy.contiguous()?;
+        let (dx, dw) = self.0.grads(x, w, &dy)?;
+        let db = if b.track_op() {
+            let (n, c, h, wd) = dy.dims4()?;
+            Some(bias_grad(&dy, (n, c, h * wd))?.reshape(b.shape())?)
+        } else {
+            None
+        };
+        Ok((dx, dw, db))
+    }
+}
+
+/// [`conv2d_train`] plus a bias `b` `[O]`, as one op for f32 CPU tensors
+/// ([`add_bias`] after the conv otherwise).
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// let x = Tensor::new(&[[[[1f32, 2.], [3., 4.]]]], &Device::Cpu)?;
+/// let w = Tensor::new(&[[[[2f32]]]], &Device::Cpu)?;
+/// let b = Tensor::new(&[0.5f32], &Device::Cpu)?;
+/// let y = candle_radet::kernels::conv2d_bias_train(&x, &w, &b, 1, 0)?;
+/// assert_eq!(y.flatten_all()?.to_vec1::<f32>()?, [2.5, 4.5, 6.5, 8.5]);
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+pub fn conv2d_bias_train(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    stride: usize,
+    pad: usize,
+) -> candle_core::Result<Tensor> {
+    let fused = [x, w, b]
+        .iter()
+        .all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
+    if !fused {
+        return add_bias(&conv2d_train(x, w, stride, pad)?, b);
+    }
+    x.contiguous()?.apply_op3(
+        &w.contiguous()?,
+        &b.contiguous()?,
+        ConvBiasTrain(ConvTrain { stride, pad }),
+    )
+}
+
 /// `y + b` over the channels of `y` `[N, C, H, W]` (`b` `[C]`), in one
 /// pass each way for f32 on the CPU: the bias gradient is a per-plane sum
 /// in f64, summed over images in order (candle's broadcast backward is a
@@ -676,14 +799,7 @@ impl CustomOp2 for BiasAdd {
         let y = f32s(s1, l1, "input")?;
         let b = f32s(s2, l2, "bias")?;
         let mut out = y.to_vec();
-        if h * w > 0 {
-            out.par_chunks_mut(h * w)
-                .enumerate()
-                .for_each(|(p, plane)| {
-                    let v = b[p % c];
-                    plane.iter_mut().for_each(|o| *o += v);
-                });
-        }
+        add_bias_in_place(&mut out, b, c, h * w);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -696,24 +812,7 @@ impl CustomOp2 for BiasAdd {
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let (n, c, h, w) = dy.dims4()?;
         let g = dy.contiguous()?;
-        let db = {
-            let (st, l) = g.storage_and_layout();
-            let candle_core::Storage::Cpu(st) = &*st else {
-                candle_core::bail!("add_bias: the gradient must be on the CPU");
-            };
-            let d = f32s(st, l, "gradient")?;
-            let hw = (h * w).max(1);
-            let sums: Vec<f64> = d
-                .par_chunks(hw)
-                .map(|plane| plane.iter().map(|&v| v as f64).sum())
-                .collect();
-            let mut db = vec![0f64; c];
-            for (p, v) in sums.iter().enumerate().take(n * c) {
-                db[p % c] += v;
-            }
-            db.into_iter().map(|v| v as f32).collect::<Vec<f32>>()
-        };
-        let db = Tensor::from_vec(db, c, b.device())?.reshape(b.shape())?;
+        let db = bias_grad(&g, (n, c, h * w))?.reshape(b.shape())?;
         Ok((Some(g), Some(db)))
     }
 }
@@ -821,6 +920,36 @@ mod tests {
             let e: Vec<f32> = g2.get(v).unwrap().flatten_all()?.to_vec1()?;
             for (p, q) in a.iter().zip(&e) {
                 assert!((p - q).abs() <= 1e-5, "{p} vs {q}");
+            }
+        }
+        Ok(())
+    }
+
+    /// The conv with its bias in one op gives exactly what the conv then
+    /// the bias op give: output and the gradients of input, weight, bias.
+    #[test]
+    fn conv_with_bias_matches_conv_then_bias() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        for &(c, h, w, o, k, s, p) in &[
+            (8, 9, 7, 8, 3, 1, 1),
+            (5, 10, 9, 6, 3, 2, 1),
+            (4, 6, 6, 3, 1, 1, 0),
+        ] {
+            let x = Var::from_vec(rand(2 * c * h * w, 21), (2, c, h, w), &dev)?;
+            let wt = Var::from_vec(rand(o * c * k * k, 22), (o, c, k, k), &dev)?;
+            let b = Var::from_vec(rand(o, 23), o, &dev)?;
+            let fused = conv2d_bias_train(x.as_tensor(), wt.as_tensor(), b.as_tensor(), s, p)?;
+            let apart = add_bias(
+                &conv2d_train(x.as_tensor(), wt.as_tensor(), s, p)?,
+                b.as_tensor(),
+            )?;
+            let f = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+            assert_eq!(f(&fused)?, f(&apart)?);
+            let r = Tensor::from_vec(rand(fused.elem_count(), 24), fused.shape(), &dev)?;
+            let g1 = (&fused * &r)?.sum_all()?.backward()?;
+            let g2 = (&apart * &r)?.sum_all()?.backward()?;
+            for v in [x.as_tensor(), wt.as_tensor(), b.as_tensor()] {
+                assert_eq!(f(g1.get(v).unwrap())?, f(g2.get(v).unwrap())?);
             }
         }
         Ok(())

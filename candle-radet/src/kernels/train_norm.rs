@@ -64,24 +64,7 @@ pub fn norm_act(
     if gamma.dims1()? != c || beta.dims1()? != c {
         candle_core::bail!("norm_act: γ and β must have {c} elements");
     }
-    let kind = match norm {
-        Norm::Batch => Kind::Batch,
-        Norm::Frozen { mean, var } => {
-            if mean.len() != c || var.len() != c {
-                candle_core::bail!("norm_act: the frozen statistics must have {c} elements");
-            }
-            Kind::Frozen(
-                mean.iter().map(|&v| v as f64).collect(),
-                var.iter().map(|&v| v as f64).collect(),
-            )
-        }
-        Norm::Group(g) => {
-            if g == 0 || !c.is_multiple_of(g) {
-                candle_core::bail!("norm_act: {c} channels do not split into {g} groups");
-            }
-            Kind::Group(g)
-        }
-    };
+    let kind = Kind::new(norm, c)?;
     let fused = [x, gamma, beta]
         .iter()
         .all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
@@ -176,13 +159,35 @@ impl candle_core::CustomOp2 for AddRelu {
 }
 
 #[derive(Clone, Debug)]
-enum Kind {
+pub(super) enum Kind {
     Batch,
     Frozen(Vec<f64>, Vec<f64>),
     Group(usize),
 }
 
 impl Kind {
+    /// The kind of `norm` over `c` channels, checked.
+    pub(super) fn new(norm: Norm<'_>, c: usize) -> candle_core::Result<Self> {
+        Ok(match norm {
+            Norm::Batch => Kind::Batch,
+            Norm::Frozen { mean, var } => {
+                if mean.len() != c || var.len() != c {
+                    candle_core::bail!("norm_act: the frozen statistics must have {c} elements");
+                }
+                Kind::Frozen(
+                    mean.iter().map(|&v| v as f64).collect(),
+                    var.iter().map(|&v| v as f64).collect(),
+                )
+            }
+            Norm::Group(g) => {
+                if g == 0 || !c.is_multiple_of(g) {
+                    candle_core::bail!("norm_act: {c} channels do not split into {g} groups");
+                }
+                Kind::Group(g)
+            }
+        })
+    }
+
     /// Number of statistics of an `[n, c, ·, ·]` input.
     fn stats_len(&self, n: usize, c: usize) -> usize {
         match self {
@@ -261,18 +266,18 @@ fn composed(
     })
 }
 
-struct Stats {
-    mean: Vec<f64>,
-    var: Vec<f64>,
+pub(super) struct Stats {
+    pub(super) mean: Vec<f64>,
+    pub(super) var: Vec<f64>,
     inv: Vec<f64>,
 }
 
-struct NormAct {
-    kind: Kind,
-    eps: f64,
-    relu: bool,
+pub(super) struct NormAct {
+    pub(super) kind: Kind,
+    pub(super) eps: f64,
+    pub(super) relu: bool,
     /// Set by the forward, read by the caller and the backward.
-    stats: Arc<OnceLock<Stats>>,
+    pub(super) stats: Arc<OnceLock<Stats>>,
 }
 
 fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
@@ -280,7 +285,11 @@ fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&
 }
 
 /// Runs `f` on the contiguous f32 data of a CPU tensor.
-fn with_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> R) -> candle_core::Result<R> {
+pub(super) fn with_f32<R>(
+    t: &Tensor,
+    what: &str,
+    f: impl FnOnce(&[f32]) -> R,
+) -> candle_core::Result<R> {
     let t = t.contiguous()?;
     let (s, l) = t.storage_and_layout();
     let Storage::Cpu(s) = &*s else {
@@ -384,6 +393,30 @@ unsafe fn plane_avx2(p: usize, o: &mut [f32], f: &impl Fn(usize, &mut [f32])) {
 }
 
 impl NormAct {
+    /// The normalised (and rectified) `x` and its statistics.
+    pub(super) fn apply(
+        &self,
+        x: &[f32],
+        gamma: &[f32],
+        beta: &[f32],
+        (n, c, hw): (usize, usize, usize),
+    ) -> (Vec<f32>, Stats) {
+        let st = self.stats(x, (n, c, hw));
+        let mut y = vec![0f32; x.len()];
+        per_plane(&mut y, hw, |p, out| {
+            let (ni, ci) = (p / c, p % c);
+            let s = self.kind.stat(ni, ci, c);
+            let a = st.inv[s] * gamma[ci] as f64;
+            let b = beta[ci] as f64 - st.mean[s] * a;
+            let (a, b) = (a as f32, b as f32);
+            for (o, &v) in out.iter_mut().zip(&x[p * hw..(p + 1) * hw]) {
+                let t = v * a + b;
+                *o = if self.relu && t <= 0.0 { 0.0 } else { t };
+            }
+        });
+        (y, st)
+    }
+
     fn stats(&self, x: &[f32], (n, c, hw): (usize, usize, usize)) -> Stats {
         let (mean, var) = match &self.kind {
             Kind::Frozen(m, v) => (m.clone(), v.clone()),
@@ -434,19 +467,7 @@ impl CustomOp3 for NormAct {
         let x = slice(s1, l1, "input")?;
         let gamma = slice(s2, l2, "γ")?;
         let beta = slice(s3, l3, "β")?;
-        let st = self.stats(x, (n, c, hw));
-        let mut y = vec![0f32; x.len()];
-        per_plane(&mut y, hw, |p, out| {
-            let (ni, ci) = (p / c, p % c);
-            let s = self.kind.stat(ni, ci, c);
-            let a = st.inv[s] * gamma[ci] as f64;
-            let b = beta[ci] as f64 - st.mean[s] * a;
-            let (a, b) = (a as f32, b as f32);
-            for (o, &v) in out.iter_mut().zip(&x[p * hw..(p + 1) * hw]) {
-                let t = v * a + b;
-                *o = if self.relu && t <= 0.0 { 0.0 } else { t };
-            }
-        });
+        let (y, st) = self.apply(x, gamma, beta, (n, c, hw));
         // A repeated forward of the same op (not done by candle) keeps the first.
         let _ = self.stats.set(st);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
@@ -470,7 +491,7 @@ impl CustomOp3 for NormAct {
         let (dx, dg, db) = with_f32(x, "input", |x| {
             with_f32(res, "output", |y| {
                 with_f32(dy, "gradient", |dy| {
-                    self.backward(x, y, dy, &gam, st, (n, c, hw))
+                    self.backward(x, Some(y), dy, &gam, st, (n, c, hw))
                 })
             })
         })????;
@@ -483,17 +504,21 @@ impl CustomOp3 for NormAct {
 }
 
 impl NormAct {
+    /// `(dx, dγ, dβ)` from the output gradient `dy`; the ReLU's mask comes
+    /// from the output `y`, or, without it, `dy` is already masked.
     #[allow(clippy::type_complexity)]
-    fn backward(
+    pub(super) fn backward(
         &self,
         x: &[f32],
-        y: &[f32],
+        y: Option<&[f32]>,
         dy: &[f32],
         gamma: &[f32],
         st: &Stats,
         (n, c, hw): (usize, usize, usize),
     ) -> candle_core::Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
-        let relu = self.relu;
+        let relu = self.relu && y.is_some();
+        // Without a mask source the mask is off; `dy` stands in as its slice.
+        let y = y.unwrap_or(dy);
         let kind = &self.kind;
         // The gradient reaching the normalised value.
         let g = |y: f32, dy: f32| {

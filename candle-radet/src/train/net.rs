@@ -20,13 +20,12 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Shape, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarMap;
-use rayon::prelude::*;
 
 use crate::config::{Config, FORMAT_KEY, FORMAT_VERSION, METADATA_KEY};
 use crate::error::{Error, Result};
-use crate::kernels::{norm_act, Norm};
+use crate::kernels::{conv_norm_act, ConvNorm, Norm};
 use crate::visibility::Rng;
 use crate::weights::{self, expected_tensors, SrcDtype, TensorView};
 
@@ -338,9 +337,8 @@ impl TrainNet {
     pub fn backbone(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
         let bb = &self.cfg.backbone;
         let blocks = bb.stage_blocks()?;
-        let mut x = conv(x, &self.p("backbone.conv1.weight")?, None, 2, 3)?;
-        x = self.bn(&x, "backbone.bn1", train, true)?;
-        x = max_pool_3x3_s2(&x)?;
+        let w = self.p("backbone.conv1.weight")?;
+        let mut x = self.conv_bn(x, &w, "backbone.bn1", (2, 3), train, (true, true))?;
         let mut outs = Vec::with_capacity(4);
         for (i, &n) in blocks.iter().enumerate() {
             for b in 0..n {
@@ -354,38 +352,62 @@ impl TrainNet {
     }
 
     fn block(&self, x: &Tensor, pre: &str, stride: usize, train: bool) -> Result<Tensor> {
-        let w = |s: &str| self.p(&format!("{pre}.{s}.weight"));
-        let bn = |t: &Tensor, s: &str, relu: bool| self.bn(t, &format!("{pre}.{s}"), train, relu);
+        // conv `i` then bn `i`, at (stride, padding), with or without ReLU.
+        let layer = |x: &Tensor, i: usize, at: (usize, usize), relu: bool| {
+            let w = self.p(&format!("{pre}.conv{i}.weight"))?;
+            self.conv_bn(x, &w, &format!("{pre}.bn{i}"), at, train, (relu, false))
+        };
         let y = if self.cfg.backbone.bottleneck() {
-            let y = bn(&conv(x, &w("conv1")?, None, 1, 0)?, "bn1", true)?;
-            let y = bn(&conv(&y, &w("conv2")?, None, stride, 1)?, "bn2", true)?;
-            bn(&conv(&y, &w("conv3")?, None, 1, 0)?, "bn3", false)?
+            let y = layer(x, 1, (1, 0), true)?;
+            let y = layer(&y, 2, (stride, 1), true)?;
+            layer(&y, 3, (1, 0), false)?
         } else {
-            let y = bn(&conv(x, &w("conv1")?, None, stride, 1)?, "bn1", true)?;
-            bn(&conv(&y, &w("conv2")?, None, 1, 1)?, "bn2", false)?
+            let y = layer(x, 1, (stride, 1), true)?;
+            layer(&y, 2, (1, 1), false)?
         };
         let ds = format!("{pre}.downsample.0.weight");
         let short = if self.vars.contains_key(&ds) {
-            let s = conv(x, &self.p(&ds)?, None, stride, 0)?;
-            self.bn(&s, &format!("{pre}.downsample.1"), train, false)?
+            let bn = format!("{pre}.downsample.1");
+            self.conv_bn(x, &self.p(&ds)?, &bn, (stride, 0), train, (false, false))?
         } else {
             x.clone()
         };
         crate::kernels::add_relu_train(&y, &short).map_err(Into::into)
     }
 
-    /// BatchNorm `pre` (then ReLU if `relu`): batch statistics when training
-    /// a [`BnMode::Batch`] network (updating the running averages), the
+    /// `conv(x, w)` at `(stride, padding)`, then BatchNorm `pre` (then ReLU
+    /// and the stem's max pool as `(relu, pool)` say), as one op
+    /// ([`conv_norm_act`]): batch statistics when training a
+    /// [`BnMode::Batch`] network (updating the running averages), the
     /// running statistics otherwise.
-    fn bn(&self, x: &Tensor, pre: &str, train: bool, relu: bool) -> Result<Tensor> {
-        let (n, _, h, w) = x.dims4()?;
+    fn conv_bn(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        pre: &str,
+        (stride, pad): (usize, usize),
+        train: bool,
+        (relu, pool): (bool, bool),
+    ) -> Result<Tensor> {
         let gamma = self.p(&format!("{pre}.weight"))?;
         let beta = self.p(&format!("{pre}.bias"))?;
+        let spec = |norm| ConvNorm {
+            stride,
+            pad,
+            norm,
+            eps: BN_EPS,
+            relu,
+            pool,
+        };
         match (self.opts.bn, train) {
             (BnMode::Batch { momentum }, true) => {
-                let out = norm_act(x, &gamma, &beta, Norm::Batch, BN_EPS, relu)?;
-                // Running averages (PyTorch: unbiased batch variance).
-                let m = (n * h * w) as f64;
+                let out = conv_norm_act(x, w, &gamma, &beta, spec(Norm::Batch))?;
+                // Running averages (PyTorch: unbiased batch variance) over
+                // the conv's output, `n · ho · wo` values per channel.
+                let (n, _, h, wd) = x.dims4()?;
+                let k = w.dims4()?.2;
+                let side = |s: usize| (s + 2 * pad - k) / stride + 1;
+                let m = (n * side(h) * side(wd)) as f64;
                 let unbiased = if m > 1.0 { m / (m - 1.0) } else { 1.0 };
                 for (name, stat, k) in [
                     ("running_mean", &out.mean, 1.0),
@@ -416,7 +438,7 @@ impl TrainNet {
                     mean: &mean,
                     var: &var,
                 };
-                Ok(norm_act(x, &gamma, &beta, frozen, BN_EPS, relu)?.y)
+                Ok(conv_norm_act(x, w, &gamma, &beta, spec(frozen))?.y)
             }
         }
     }
@@ -436,9 +458,7 @@ impl TrainNet {
             )?);
         }
         for i in (1..n).rev() {
-            let (_, _, h, w) = lat[i - 1].dims4()?;
-            let up = upsample_nearest(&lat[i], h, w)?;
-            lat[i - 1] = (&lat[i - 1] + up)?;
+            lat[i - 1] = crate::kernels::add_upsampled(&lat[i - 1], &lat[i])?;
         }
         let fpn = |x: &Tensor, i: usize, stride: usize| -> Result<Tensor> {
             let pre = format!("neck.fpn_convs.{i}.conv");
@@ -486,14 +506,20 @@ impl TrainNet {
                 let mut y = x.clone();
                 for i in 0..h.stacked_convs {
                     let pre = format!("bbox_head.{name}.{i}");
-                    y = conv(&y, &self.p(&format!("{pre}.conv.weight"))?, None, 1, 1)?;
-                    y = norm_act(
+                    let spec = ConvNorm {
+                        stride: 1,
+                        pad: 1,
+                        norm: Norm::Group(h.gn_groups),
+                        eps: GN_EPS,
+                        relu: true,
+                        pool: false,
+                    };
+                    y = conv_norm_act(
                         &y,
+                        &self.p(&format!("{pre}.conv.weight"))?,
                         &self.p(&format!("{pre}.gn.weight"))?,
                         &self.p(&format!("{pre}.gn.bias"))?,
-                        Norm::Group(h.gn_groups),
-                        GN_EPS,
-                        true,
+                        spec,
                     )?
                     .y;
                 }
@@ -617,225 +643,15 @@ pub fn conv(
     stride: usize,
     pad: usize,
 ) -> candle_core::Result<Tensor> {
-    let y = crate::kernels::conv2d_train(x, w, stride, pad)?;
     match bias {
-        Some(b) => crate::kernels::add_bias(&y, b),
-        None => Ok(y),
+        Some(b) => crate::kernels::conv2d_bias_train(x, w, b, stride, pad),
+        None => crate::kernels::conv2d_train(x, w, stride, pad),
     }
 }
 
 /// ReLU with PyTorch's gradient: zero where the input is not positive
 /// (candle's own `relu` passes the gradient at exactly 0).
 pub use crate::kernels::relu_train as relu;
-
-/// PyTorch 'nearest' upsampling (`src = ⌊dst · in / out⌋`) as two
-/// `index_select`s, whose backward candle has.
-pub fn upsample_nearest(x: &Tensor, h: usize, w: usize) -> candle_core::Result<Tensor> {
-    let (_, _, ih, iw) = x.dims4()?;
-    if (ih, iw) == (h, w) {
-        return Ok(x.clone());
-    }
-    let idx = |out: usize, inp: usize| {
-        let v: Vec<u32> = (0..out)
-            .map(|d| ((d * inp) / out).min(inp - 1) as u32)
-            .collect();
-        Tensor::from_vec(v, out, x.device())
-    };
-    x.index_select(&idx(h, ih)?, 2)?
-        .index_select(&idx(w, iw)?, 3)
-}
-
-/// Max-pool 3x3, stride 2, padding 1 (the ResNet stem), with a backward
-/// that routes each output's gradient to its first maximum (PyTorch's).
-pub fn max_pool_3x3_s2(x: &Tensor) -> candle_core::Result<Tensor> {
-    x.contiguous()?.apply_op1(MaxPool3x3S2::default())
-}
-
-/// The op, holding where each output's maximum was (per plane) from its
-/// forward for its backward.
-#[derive(Default)]
-struct MaxPool3x3S2 {
-    argmax: std::sync::OnceLock<Vec<u32>>,
-}
-
-fn pool_dims(h: usize, w: usize) -> (usize, usize) {
-    ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1)
-}
-
-/// For every output of one `h × w` plane, the index in the plane of its
-/// maximum (the first; a NaN wins, as in PyTorch), into `out`.
-#[inline(always)]
-fn pool_argmax<T: PartialOrd + Copy>(x: &[T], h: usize, w: usize, out: &mut [u32]) {
-    let (oh, ow) = pool_dims(h, w);
-    debug_assert_eq!(out.len(), oh * ow);
-    // The window of output o covers inputs 2o-1 ..= 2o+1, clipped.
-    let span = |o: usize, n: usize| ((2 * o).saturating_sub(1), (2 * o + 1).min(n - 1));
-    let mut out = out.iter_mut();
-    for oy in 0..oh {
-        let (y0, y1) = span(oy, h);
-        for ox in 0..ow {
-            let (x0, x1) = span(ox, w);
-            let o = out.next().expect("sized output");
-            if (y1 - y0, x1 - x0) == (2, 2) {
-                // A whole window, unrolled: 0.8x the loop's time below.
-                let b = y0 * w + x0;
-                let at = [b, b + 1, b + 2, b + w, b + w + 1, b + w + 2];
-                let at = [
-                    at[0],
-                    at[1],
-                    at[2],
-                    at[3],
-                    at[4],
-                    at[5],
-                    b + 2 * w,
-                    b + 2 * w + 1,
-                    b + 2 * w + 2,
-                ];
-                let v: [T; 9] = std::array::from_fn(|k| x[at[k]]);
-                let (mut bi, mut top) = (0, v[0]);
-                for (k, &v) in v.iter().enumerate().skip(1) {
-                    #[allow(clippy::eq_op)]
-                    let take = (v > top) | (v != v);
-                    bi = if take { k } else { bi };
-                    top = if take { v } else { top };
-                }
-                *o = at[bi] as u32;
-                continue;
-            }
-            // A window clipped by the border.
-            let mut best = y0 * w + x0;
-            let mut top = x[best];
-            for y in y0..=y1 {
-                let row = &x[y * w + x0..=y * w + x1];
-                for (k, &v) in row.iter().enumerate() {
-                    #[allow(clippy::eq_op)]
-                    let take = (v > top) | (v != v);
-                    best = [best, y * w + x0 + k][take as usize];
-                    top = [top, v][take as usize];
-                }
-            }
-            *o = best as u32;
-        }
-    }
-}
-
-/// [`pool_argmax`] compiled for AVX2.
-///
-/// # Safety
-/// The CPU must have AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn pool_argmax_avx2<T: PartialOrd + Copy>(x: &[T], h: usize, w: usize, out: &mut [u32]) {
-    pool_argmax(x, h, w, out)
-}
-
-/// The pooled planes of `x` (`planes × h × w`) and where each maximum was
-/// in its plane, in parallel over planes.
-fn pool_forward<T: PartialOrd + Copy + Send + Sync + Default>(
-    x: &[T],
-    h: usize,
-    w: usize,
-) -> (Vec<T>, Vec<u32>) {
-    let (oh, ow) = pool_dims(h, w);
-    let planes = x.len() / (h * w).max(1);
-    let mut y = vec![T::default(); planes * oh * ow];
-    let mut at = vec![0u32; planes * oh * ow];
-    if oh * ow > 0 {
-        let avx2 = crate::kernels::cpu::has_avx2();
-        y.par_chunks_mut(oh * ow)
-            .zip(at.par_chunks_mut(oh * ow))
-            .zip(x.par_chunks(h * w))
-            .for_each(|((out, at), plane)| {
-                match avx2 {
-                    // SAFETY: the CPU has AVX2.
-                    #[cfg(target_arch = "x86_64")]
-                    true => unsafe { pool_argmax_avx2(plane, h, w, at) },
-                    _ => pool_argmax(plane, h, w, at),
-                }
-                for (o, &i) in out.iter_mut().zip(at.iter()) {
-                    *o = plane[i as usize];
-                }
-            });
-    }
-    (y, at)
-}
-
-/// Each output's gradient routed to its maximum (`at`, from the forward),
-/// in parallel over planes.
-fn pool_backward<G>(at: &[u32], g: &[G], (h, w): (usize, usize)) -> Vec<G>
-where
-    G: Copy + Default + Send + Sync + std::ops::AddAssign,
-{
-    let (oh, ow) = pool_dims(h, w);
-    let mut gi = vec![G::default(); g.len() / (oh * ow).max(1) * h * w];
-    if oh * ow > 0 {
-        gi.par_chunks_mut(h * w)
-            .zip(at.par_chunks(oh * ow).zip(g.par_chunks(oh * ow)))
-            .for_each(|(out, (at, go))| {
-                for (&i, &v) in at.iter().zip(go) {
-                    out[i as usize] += v;
-                }
-            });
-    }
-    gi
-}
-
-impl CustomOp1 for MaxPool3x3S2 {
-    fn name(&self) -> &'static str {
-        "radet-train-maxpool-3x3-s2"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (n, c, h, w) = l.shape().dims4()?;
-        let (oh, ow) = pool_dims(h, w);
-        let shape = Shape::from((n, c, oh, ow));
-        let (y, at) = match s {
-            CpuStorage::F32(v) => {
-                let (y, at) = pool_forward(contiguous(v, l)?, h, w);
-                (CpuStorage::F32(y), at)
-            }
-            CpuStorage::F64(v) => {
-                let (y, at) = pool_forward(contiguous(v, l)?, h, w);
-                (CpuStorage::F64(y), at)
-            }
-            _ => candle_core::bail!("max_pool_3x3_s2: f32 or f64 input"),
-        };
-        // A repeated forward of the same op (not done by candle) keeps the first.
-        let _ = self.argmax.set(at);
-        Ok((y, shape))
-    }
-
-    fn bwd(
-        &self,
-        arg: &Tensor,
-        _res: &Tensor,
-        grad_res: &Tensor,
-    ) -> candle_core::Result<Option<Tensor>> {
-        let (_, _, h, w) = arg.dims4()?;
-        let at = self.argmax.get().ok_or_else(|| {
-            candle_core::Error::Msg("max_pool_3x3_s2: backward before forward".into())
-        })?;
-        let gi = match arg.dtype() {
-            DType::F32 => {
-                let g: Vec<f32> = grad_res.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-                Tensor::from_vec(pool_backward(at, &g, (h, w)), arg.shape(), arg.device())?
-            }
-            _ => {
-                let g: Vec<f64> = grad_res.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
-                Tensor::from_vec(pool_backward(at, &g, (h, w)), arg.shape(), arg.device())?
-                    .to_dtype(arg.dtype())?
-            }
-        };
-        Ok(Some(gi))
-    }
-}
-
-fn contiguous<'a, T: Copy>(v: &'a [T], l: &Layout) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("max_pool_3x3_s2: non-contiguous input"),
-    }
-}
 
 #[cfg(test)]
 mod tests {
@@ -884,53 +700,11 @@ mod tests {
         Ok(())
     }
 
-    /// The window's first maximum, and of several NaNs the last, as
-    /// PyTorch's loop picks them (`val > max || isnan(val)` in scan order),
-    /// on small integers (many ties) with NaNs, odd and even sizes, 1xN.
-    #[test]
-    fn pool_argmax_picks_as_pytorch() {
-        for (h, w) in [(5, 8), (7, 7), (1, 6), (6, 1), (2, 2), (9, 4)] {
-            let x: Vec<f32> = (0..h * w)
-                .map(|i| match (i * 7919) % 23 {
-                    0 | 1 => f32::NAN,
-                    r => (r % 4) as f32,
-                })
-                .collect();
-            let (oh, ow) = pool_dims(h, w);
-            let mut want = Vec::new();
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    let (mut best, mut top) = (None::<usize>, f32::NEG_INFINITY);
-                    for y in (2 * oy).saturating_sub(1)..=(2 * oy + 1).min(h - 1) {
-                        for xx in (2 * ox).saturating_sub(1)..=(2 * ox + 1).min(w - 1) {
-                            let v = x[y * w + xx];
-                            if best.is_none() || v > top || v.is_nan() {
-                                (best, top) = (Some(y * w + xx), v);
-                            }
-                        }
-                    }
-                    want.push(best.unwrap() as u32);
-                }
-            }
-            let mut got = vec![0u32; oh * ow];
-            pool_argmax(&x, h, w, &mut got);
-            assert_eq!(got, want, "{h}x{w}");
-            // The AVX2 build and the forward's recorded maxima agree.
-            let (y, at) = pool_forward(&x, h, w);
-            assert_eq!(at, want, "{h}x{w}");
-            let picked: Vec<f32> = want.iter().map(|&i| x[i as usize]).collect();
-            assert_eq!(
-                y.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-                picked.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
-            );
-        }
-    }
-
     #[test]
     fn maxpool_and_upsample_gradients() -> candle_core::Result<()> {
         let dev = Device::Cpu;
         let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (1, 2, 5, 8), &dev)?)?;
-        let y = max_pool_3x3_s2(x.as_tensor())?;
+        let y = crate::kernels::max_pool_3x3_s2(x.as_tensor())?;
         assert_eq!(y.dims(), [1, 2, 3, 4]);
         // Forward equals the max over the padded windows.
         let xv: Vec<f64> = x.as_tensor().flatten_all()?.to_vec1()?;
@@ -960,7 +734,8 @@ mod tests {
         assert_eq!(gx.iter().sum::<f64>(), 24.0);
         // Nearest 3 → 7 (non-integer factor): each input's gradient counts its copies.
         let z = Var::from_tensor(&Tensor::randn(0f64, 1.0, (1, 1, 3, 2), &dev)?)?;
-        let u = upsample_nearest(z.as_tensor(), 7, 5)?;
+        let zero = Tensor::zeros((1, 1, 7, 5), DType::F64, &dev)?;
+        let u = crate::kernels::add_upsampled(&zero, z.as_tensor())?;
         let g = u.sum_all()?.backward()?;
         let gz: Vec<f64> = g.get(z.as_tensor()).unwrap().flatten_all()?.to_vec1()?;
         // rows 0..7 → ⌊d·3/7⌋ = 0,0,0,1,1,2,2; cols 0..5 → ⌊d·2/5⌋ = 0,0,0,1,1.
