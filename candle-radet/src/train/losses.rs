@@ -110,6 +110,10 @@ pub fn focal_elementwise(x: &Tensor, t: &Tensor, gamma: f64, alpha: f64) -> Resu
 /// Classification loss: `Σ_cells weight · Σ_classes focal / avg_factor`.
 ///
 /// `logits` `[M, C]`, `labels` (C = background) and `weights` of the M cells.
+/// On the CPU (f32 or f64) one op computes the loss and its gradient in f64
+/// ([`focal_terms`]): as elementwise candle ops it was some 30 passes over
+/// the `M × C` logits each way; elsewhere it composes
+/// [`focal_elementwise`].
 pub fn focal_loss(
     logits: &Tensor,
     labels: &[usize],
@@ -128,6 +132,16 @@ pub fn focal_loss(
     }
     let dev = logits.device();
     let dt = logits.dtype();
+    if dev.is_cpu() && matches!(dt, DType::F32 | DType::F64) {
+        let op = FocalLoss {
+            labels: labels.to_vec(),
+            weights: weights.to_vec(),
+            avg_factor,
+            gamma,
+            alpha,
+        };
+        return logits.contiguous()?.apply_op1(op);
+    }
     let mut onehot = vec![0f32; m * c];
     for (i, &l) in labels.iter().enumerate() {
         if l < c {
@@ -138,6 +152,137 @@ pub fn focal_loss(
     let w = Tensor::from_slice(weights, (m, 1), dev)?.to_dtype(dt)?;
     let l = focal_elementwise(logits, &t, gamma, alpha)?.broadcast_mul(&w)?;
     l.sum_all()? / avg_factor
+}
+
+/// The focal loss of one logit `x` against target `t` (0 or 1) and its
+/// derivative, in f64: `bce · aw · pt^γ` with `aw = α t + (1−α)(1−t)`,
+/// `pt = (1−p) t + p (1−t)` (the focal weight not detached, as mmcv's
+/// `py_sigmoid_focal_loss`), so `d/dx = aw · ((p − t) pt^γ + bce · γ
+/// pt^(γ−1) · (1 − 2t) p (1 − p))`.
+///
+/// ```
+/// let (l, d) = candle_radet::train::losses::focal_terms(0.0, 1.0, 2.0, 0.25);
+/// // p = 1/2: 0.25 · (1/2)² · ln 2, and its slope.
+/// assert!((l - 0.25 * 0.25 * 2f64.ln()).abs() < 1e-15);
+/// assert!(d < 0.0);
+/// ```
+pub fn focal_terms(x: f64, t: f64, gamma: f64, alpha: f64) -> (f64, f64) {
+    let p = 1.0 / (1.0 + (-x).exp());
+    let bce = x.max(0.0) - x * t + (-x.abs()).exp().ln_1p();
+    let pt = (1.0 - p) * t + p * (1.0 - t);
+    let aw = alpha * t + (1.0 - alpha) * (1.0 - t);
+    let (pw, dpw) = if gamma == 2.0 {
+        (pt * pt, 2.0 * pt)
+    } else {
+        (pt.powf(gamma), gamma * pt.powf(gamma - 1.0))
+    };
+    let dpt = (1.0 - 2.0 * t) * p * (1.0 - p);
+    (bce * aw * pw, aw * ((p - t) * pw + bce * dpw * dpt))
+}
+
+/// [`focal_loss`] as one op over `[M, C]` logits.
+struct FocalLoss {
+    labels: Vec<usize>,
+    weights: Vec<f32>,
+    avg_factor: f64,
+    gamma: f64,
+    alpha: f64,
+}
+
+/// Rows per block of the loss's sum: blocks are summed in order, so the
+/// value does not depend on the thread count.
+const FOCAL_ROWS: usize = 256;
+
+impl FocalLoss {
+    /// The loss over rows `r` of `x` (`c` classes) and, if `grad` is given,
+    /// `scale · d(loss)/dx` into it.
+    fn rows(
+        &self,
+        x: &[f64],
+        c: usize,
+        r0: usize,
+        mut grad: Option<&mut [f64]>,
+        scale: f64,
+    ) -> f64 {
+        let mut sum = 0f64;
+        for (j, row) in x.chunks_exact(c).enumerate() {
+            let i = r0 + j;
+            let w = self.weights[i] as f64;
+            for (k, &v) in row.iter().enumerate() {
+                let t = if self.labels[i] == k { 1.0 } else { 0.0 };
+                let (l, d) = focal_terms(v, t, self.gamma, self.alpha);
+                sum += w * l;
+                if let Some(g) = grad.as_deref_mut() {
+                    g[j * c + k] = scale * w * d;
+                }
+            }
+        }
+        sum
+    }
+
+    fn value(&self, x: &[f64], c: usize) -> f64 {
+        use rayon::prelude::*;
+        let parts: Vec<f64> = x
+            .par_chunks(FOCAL_ROWS * c)
+            .enumerate()
+            .map(|(b, blk)| self.rows(blk, c, b * FOCAL_ROWS, None, 0.0))
+            .collect();
+        parts.iter().sum::<f64>() / self.avg_factor
+    }
+
+    fn grad(&self, x: &[f64], c: usize, scale: f64) -> Vec<f64> {
+        use rayon::prelude::*;
+        let mut g = vec![0f64; x.len()];
+        g.par_chunks_mut(FOCAL_ROWS * c)
+            .zip(x.par_chunks(FOCAL_ROWS * c))
+            .enumerate()
+            .for_each(|(b, (g, blk))| {
+                self.rows(blk, c, b * FOCAL_ROWS, Some(g), scale / self.avg_factor);
+            });
+        g
+    }
+}
+
+/// A CPU tensor's values as f64 (f32 or f64 storage).
+fn cpu_f64(s: &candle_core::CpuStorage, l: &candle_core::Layout) -> Result<Vec<f64>> {
+    let (a, b) = l
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg("focal loss: non-contiguous logits".into()))?;
+    Ok(match s {
+        candle_core::CpuStorage::F32(v) => v[a..b].iter().map(|&x| x as f64).collect(),
+        candle_core::CpuStorage::F64(v) => v[a..b].to_vec(),
+        _ => candle_core::bail!("focal loss: f32 or f64 logits"),
+    })
+}
+
+impl candle_core::CustomOp1 for FocalLoss {
+    fn name(&self) -> &'static str {
+        "radet-focal-loss"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let (_, c) = l.shape().dims2()?;
+        let v = self.value(&cpu_f64(s, l)?, c);
+        let out = match s {
+            candle_core::CpuStorage::F32(_) => candle_core::CpuStorage::F32(vec![v as f32]),
+            _ => candle_core::CpuStorage::F64(vec![v]),
+        };
+        Ok((out, candle_core::Shape::from(())))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
+        let (_, c) = x.dims2()?;
+        let scale = dy.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        let xv: Vec<f64> = x.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
+        let g = self.grad(&xv, c, scale);
+        Ok(Some(
+            Tensor::from_vec(g, x.shape(), x.device())?.to_dtype(x.dtype())?,
+        ))
+    }
 }
 
 /// Boxes `[P, 4]` (x1, y1, x2, y2) decoded from TBLR `[P, 4]` against
@@ -339,6 +484,52 @@ mod tests {
         check_grad("focal", &x0, &[m, c], &|x| {
             focal_loss(x, &labels, &weights, 7.5, 2.0, 0.25)
         })
+    }
+
+    /// The one-op loss against the composed elementwise ops (f64): value
+    /// and gradient.
+    #[test]
+    fn focal_op_matches_the_composed_ops() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(21);
+        let (m, c) = (700, 5);
+        let x0 = rand_vec(&mut rng, m * c, -9.0, 9.0);
+        let labels: Vec<usize> = (0..m).map(|i| (i * 7) % (c + 1)).collect();
+        let weights: Vec<f32> = (0..m).map(|i| (i % 4) as f32 * 0.5).collect();
+        for gamma in [2.0, 1.5] {
+            let x = Var::from_vec(x0.clone(), (m, c), &dev)?;
+            let fused = focal_loss(x.as_tensor(), &labels, &weights, 9.5, gamma, 0.25)?;
+            let mut onehot = vec![0f64; m * c];
+            for (i, &l) in labels.iter().enumerate() {
+                if l < c {
+                    onehot[i * c + l] = 1.0;
+                }
+            }
+            let t = Tensor::from_vec(onehot, (m, c), &dev)?;
+            let w = Tensor::from_vec(weights.iter().map(|&v| v as f64).collect(), (m, 1), &dev)?;
+            let composed = (focal_elementwise(x.as_tensor(), &t, gamma, 0.25)?
+                .broadcast_mul(&w)?
+                .sum_all()?
+                / 9.5)?;
+            let (a, b) = (fused.to_scalar::<f64>()?, composed.to_scalar::<f64>()?);
+            assert!((a - b).abs() <= 1e-12 * b.abs(), "γ {gamma}: {a} vs {b}");
+            let g1: Vec<f64> = fused
+                .backward()?
+                .get(x.as_tensor())
+                .unwrap()
+                .flatten_all()?
+                .to_vec1()?;
+            let g2: Vec<f64> = composed
+                .backward()?
+                .get(x.as_tensor())
+                .unwrap()
+                .flatten_all()?
+                .to_vec1()?;
+            for (p, q) in g1.iter().zip(&g2) {
+                assert!((p - q).abs() <= 1e-12, "γ {gamma}: {p} vs {q}");
+            }
+        }
+        Ok(())
     }
 
     #[test]

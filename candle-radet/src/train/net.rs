@@ -501,6 +501,16 @@ impl TrainNet {
             )
             .map_err(Into::into)
         };
+        let reg_iou = {
+            let p = |name: &str, s: &str| self.p(&format!("bbox_head.{name}.{s}"));
+            let cat = |s: &str| -> Result<Tensor> {
+                Ok(Tensor::cat(
+                    &[p("atss_reg", s)?, p("atss_centerness", s)?],
+                    0,
+                )?)
+            };
+            (cat("weight")?, cat("bias")?)
+        };
         for (l, x) in feats.iter().enumerate() {
             let tower = |name: &str| -> Result<Tensor> {
                 let mut y = x.clone();
@@ -529,9 +539,12 @@ impl TrainNet {
             let r = tower("reg_convs")?;
             let scale = self.p(&format!("bbox_head.scales.{l}.scale"))?;
             out.cls.push(pred(&c, "atss_cls")?);
+            // The box (4) and IoU (1) convs read the same tower: one conv
+            // of 5 outputs builds its columns once each way.
+            let both = conv(&r, &reg_iou.0, Some(&reg_iou.1), 1, 1)?;
             out.reg
-                .push(relu(&pred(&r, "atss_reg")?.broadcast_mul(&scale)?)?);
-            out.iou.push(pred(&r, "atss_centerness")?);
+                .push(relu(&both.narrow(1, 0, 4)?.broadcast_mul(&scale)?)?);
+            out.iou.push(both.narrow(1, 4, 1)?);
         }
         Ok(out)
     }
