@@ -71,6 +71,17 @@ impl Geom {
         })
     }
 
+    /// The geometry of input `x` `[N, C, H, W]` under weight `w`
+    /// `[O, C, k, k]`, checked.
+    pub(super) fn of(x: &Shape, w: &Shape, stride: usize, pad: usize) -> candle_core::Result<Self> {
+        let (o, c, k, k2) = w.dims4()?;
+        let xd = x.dims4()?;
+        if k != k2 || c != xd.1 {
+            candle_core::bail!("conv2d_train: weight {w:?} does not fit input {x:?}");
+        }
+        Self::new(xd, o, k, stride, pad)
+    }
+
     fn kk(&self) -> usize {
         self.k * self.k
     }
@@ -472,12 +483,7 @@ struct ConvTrain {
 
 impl ConvTrain {
     fn geom(&self, x: &Shape, w: &Shape) -> candle_core::Result<Geom> {
-        let (o, c, k, k2) = w.dims4()?;
-        let xd = x.dims4()?;
-        if k != k2 || c != xd.1 {
-            candle_core::bail!("conv2d_train: weight {w:?} does not fit input {x:?}");
-        }
-        Geom::new(xd, o, k, self.stride, self.pad)
+        Geom::of(x, w, self.stride, self.pad)
     }
 }
 

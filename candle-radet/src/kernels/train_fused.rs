@@ -114,17 +114,6 @@ struct ConvNormAct {
     argmax: OnceLock<Vec<u32>>,
 }
 
-impl ConvNormAct {
-    fn geom(&self, x: &Shape, w: &Shape) -> candle_core::Result<Geom> {
-        let (o, c, k, k2) = w.dims4()?;
-        let xd = x.dims4()?;
-        if k != k2 || c != xd.1 {
-            candle_core::bail!("conv_norm_act: weight {w:?} does not fit input {x:?}");
-        }
-        Geom::new(xd, o, k, self.stride, self.pad)
-    }
-}
-
 fn f32s<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
     super::cpu::contiguous_f32(s, l, &format!("conv_norm_act: the {what}"))
 }
@@ -143,7 +132,7 @@ impl CustomOp3 for ConvNormAct {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let g = self.geom(l1.shape(), l2.shape())?;
+        let g = Geom::of(l1.shape(), l2.shape(), self.stride, self.pad)?;
         let gb = f32s(s3, l3, "γ and β")?;
         if gb.len() != 2 * g.o {
             candle_core::bail!("conv_norm_act: {} values for γ and β of {}", gb.len(), g.o);
@@ -172,7 +161,7 @@ impl CustomOp3 for ConvNormAct {
         dout: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let missing = || candle_core::Error::Msg("conv_norm_act: backward before forward".into());
-        let g = self.geom(x.shape(), w.shape())?;
+        let g = Geom::of(x.shape(), w.shape(), self.stride, self.pad)?;
         let y = self.conv_out.get().ok_or_else(missing)?;
         let st = self.norm.stats.get().ok_or_else(missing)?;
         let gbv: Vec<f32> = gb.to_vec1()?;
