@@ -308,6 +308,26 @@ fn winograd(
     }
 }
 
+/// The column matrix of output rows `oy0..oy1` of image `xi`, as a
+/// pointer and row stride: a pointwise conv's input itself (no `buf`),
+/// else im2col into the front of `buf`.
+fn band_cols(
+    xi: &[f32],
+    g: &Geom,
+    (oy0, oy1): (usize, usize),
+    buf: Option<&mut [f32]>,
+) -> (*const f32, usize) {
+    let cols_n = (oy1 - oy0) * g.wo;
+    match buf {
+        None => (xi[oy0 * g.wo..].as_ptr(), g.l()),
+        Some(buf) => {
+            let buf = &mut buf[..g.kdim() * cols_n];
+            im2col(xi, g, (0, g.c), (oy0, oy1), buf);
+            (buf.as_ptr(), cols_n)
+        }
+    }
+}
+
 /// `Y[n] = W · cols(X[n])`, `[N, O, Ho·Wo]`.
 pub(super) fn forward(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
     if winograd_geom(g) {
@@ -326,13 +346,7 @@ pub(super) fn forward(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
             let cols_n = (oy1 - oy0) * g.wo;
             // The columns, in a reused buffer (written whole).
             let mut buf = (!g.pointwise()).then(|| Scratch::take(SMALL, kd * cols_n));
-            let (b, ldb) = match &mut buf {
-                None => (xi[oy0 * g.wo..].as_ptr(), l),
-                Some(buf) => {
-                    im2col(xi, g, (0, g.c), (oy0, oy1), buf);
-                    (buf.as_ptr(), cols_n)
-                }
-            };
+            let (b, ldb) = band_cols(xi, g, (oy0, oy1), buf.as_deref_mut());
             // SAFETY: item (img, band) writes only columns oy0·Wo..oy1·Wo of
             // image img's rows of `y`, which no other item writes; `w` is
             // [O, K] and `b` covers K rows of `ldb` from `cols_n` columns.
@@ -433,14 +447,7 @@ pub(super) fn grad_weight(x: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
             for oy0 in (0..g.ho).step_by(rows) {
                 let oy1 = (oy0 + rows).min(g.ho);
                 let cols_n = (oy1 - oy0) * g.wo;
-                let (b, ldb) = match &mut buf {
-                    None => (xi[oy0 * g.wo..].as_ptr(), l),
-                    Some(buf) => {
-                        let buf = &mut buf[..kd * cols_n];
-                        im2col(xi, g, (0, g.c), (oy0, oy1), buf);
-                        (buf.as_ptr(), cols_n)
-                    }
-                };
+                let (b, ldb) = band_cols(xi, g, (oy0, oy1), buf.as_deref_mut());
                 // SAFETY: item (img, blk) writes rows o0..o1 of image img's
                 // part, which no other item writes; `dyi` is [O, L] read from
                 // column oy0·Wo, `b` is the band's columns [K, cols_n] (row

@@ -20,7 +20,8 @@ use super::super::ptr::SendPtr;
 use super::super::scratch::{with_scratch, Scratch, SMALL};
 use super::super::sgemm::sgemm_strided;
 use super::{
-    lanes, par_gemms, place, transform_inputs, Grid, Level, Tile, Transform, F2, F4, LANES,
+    lanes, par_gemms, place, spread_planes, transform_inputs, Grid, Level, Planes, Tile, Transform,
+    F2, F4, LANES,
 };
 
 /// `dW` `[Co, Ci, 3, 3]` of the 3x3 stride-1 padding-1 convolution of the
@@ -75,29 +76,11 @@ fn grad<T: Transform<M, A>, const M: usize, const A: usize>(
         with_scratch(2, p * co * ts, |d| {
             let dp = SendPtr(d.as_mut_ptr());
             // D[ξ][o][tile], one output channel per task.
-            (0..co).into_par_iter().for_each(|o| {
-                for pl in &placed {
-                    let n = pl.g.h * pl.g.w;
-                    let plane = &dy[pl.out + o * n..][..n];
-                    // SAFETY: rows (ξ, o) of D from the level's tile row
-                    // `ty`, `tv` tiles: within the row and its padding; the
-                    // tasks own their channel, and `grad_plane` uses one
-                    // such slice at a time.
-                    let drow = |xi: usize, ty: usize| unsafe {
-                        std::slice::from_raw_parts_mut(
-                            dp.get().add((xi * co + o) * ts + pl.col + ty * pl.tw),
-                            pl.g.tv,
-                        )
-                    };
-                    #[cfg(target_arch = "x86_64")]
-                    if avx2 {
-                        // SAFETY: the CPU has AVX2.
-                        unsafe { grad_plane_avx2::<T, M, A>(plane, &pl.g, drow) };
-                        continue;
-                    }
-                    grad_plane::<T, M, A>(plane, &pl.g, drow)
-                }
-            });
+            // SAFETY: D holds `p · co` rows of `ts`; the levels' output
+            // gradients lie within `dy`.
+            unsafe {
+                spread_planes::<T, M, A>(Planes::OutputGrad, avx2, dy, co, &placed, ts, 0..0, dp)
+            };
             // M[ξ] = D[ξ] · V[ξ]ᵀ, `[Co × Ci]`, split by output channels
             // only when there are more threads than GEMMs.
             let mp = SendPtr(prods.spare_capacity_mut().as_mut_ptr() as *mut f32);
@@ -150,7 +133,7 @@ fn grad<T: Transform<M, A>, const M: usize, const A: usize>(
 /// The CPU must have AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn grad_plane_avx2<'a, T: Transform<M, A>, const M: usize, const A: usize>(
+pub(super) unsafe fn grad_plane_avx2<'a, T: Transform<M, A>, const M: usize, const A: usize>(
     plane: &[f32],
     g: &Grid,
     drow: impl FnMut(usize, usize) -> &'a mut [f32],
@@ -165,7 +148,7 @@ unsafe fn grad_plane_avx2<'a, T: Transform<M, A>, const M: usize, const A: usize
 /// their M column phases (tiles do not overlap), and transformed
 /// horizontally.
 #[inline(always)]
-fn grad_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
+pub(super) fn grad_plane<'a, T: Transform<M, A>, const M: usize, const A: usize>(
     plane: &[f32],
     g: &Grid,
     mut drow: impl FnMut(usize, usize) -> &'a mut [f32],

@@ -836,38 +836,78 @@ unsafe fn transform_inputs<T: Transform<M, A>, const M: usize, const A: usize>(
     (ts, tn, written): (usize, usize, usize),
     vp: SendPtr,
 ) {
+    // Columns the GEMMs read past the last tile row's blocks: zeros (their
+    // products land in columns of M nobody reads).
+    let zeros = written..tn.max(written);
+    // SAFETY: the caller's contract.
+    unsafe { spread_planes::<T, M, A>(Planes::Input, avx2, x, ci, placed, ts, zeros, vp) }
+}
+
+/// Which per-plane transform [`spread_planes`] runs.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Planes {
+    /// An input plane's tiles, `V = Bᵀ d B`, from the level's input.
+    Input,
+    /// An output-gradient plane's tiles, `D = A dY Aᵀ`, from the level's
+    /// output (the weight gradient's).
+    OutputGrad,
+}
+
+/// Rows `(ξ, ch)` (of `ts`) of a tile buffer of `A² · channels` rows, for
+/// plane `ch` of every placed level of `src`, one channel per task, then
+/// columns `zeros` of the channel's rows zeroed.
+///
+/// # Safety
+/// `buf` must hold `A² · channels` rows of `ts` (and `zeros` lie within
+/// them), every level's `channels` planes lie within `src`; with `avx2`,
+/// the CPU must have AVX2.
+#[allow(clippy::too_many_arguments)]
+unsafe fn spread_planes<T: Transform<M, A>, const M: usize, const A: usize>(
+    kind: Planes,
+    avx2: bool,
+    src: &[f32],
+    channels: usize,
+    placed: &[Placed],
+    ts: usize,
+    zeros: std::ops::Range<usize>,
+    buf: SendPtr,
+) {
     let p = A * A;
-    (0..ci).into_par_iter().for_each(|c| {
+    (0..channels).into_par_iter().for_each(|c| {
         for pl in placed {
-            let (h, w) = (pl.g.h, pl.g.w);
-            let plane = &x[pl.x + c * h * w..][..h * w];
-            // SAFETY: rows (ξ, c) of V from the level's tile row `ty`, `tv`
-            // tiles: within the row and its padding; the tasks own their
-            // channel, and `input_plane` uses one such slice at a time.
-            let vrow = |xi: usize, ty: usize| unsafe {
+            let n = pl.g.h * pl.g.w;
+            let at = if kind == Planes::Input { pl.x } else { pl.out };
+            let plane = &src[at + c * n..][..n];
+            // SAFETY: rows (ξ, c) of the buffer from the level's tile row
+            // `ty`, `tv` tiles: within the row and its padding; the tasks
+            // own their channel, and the transform uses one such slice at
+            // a time.
+            let row = |xi: usize, ty: usize| unsafe {
                 std::slice::from_raw_parts_mut(
-                    vp.get().add((xi * ci + c) * ts + pl.col + ty * pl.tw),
+                    buf.get()
+                        .add((xi * channels + c) * ts + pl.col + ty * pl.tw),
                     pl.g.tv,
                 )
             };
-            #[cfg(target_arch = "x86_64")]
-            if avx2 {
+            match (kind, avx2) {
                 // SAFETY: the CPU has AVX2.
-                unsafe { input_plane_avx2::<T, M, A>(plane, &pl.g, vrow) };
-                continue;
+                #[cfg(target_arch = "x86_64")]
+                (Planes::Input, true) => unsafe { input_plane_avx2::<T, M, A>(plane, &pl.g, row) },
+                #[cfg(target_arch = "x86_64")]
+                (Planes::OutputGrad, true) => unsafe {
+                    grad::grad_plane_avx2::<T, M, A>(plane, &pl.g, row)
+                },
+                (Planes::Input, _) => input_plane::<T, M, A>(plane, &pl.g, row),
+                (Planes::OutputGrad, _) => grad::grad_plane::<T, M, A>(plane, &pl.g, row),
             }
-            input_plane::<T, M, A>(plane, &pl.g, vrow)
         }
-        // Columns the GEMMs read past the last tile row's blocks: zeros
-        // (their products land in columns of M nobody reads).
-        if tn > written {
+        if !zeros.is_empty() {
             for xi in 0..p {
-                // SAFETY: columns written..tn of row (ξ, c) of V, owned by
-                // this task.
+                // SAFETY: columns `zeros` of row (ξ, c), owned by this task.
                 unsafe {
                     std::slice::from_raw_parts_mut(
-                        vp.get().add((xi * ci + c) * ts + written),
-                        tn - written,
+                        buf.get().add((xi * channels + c) * ts + zeros.start),
+                        zeros.len(),
                     )
                 }
                 .fill(0.0);
