@@ -72,9 +72,9 @@ struct Args {
     #[arg(long)]
     no_amx: bool,
 
-    /// Where the AVX-512 microkernel (and AMX) runs: `auto` everywhere but
-    /// the head on CPUs without AMX, `on` everywhere, `off` nowhere (the
-    /// `gemm`-crate lowering with Winograd, as on CPUs without AVX-512).
+    /// Where the AVX-512 microkernel (and AMX) runs: `auto` where the CPU
+    /// has AMX (elsewhere as `off`), `on` wherever it has AVX-512, `off`
+    /// nowhere (the `gemm`-crate lowering with Winograd).
     #[arg(long, default_value = "auto")]
     avx512: Avx512,
 

@@ -69,9 +69,9 @@ struct Args {
     /// Run the f32 AVX-512 microkernel even where AMX is available.
     #[arg(long)]
     no_amx: bool,
-    /// Where the AVX-512 microkernel (and AMX) runs: `auto` everywhere but
-    /// the head on CPUs without AMX, `on` everywhere, `off` nowhere (the
-    /// `gemm`-crate lowering with Winograd, as on CPUs without AVX-512).
+    /// Where the AVX-512 microkernel (and AMX) runs: `auto` where the CPU
+    /// has AMX (elsewhere as `off`), `on` wherever it has AVX-512, `off`
+    /// nowhere (the `gemm`-crate lowering with Winograd).
     #[arg(long, default_value = "auto")]
     avx512: Avx512,
     /// On the `gemm`-crate path (CPUs without AVX-512), lower 3x3 convs to

@@ -78,8 +78,11 @@ fn options_take_effect_through_detect() {
         assert!(!any(&off, "micro") && !any(&off, "amx"), "{off:?}");
     }
     if path_supported(KernelPath::Avx512) && !path_supported(KernelPath::Amx) {
-        // `Auto` runs the head on the gemm lowering there: Winograd towers.
+        // `Auto` runs everything on the gemm lowering there: Winograd, and
+        // no microkernel anywhere.
+        assert!(!uses_microkernel(&KernelOptions::default()));
         assert!(any(&default, "winograd"), "{default:?}");
+        assert!(!any(&default, "micro"), "{default:?}");
     }
     if path_supported(KernelPath::Avx512) {
         // Forced on: no Winograd anywhere.

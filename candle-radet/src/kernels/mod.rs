@@ -109,8 +109,7 @@ pub fn amx_supported() -> bool {
 
 /// Whether `opts` put this CPU's convolutions on the AVX-512 microkernel
 /// (or AMX tiles) rather than the `gemm`-crate lowering ([`Avx512`]),
-/// before the first-use check ([`KernelOptions::self_check`]); the head's
-/// are packed with [`KernelOptions::for_head`].
+/// before the first-use check ([`KernelOptions::self_check`]).
 pub fn uses_microkernel(opts: &KernelOptions) -> bool {
     #[cfg(target_arch = "x86_64")]
     return opts.fast && igemm::selected(opts);

@@ -107,20 +107,6 @@ impl KernelOptions {
         }
     }
 
-    /// The options the head's convolutions are packed with: these, but
-    /// under [`Avx512::Auto`] on a CPU with AVX-512 and no usable AMX, the
-    /// `gemm`-crate lowering ([`Avx512::Off`]).
-    pub fn for_head(&self) -> KernelOptions {
-        let amx = self.amx && super::path_supported(KernelPath::Amx);
-        if self.avx512 == Avx512::Auto && super::path_supported(KernelPath::Avx512) && !amx {
-            return KernelOptions {
-                avx512: Avx512::Off,
-                ..self.clone()
-            };
-        }
-        self.clone()
-    }
-
     /// Whether `path`'s output is to be corrupted (the test hook).
     pub(crate) fn corrupts(&self, path: KernelPath) -> bool {
         self.corrupt == Some(path)
@@ -132,20 +118,20 @@ impl KernelOptions {
 /// (whose GEMMs run on AVX-512 too where the CPU has it).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Avx512 {
-    /// Wherever the CPU has AVX-512F, except the head's convolutions on
-    /// CPUs without AMX ([`KernelOptions::for_head`]): there the `gemm`
-    /// lowering runs them, as Winograd on all pyramid levels at once, at
-    /// less than half the microkernel's time (an AMD EPYC Zen 5, R50 at
-    /// 640x480, the transformed weights kept:
-    /// [`KernelOptions::keep_winograd`]). The backbone and FPN stay on the
-    /// microkernel: all of them on Winograd was another 1.3x faster and,
-    /// with the transformed weights kept, 220 MB larger.
+    /// Where the CPU has AMX and [`KernelOptions::amx`] allows it: AMX
+    /// tiles (the AVX-512 microkernel for convs of fewer than 32 outputs).
+    /// Elsewhere the `gemm`-crate lowering ([`Avx512::Off`]), whose
+    /// Winograd convs (GEMMs on AVX-512 where the CPU has it) beat the
+    /// microkernel on AVX-512 CPUs without AMX: R50 at 640x480 on an AMD
+    /// EPYC Zen 5 in 0.83x the time of the microkernel for the backbone and
+    /// FPN with Winograd for the head, at the same peak RSS (the
+    /// transformed weights made per call, [`KernelOptions::keep_winograd`]).
     #[default]
     Auto,
-    /// Wherever the CPU has AVX-512F, the head too (the leanest path).
+    /// Wherever the CPU has AVX-512F (the leanest path: no Winograd
+    /// buffers).
     On,
-    /// Never: the path of CPUs without AVX-512 (and no AMX); on AVX-512
-    /// CPUs without AMX the fastest and largest.
+    /// Never: the path of CPUs without AVX-512 (and no AMX).
     Off,
 }
 

@@ -112,8 +112,6 @@ impl RadetHead {
         vb: VarBuilder,
         opts: &KernelOptions,
     ) -> Result<Self> {
-        // The kernels' choice for the head (it may differ from the backbone's).
-        let opts = &opts.for_head();
         let mut cls_convs = Vec::with_capacity(cfg.stacked_convs);
         let mut reg_convs = Vec::with_capacity(cfg.stacked_convs);
         for i in 0..cfg.stacked_convs {

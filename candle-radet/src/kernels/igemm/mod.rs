@@ -49,7 +49,8 @@ pub(crate) fn has_avx512() -> bool {
 pub(crate) fn selected(opts: &KernelOptions) -> bool {
     match opts.avx512 {
         Avx512::Off => false,
-        Avx512::Auto | Avx512::On => has_avx512(),
+        Avx512::On => has_avx512(),
+        Avx512::Auto => has_avx512() && opts.amx && has_amx(),
     }
 }
 
