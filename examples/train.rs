@@ -476,7 +476,30 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// glibc's malloc returns freed blocks to the system above thresholds it
+/// adapts at run time, and the training step frees and allocates the same
+/// activation-sized buffers (up to 26 MB at 320x320) every iteration: with
+/// the defaults, some of them are unmapped and fault back in each time
+/// (page faults and TLB shootdowns were about a tenth of a step's profile).
+/// With the mmap threshold fixed at glibc's largest (32 MB) and trimming
+/// only above 1 GB, the step ran 1.2x faster at the same peak RSS (AMD Zen
+/// 5, alternating runs; docs/training.md); inference gained nothing. The
+/// setting is process-wide, so the binary makes it, not the library;
+/// setting `GLIBC_TUNABLES` leaves the allocator as that says.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("GLIBC_TUNABLES").is_none() {
+        // SAFETY: mallopt only sets two allocator parameters; `main` calls
+        // this first, before any other thread exists.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        }
+    }
+}
+
 fn main() -> Result<()> {
+    keep_freed_memory();
     let args = Args::parse();
     if let Some(t) = args.threads {
         rayon::ThreadPoolBuilder::new()
