@@ -482,8 +482,9 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// the defaults, some of them are unmapped and fault back in each time
 /// (page faults and TLB shootdowns were about a tenth of a step's profile).
 /// With the mmap threshold fixed at glibc's largest (32 MB) and trimming
-/// only above 1 GB, the step ran 1.2x faster at the same peak RSS (AMD Zen
-/// 5, alternating runs; docs/training.md); inference gained nothing. The
+/// only above 1 GB, the step ran 1.04x faster when the machine was calm
+/// and about 1.2x when it was noisy, at the same peak RSS (AMD Zen 5,
+/// alternating runs; docs/training.md); inference gained nothing. The
 /// setting is process-wide, so the binary makes it, not the library;
 /// setting `GLIBC_TUNABLES` leaves the allocator as that says.
 fn keep_freed_memory() {
