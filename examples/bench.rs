@@ -130,6 +130,8 @@ enum Knob {
     Winograd,
     /// The AVX2 Winograd transforms (the portable ones instead).
     WinogradAvx2,
+    /// The AVX-512F Winograd transforms (the AVX2 ones instead).
+    WinogradAvx512,
     /// The fast kernels altogether (candle's ops instead).
     Fast,
 }
@@ -144,6 +146,7 @@ impl Knob {
             Knob::Levels => o.levels = false,
             Knob::Winograd => o.winograd = Winograd::Off,
             Knob::WinogradAvx2 => o.winograd_avx2 = false,
+            Knob::WinogradAvx512 => o.winograd_avx512 = false,
             Knob::Fast => o.fast = false,
         }
         o

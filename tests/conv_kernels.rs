@@ -118,6 +118,11 @@ fn check_lowering(c: &Case) {
             ..gemm_lowering()
         };
         check_epilogues(c, &opts, false, "gemm lowering, portable transforms");
+        let opts = KernelOptions {
+            winograd_avx512: false,
+            ..gemm_lowering()
+        };
+        check_epilogues(c, &opts, false, "gemm lowering, AVX2 transforms");
     }
 }
 

@@ -164,7 +164,9 @@ fn bits(t: &Tensor) -> Vec<u32> {
 /// A path whose output is corrupted (the test hook) fails its first-use
 /// check, so convolutions fall back to the portable path and give its
 /// bits; with the check off, the corruption shows. Runs for every ISA path
-/// this CPU has (on AMD Zen 3: the AVX2 Winograd transforms).
+/// this CPU has (on AMD Zen 3: the AVX2 Winograd transforms). The AVX-512
+/// transforms give the AVX2 ones' bits, so their fallback is checked
+/// against those.
 #[test]
 fn a_broken_isa_path_falls_back_to_the_portable_one() {
     let mut tested = 0;
@@ -178,11 +180,23 @@ fn a_broken_isa_path_falls_back_to_the_portable_one() {
             KernelPath::WinogradAvx2 => (
                 KernelOptions {
                     avx512: Avx512::Off,
+                    winograd_avx512: false,
                     ..Default::default()
                 },
                 KernelOptions {
                     avx512: Avx512::Off,
                     winograd_avx2: false,
+                    ..Default::default()
+                },
+            ),
+            KernelPath::WinogradAvx512 => (
+                KernelOptions {
+                    avx512: Avx512::Off,
+                    ..Default::default()
+                },
+                KernelOptions {
+                    avx512: Avx512::Off,
+                    winograd_avx512: false,
                     ..Default::default()
                 },
             ),
@@ -228,6 +242,10 @@ fn a_broken_isa_path_falls_back_to_the_portable_one() {
         assert_eq!(name(&raw), name(&good), "{path:?}");
         if path == KernelPath::WinogradAvx2 {
             assert!(good.uses_winograd_avx2() && !fallen.uses_winograd_avx2());
+        }
+        if path == KernelPath::WinogradAvx512 {
+            assert!(good.uses_winograd_avx512() && !fallen.uses_winograd_avx512());
+            assert!(fallen.uses_winograd_avx2());
         }
         let want = run(&conv);
         assert_eq!(run(&fallen), want, "{path:?}: not the portable path's bits");

@@ -1,8 +1,8 @@
 //! The first-use check of each ISA-specific path against the portable one.
 //!
 //! The AVX-512 and AMX kernels cannot run on the machines this crate is
-//! mostly tested on (AMD Zen 3), and the AVX2 Winograd transforms are
-//! written in intrinsics. So before a model first uses one of them, one
+//! mostly tested on (AMD Zen 3), and the Winograd transforms are written
+//! in intrinsics. So before a model first uses one of them, one
 //! small convolution runs on it and on the portable `gemm` lowering; if the
 //! two disagree beyond f32 rounding, the path is not used (in this process),
 //! with one warning on stderr, and the portable path runs instead. A broken
@@ -49,12 +49,14 @@ const TOLERANCE: f32 = 1e-4;
 
 /// The test convolution of `path`: `(ci, co, h, w)`, 3x3, stride 1, padding 1.
 /// Winograd: 81 4×4 tiles (F(4×4)) in rows of 9 (padded to whole vectors,
-/// so the intrinsics run). AMX: 32+ output channels and a width of 16 (its
+/// so the intrinsics run); its AVX-512F transforms: rows of 18 tiles, one
+/// 16-tile vector and an 8-tile one. AMX: 32+ output channels and a width of 16 (its
 /// row-shift packing). AVX-512: channel counts that are not multiples of
 /// its 8-channel blocks or 48-pixel tiles.
 fn shape(path: KernelPath) -> (usize, usize, usize, usize) {
     match path {
         KernelPath::WinogradAvx2 => (16, 16, 34, 35),
+        KernelPath::WinogradAvx512 => (16, 16, 18, 70),
         KernelPath::Amx => (40, 48, 6, 16),
         KernelPath::Avx512 => (19, 21, 9, 13),
     }
@@ -108,8 +110,13 @@ fn run_path(
     out: &mut [f32],
 ) {
     match path {
-        KernelPath::WinogradAvx2 => {
-            let tr = super::winograd::Transformed::new(wt, (co, ci), true, true, false, corrupt);
+        KernelPath::WinogradAvx2 | KernelPath::WinogradAvx512 => {
+            use super::winograd::{Simd, Transformed};
+            let simd = match path {
+                KernelPath::WinogradAvx2 => Simd::Avx2,
+                _ => Simd::Avx512,
+            };
+            let tr = Transformed::new(wt, (co, ci), true, simd, false, corrupt);
             // SAFETY: `out` holds the `co·h·w` outputs and aliases nothing.
             unsafe { super::winograd::conv_image(&tr, x, (h, w), out.as_mut_ptr(), epi) };
         }

@@ -21,7 +21,7 @@
 //!   pointer), `scratch` (per-thread buffers), `epilogue` (bias, residual,
 //!   ReLU), `geom`, `sgemm` (the blocked GEMM on the `gemm` crate);
 //! - lowerings: `im2col` (1x1, shifted and im2col GEMMs), `winograd`
-//!   (F(2×2) and F(4×4), with AVX2 transforms), `igemm` (the AVX-512
+//!   (F(2×2) and F(4×4), with AVX2 and AVX-512 transforms), `igemm` (the AVX-512
 //!   microkernel and AMX, x86-64 only);
 //! - `check` (the first-use check of the ISA paths), `packed` (packing and
 //!   per-image dispatch), `conv` (the custom ops), `sum`
@@ -124,6 +124,10 @@ pub fn uses_microkernel(opts: &KernelOptions) -> bool {
 pub fn path_supported(path: KernelPath) -> bool {
     match path {
         KernelPath::WinogradAvx2 => cpu::has_avx2(),
+        #[cfg(target_arch = "x86_64")]
+        KernelPath::WinogradAvx512 => igemm::has_avx512(),
+        #[cfg(not(target_arch = "x86_64"))]
+        KernelPath::WinogradAvx512 => false,
         #[cfg(target_arch = "x86_64")]
         KernelPath::Avx512 => igemm::has_avx512(),
         #[cfg(target_arch = "x86_64")]

@@ -36,9 +36,14 @@ pub struct KernelOptions {
     /// the time on a Zen 3 CPU, at 0.29 GB peak RSS instead of 0.46. The
     /// results are the same bits either way.
     pub keep_winograd: bool,
-    /// Winograd F(4×4)'s input and output transforms in AVX2 intrinsics
-    /// where the CPU has AVX2 (default on; off: the portable transforms).
+    /// Winograd F(4×4)'s input, output and output-gradient transforms in
+    /// AVX2 intrinsics where the CPU has AVX2 (default on; off: the portable
+    /// transforms, the same bits).
     pub winograd_avx2: bool,
+    /// With [`Self::winograd_avx2`], the transforms on AVX-512F vectors (16
+    /// tiles each instead of 8) where the CPU has AVX-512F (default on; the
+    /// same bits).
+    pub winograd_avx512: bool,
     /// Where our AVX-512 microkernel (and AMX) runs instead of the
     /// `gemm`-crate lowering (default [`Avx512::Auto`]).
     pub avx512: Avx512,
@@ -83,6 +88,7 @@ impl Default for KernelOptions {
             winograd: Winograd::F4,
             keep_winograd: false,
             winograd_avx2: true,
+            winograd_avx512: true,
             avx512: Avx512::Auto,
             amx: true,
             chain: true,
@@ -173,11 +179,18 @@ pub enum KernelPath {
     Amx,
     /// Winograd F(4×4)'s AVX2 transforms.
     WinogradAvx2,
+    /// Winograd F(4×4)'s AVX-512F transforms.
+    WinogradAvx512,
 }
 
 impl KernelPath {
     /// Every path.
-    pub const ALL: [KernelPath; 3] = [Self::Avx512, Self::Amx, Self::WinogradAvx2];
+    pub const ALL: [KernelPath; 4] = [
+        Self::Avx512,
+        Self::Amx,
+        Self::WinogradAvx2,
+        Self::WinogradAvx512,
+    ];
 }
 
 /// Tuning of the microkernels' work split (speed only, never results).

@@ -260,7 +260,15 @@ impl PackedConv {
     /// Whether this conv's Winograd transforms run as AVX2 code. For tests.
     #[doc(hidden)]
     pub fn uses_winograd_avx2(&self) -> bool {
-        self.transformed().is_some_and(Transformed::avx2)
+        self.transformed().is_some_and(|t| t.simd().avx2())
+    }
+
+    /// Whether this conv's F(4×4) transforms run on AVX-512F vectors. For
+    /// tests.
+    #[doc(hidden)]
+    pub fn uses_winograd_avx512(&self) -> bool {
+        use super::winograd::Simd;
+        self.transformed().is_some_and(|t| t.simd() == Simd::Avx512)
     }
 
     /// The output tile `m` of the Winograd F(m×m, 3×3) the fast path runs

@@ -427,8 +427,8 @@ pub(super) fn grad_input(dy: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
 /// pixels runs in bands of output rows ([`band_rows`]), in order.
 pub(super) fn grad_weight(x: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
     if let Some(tile) = winograd_grad_tile(g) {
-        let avx2 = super::winograd::avx2_allowed(&super::KernelOptions::default());
-        return super::winograd::grad_weight(x, dy, (g.n, g.c, g.o, g.h, g.w), tile, avx2);
+        let simd = super::winograd::simd_allowed(&super::KernelOptions::default());
+        return super::winograd::grad_weight(x, dy, (g.n, g.c, g.o, g.h, g.w), tile, simd);
     }
     let (l, kd) = (g.l(), g.kdim());
     let blocks = g.split(g.o.div_ceil(ROW_BLOCK));

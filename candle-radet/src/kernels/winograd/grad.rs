@@ -20,23 +20,23 @@ use super::super::ptr::SendPtr;
 use super::super::scratch::{with_scratch, Scratch, SMALL};
 use super::super::sgemm::sgemm_strided;
 use super::{
-    lanes, par_gemms, place, spread_planes, transform_inputs, Grid, Level, Planes, Tile, Transform,
-    F2, F4, LANES,
+    lanes, par_gemms, place, spread_planes, transform_inputs, Grid, Level, Planes, Simd, Tile,
+    Transform, F2, F4, LANES,
 };
 
 /// `dW` `[Co, Ci, 3, 3]` of the 3x3 stride-1 padding-1 convolution of the
 /// `n` images `x` (`[n, Ci, h, w]`) whose output gradient is `dy`
-/// (`[n, Co, h, w]`), on `tile`; `avx2`: the transforms compiled for AVX2
-/// where the CPU has it.
+/// (`[n, Co, h, w]`), on `tile`; `simd`: the transforms' vector code, as
+/// far as the CPU has it.
 pub(crate) fn grad_weight(
     x: &[f32],
     dy: &[f32],
     (n, ci, co, h, w): (usize, usize, usize, usize, usize),
     tile: Tile,
-    avx2: bool,
+    simd: Simd,
 ) -> Vec<f32> {
     assert!(x.len() >= n * ci * h * w && dy.len() >= n * co * h * w);
-    let avx2 = avx2 && super::super::cpu::has_avx2();
+    let simd = simd.min(Simd::cpu());
     // One level per image: `x` of its input, `out` of its output gradient.
     let levels: Vec<Level> = (0..n)
         .map(|i| Level {
@@ -47,13 +47,13 @@ pub(crate) fn grad_weight(
         })
         .collect();
     match tile {
-        Tile::F2 => grad::<F2, 2, 4>(avx2, x, dy, (ci, co), &levels),
-        Tile::F4 => grad::<F4, 4, 6>(avx2, x, dy, (ci, co), &levels),
+        Tile::F2 => grad::<F2, 2, 4>(simd, x, dy, (ci, co), &levels),
+        Tile::F4 => grad::<F4, 4, 6>(simd, x, dy, (ci, co), &levels),
     }
 }
 
 fn grad<T: Transform<M, A>, const M: usize, const A: usize>(
-    avx2: bool,
+    simd: Simd,
     x: &[f32],
     dy: &[f32],
     (ci, co): (usize, usize),
@@ -61,7 +61,7 @@ fn grad<T: Transform<M, A>, const M: usize, const A: usize>(
 ) -> Vec<f32> {
     let p = A * A;
     let mut dw = vec![0f32; co * ci * 9];
-    let (placed, t, written) = place::<T, M, A>(levels, avx2);
+    let (placed, t, written) = place::<T, M, A>(levels, simd);
     if t == 0 || co == 0 || ci == 0 {
         return dw;
     }
@@ -72,14 +72,14 @@ fn grad<T: Transform<M, A>, const M: usize, const A: usize>(
     with_scratch(0, p * ci * ts, |v| {
         let vp = SendPtr(v.as_mut_ptr());
         // SAFETY: V holds `p · ci` rows of `ts`; the levels lie within `x`.
-        unsafe { transform_inputs::<T, M, A>(avx2, x, ci, &placed, (ts, t, written), vp) };
+        unsafe { transform_inputs::<T, M, A>(simd, x, ci, &placed, (ts, t, written), vp) };
         with_scratch(2, p * co * ts, |d| {
             let dp = SendPtr(d.as_mut_ptr());
             // D[ξ][o][tile], one output channel per task.
             // SAFETY: D holds `p · co` rows of `ts`; the levels' output
             // gradients lie within `dy`.
             unsafe {
-                spread_planes::<T, M, A>(Planes::OutputGrad, avx2, dy, co, &placed, ts, 0..0, dp)
+                spread_planes::<T, M, A>(Planes::OutputGrad, simd, dy, co, &placed, ts, 0..0, dp)
             };
             // M[ξ] = D[ξ] · V[ξ]ᵀ, `[Co × Ci]`, split by output channels
             // only when there are more threads than GEMMs.
@@ -127,17 +127,28 @@ fn grad<T: Transform<M, A>, const M: usize, const A: usize>(
     dw
 }
 
-/// [`grad_plane`] compiled for AVX2.
+/// [`grad_plane`] compiled for AVX2; for F(4×4) on rows of whole vectors,
+/// [`super::f4_simd`]'s, on AVX-512F vectors if `simd` says so (the same
+/// values).
 ///
 /// # Safety
-/// The CPU must have AVX2.
+/// The CPU must have `simd`'s ISA, AVX2 at least.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 pub(super) unsafe fn grad_plane_avx2<'a, T: Transform<M, A>, const M: usize, const A: usize>(
+    simd: Simd,
     plane: &[f32],
     g: &Grid,
     drow: impl FnMut(usize, usize) -> &'a mut [f32],
 ) {
+    if T::TILE == Tile::F4 && g.tv.is_multiple_of(LANES) {
+        if simd == Simd::Avx512 {
+            // SAFETY: the caller's promise.
+            return unsafe { super::f4_simd::avx512::grad_plane(plane, g, drow) };
+        }
+        // SAFETY: the caller's promise.
+        return unsafe { super::f4_simd::avx2::grad_plane(plane, g, drow) };
+    }
     grad_plane::<T, M, A>(plane, g, drow)
 }
 

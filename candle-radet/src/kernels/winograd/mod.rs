@@ -17,8 +17,9 @@
 //!
 //! The transforms are portable code over 8-lane blocks, compiled for AVX2
 //! where the CPU has it; F(4×4)'s, on rows of 8+ tiles, are written with
-//! AVX intrinsics instead ([`f4_avx2`]: the same values, bit for bit, in
-//! about half the time in an isolated benchmark).
+//! intrinsics instead ([`f4_simd`]: the same values, bit for bit, in about
+//! half the time in an isolated benchmark), 16 tiles per vector where the
+//! CPU has AVX-512F ([`Simd`]).
 //!
 //! F(2, 3)'s matrices hold only 0, ±1 and ±½, so its result differs from
 //! the direct convolution by a few ulps of the sums. F(4, 3) (points 0, ±1,
@@ -36,7 +37,7 @@ use super::scratch::{with_scratch, Scratch, SMALL};
 use super::sgemm::{row_part, sgemm, ROW_BLOCK};
 
 #[cfg(target_arch = "x86_64")]
-mod f4_avx2;
+mod f4_simd;
 mod grad;
 
 pub(crate) use grad::grad_weight;
@@ -234,7 +235,7 @@ impl Transform<4, 6> for F4 {
 /// (measured with `conv_bench --f2` on the R50 shapes: F(4×4) took 0.79–0.86x
 /// F(2×2)'s time at 30x40 and larger, 1.2–2.2x at 15x20 and smaller). With
 /// 21 output channels (`atss_cls`) it took 1.06–1.3x until its transforms
-/// were written with intrinsics ([`f4_avx2`]), 0.69x at 60x80 since.
+/// were written with intrinsics ([`f4_simd`]), 0.69x at 60x80 since.
 const F4_MIN_TILES: usize = 64;
 /// See [`F4_MIN_TILES`].
 const F4_MIN_CO: usize = 16;
@@ -252,10 +253,10 @@ const F4_MIN_CO: usize = 16;
 pub(crate) struct Transformed {
     /// Whether F(4×4, 3×3) may be used ([`super::Winograd::F4`]).
     f4: bool,
-    /// Whether the transforms run as AVX2 code (the CPU has it, and the
-    /// options and the self-check allow it).
-    avx2: bool,
-    /// Test hook: the AVX2 transforms' output is corrupted
+    /// The vector code the transforms run as (what the CPU has, and the
+    /// options and the self-checks allow).
+    simd: Simd,
+    /// Test hook: the SIMD transforms' output is corrupted
     /// ([`super::KernelOptions::corrupt`]).
     corrupt: bool,
     /// The weights tap-major, `[Co, 9, Ci]` (so that the weight transform
@@ -270,22 +271,22 @@ pub(crate) struct Transformed {
 }
 
 impl Transformed {
-    /// `avx2`: the AVX2 transforms, where the CPU has AVX2; `keep`: keep
-    /// each `U` once made; `corrupt`: the test hook that corrupts the AVX2
-    /// transforms' output.
+    /// `simd`: the vector code of the transforms, as far as the CPU has it;
+    /// `keep`: keep each `U` once made; `corrupt`: the test hook that
+    /// corrupts the output of the SIMD transforms' path.
     pub(crate) fn new(
         oihw: &[f32],
         (co, ci): (usize, usize),
         f4: bool,
-        avx2: bool,
+        simd: Simd,
         keep: bool,
         corrupt: Option<KernelPath>,
     ) -> Self {
-        let avx2 = avx2 && super::cpu::has_avx2();
+        let simd = simd.min(Simd::cpu());
         Self {
             f4,
-            avx2,
-            corrupt: avx2 && corrupt == Some(KernelPath::WinogradAvx2),
+            simd,
+            corrupt: corrupt.is_some() && corrupt == simd.path(),
             taps: tap_major(oihw, co, ci),
             co,
             ci,
@@ -295,15 +296,15 @@ impl Transformed {
     }
 
     /// The Winograd weights of `oihw` (`[Co, Ci, 3, 3]`) as `opts` ask for
-    /// them: F(4×4) allowed, kept, the AVX2 transforms only where the CPU
-    /// has them and they passed their first-use check.
+    /// them: F(4×4) allowed, kept, the SIMD transforms only where the CPU
+    /// has them and they passed their first-use check ([`simd_allowed`]).
     pub(crate) fn with_options(oihw: &[f32], co_ci: (usize, usize), opts: &KernelOptions) -> Self {
         let f4 = opts.winograd == super::Winograd::F4;
         Self::new(
             oihw,
             co_ci,
             f4,
-            avx2_allowed(opts),
+            simd_allowed(opts),
             opts.keep_winograd,
             opts.corrupt,
         )
@@ -323,9 +324,9 @@ impl Transformed {
         oihw
     }
 
-    /// Whether the transforms run as AVX2 code.
-    pub(crate) fn avx2(&self) -> bool {
-        self.avx2
+    /// The vector code the transforms run as.
+    pub(crate) fn simd(&self) -> Simd {
+        self.simd
     }
 
     /// The tile size for an `h × w` image.
@@ -351,7 +352,7 @@ impl Transformed {
     /// first use), or one made now in scratch. A caller that runs several
     /// images (a batch) runs them all in `f`, so that it is made once.
     pub(crate) fn with_u<R>(&self, tile: Tile, f: impl FnOnce(&[f32]) -> R) -> R {
-        let (co, ci, avx2) = (self.co, self.ci, self.avx2);
+        let (co, ci, avx2) = (self.co, self.ci, self.simd.avx2());
         let a = tile.m() + 2;
         let len = a * a * co * ci;
         if self.keep {
@@ -368,12 +369,64 @@ impl Transformed {
     }
 }
 
-/// Whether the transforms run as AVX2 code under `opts`: the CPU has AVX2,
-/// and the options and the first-use self-check allow it.
-pub(crate) fn avx2_allowed(opts: &KernelOptions) -> bool {
-    opts.winograd_avx2
-        && super::cpu::has_avx2()
-        && super::check::passes(KernelPath::WinogradAvx2, opts)
+/// The vector code the transforms run as under `opts`: AVX2 where the CPU
+/// has it and the options and the first-use self-check allow it, and then
+/// AVX-512F likewise.
+pub(crate) fn simd_allowed(opts: &KernelOptions) -> Simd {
+    use super::check::passes;
+    let cpu = Simd::cpu();
+    if !(opts.winograd_avx2 && cpu >= Simd::Avx2 && passes(KernelPath::WinogradAvx2, opts)) {
+        Simd::Portable
+    } else if opts.winograd_avx512
+        && cpu == Simd::Avx512
+        && passes(KernelPath::WinogradAvx512, opts)
+    {
+        Simd::Avx512
+    } else {
+        Simd::Avx2
+    }
+}
+
+/// The vector code of the transforms, in the order of the ISAs' supersets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub(crate) enum Simd {
+    /// The portable code as the target's baseline compiles it.
+    Portable,
+    /// The portable code compiled for AVX2, F(4×4)'s in AVX2 intrinsics
+    /// (8 tiles per vector).
+    Avx2,
+    /// As [`Simd::Avx2`], F(4×4)'s in AVX-512F intrinsics (16 tiles per
+    /// vector).
+    Avx512,
+}
+
+impl Simd {
+    /// The best this CPU runs.
+    pub(crate) fn cpu() -> Simd {
+        #[cfg(target_arch = "x86_64")]
+        if super::igemm::has_avx512() {
+            return Simd::Avx512;
+        }
+        if super::cpu::has_avx2() {
+            Simd::Avx2
+        } else {
+            Simd::Portable
+        }
+    }
+
+    /// Whether the code is compiled for AVX2 (or more).
+    pub(crate) fn avx2(self) -> bool {
+        self >= Simd::Avx2
+    }
+
+    /// The checked kernel path this is ([`KernelPath`]).
+    fn path(self) -> Option<KernelPath> {
+        match self {
+            Simd::Portable => None,
+            Simd::Avx2 => Some(KernelPath::WinogradAvx2),
+            Simd::Avx512 => Some(KernelPath::WinogradAvx512),
+        }
+    }
 }
 
 /// The scratch slot of `U` made per call (the largest operands' slot
@@ -666,12 +719,12 @@ unsafe fn conv_levels_u(
     let (ci, co) = (tr.ci, tr.co);
     debug_assert!(levels.len() == 1 || epi.residual.is_none());
     debug_assert!(levels.iter().all(|l| l.x + ci * l.h * l.w <= x.len()));
-    let avx2 = tr.avx2;
-    // SAFETY: the caller's promise; `avx2` only where the CPU has it.
+    let simd = tr.simd;
+    // SAFETY: the caller's promise; `simd` only what the CPU has.
     unsafe {
         match tile {
-            Tile::F2 => conv::<F2, 2, 4>(avx2, u, x, ci, levels, co, out, epi),
-            Tile::F4 => conv::<F4, 4, 6>(avx2, u, x, ci, levels, co, out, epi),
+            Tile::F2 => conv::<F2, 2, 4>(simd, u, x, ci, levels, co, out, epi),
+            Tile::F4 => conv::<F4, 4, 6>(simd, u, x, ci, levels, co, out, epi),
         }
         if tr.corrupt && co > 0 {
             if let Some(l) = levels.iter().find(|l| l.h * l.w > 0) {
@@ -693,15 +746,14 @@ struct Placed {
     col: usize,
 }
 
-/// [`conv_levels_u`] for one F(M, 3), `A = M + 2`; `avx2`: whether the
-/// transforms use AVX2 (false runs the portable code, as on CPUs without
-/// it).
+/// [`conv_levels_u`] for one F(M, 3), `A = M + 2`; `simd`: the transforms'
+/// vector code.
 ///
 /// # Safety
-/// As [`conv_batch`]; with `avx2`, the CPU must have AVX2.
+/// As [`conv_batch`]; the CPU must have `simd`'s ISA.
 #[allow(clippy::too_many_arguments)]
 unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
-    avx2: bool,
+    simd: Simd,
     u: &[f32],
     x: &[f32],
     ci: usize,
@@ -711,7 +763,7 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     epi: &Epilogue,
 ) {
     let p = A * A;
-    let (placed, t, written) = place::<T, M, A>(levels, avx2);
+    let (placed, t, written) = place::<T, M, A>(levels, simd);
     if t == 0 || co == 0 {
         return;
     }
@@ -724,7 +776,7 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
     with_scratch(0, p * ci * ts, |v| {
         let vp = SendPtr(v.as_mut_ptr());
         // SAFETY: V holds `p · ci` rows of `ts`; the levels lie within `x`.
-        unsafe { transform_inputs::<T, M, A>(avx2, x, ci, &placed, (ts, tn, written), vp) };
+        unsafe { transform_inputs::<T, M, A>(simd, x, ci, &placed, (ts, tn, written), vp) };
         with_scratch(2, p * co * ts, |m| {
             let mp = SendPtr(m.as_mut_ptr());
             // The A² GEMMs, split further by output channels only when there
@@ -769,9 +821,9 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
                         )
                     };
                     #[cfg(target_arch = "x86_64")]
-                    if avx2 {
-                        // SAFETY: the CPU has AVX2.
-                        unsafe { output_plane_avx2::<T, M, A>(mrow, &pl.g, o, epi, y) };
+                    if simd.avx2() {
+                        // SAFETY: the CPU has `simd`'s ISA.
+                        unsafe { output_plane_avx2::<T, M, A>(simd, mrow, &pl.g, o, epi, y) };
                         continue;
                     }
                     output_plane::<T, M, A>(mrow, &pl.g, o, epi, y)
@@ -789,7 +841,7 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
 /// padding).
 fn place<T: Transform<M, A>, const M: usize, const A: usize>(
     levels: &[Level],
-    avx2: bool,
+    simd: Simd,
 ) -> (Vec<Placed>, usize, usize) {
     let (mut t, mut written) = (0, 0);
     let placed = levels
@@ -799,7 +851,7 @@ fn place<T: Transform<M, A>, const M: usize, const A: usize>(
             // Rows of at least one vector are padded to whole vectors; shorter
             // ones (pyramid levels of 4x5 and 8x10) ran faster unpadded in the
             // portable transforms, and padded in F(4×4)'s AVX ones.
-            let tv = if tw >= LANES || (T::TILE == Tile::F4 && avx2) {
+            let tv = if tw >= LANES || (T::TILE == Tile::F4 && simd.avx2()) {
                 tw.next_multiple_of(LANES)
             } else {
                 tw
@@ -827,9 +879,9 @@ fn place<T: Transform<M, A>, const M: usize, const A: usize>(
 ///
 /// # Safety
 /// `v` must hold `A² · ci` rows of `ts ≥ max(written, tn)`, and every level
-/// lie within `x`; with `avx2`, the CPU must have AVX2.
+/// lie within `x`; the CPU must have `simd`'s ISA.
 unsafe fn transform_inputs<T: Transform<M, A>, const M: usize, const A: usize>(
-    avx2: bool,
+    simd: Simd,
     x: &[f32],
     ci: usize,
     placed: &[Placed],
@@ -840,7 +892,7 @@ unsafe fn transform_inputs<T: Transform<M, A>, const M: usize, const A: usize>(
     // products land in columns of M nobody reads).
     let zeros = written..tn.max(written);
     // SAFETY: the caller's contract.
-    unsafe { spread_planes::<T, M, A>(Planes::Input, avx2, x, ci, placed, ts, zeros, vp) }
+    unsafe { spread_planes::<T, M, A>(Planes::Input, simd, x, ci, placed, ts, zeros, vp) }
 }
 
 /// Which per-plane transform [`spread_planes`] runs.
@@ -859,12 +911,12 @@ enum Planes {
 ///
 /// # Safety
 /// `buf` must hold `A² · channels` rows of `ts` (and `zeros` lie within
-/// them), every level's `channels` planes lie within `src`; with `avx2`,
-/// the CPU must have AVX2.
+/// them), every level's `channels` planes lie within `src`; the CPU must
+/// have `simd`'s ISA.
 #[allow(clippy::too_many_arguments)]
 unsafe fn spread_planes<T: Transform<M, A>, const M: usize, const A: usize>(
     kind: Planes,
-    avx2: bool,
+    simd: Simd,
     src: &[f32],
     channels: usize,
     placed: &[Placed],
@@ -889,13 +941,15 @@ unsafe fn spread_planes<T: Transform<M, A>, const M: usize, const A: usize>(
                     pl.g.tv,
                 )
             };
-            match (kind, avx2) {
-                // SAFETY: the CPU has AVX2.
+            match (kind, simd.avx2()) {
+                // SAFETY: the CPU has `simd`'s ISA.
                 #[cfg(target_arch = "x86_64")]
-                (Planes::Input, true) => unsafe { input_plane_avx2::<T, M, A>(plane, &pl.g, row) },
+                (Planes::Input, true) => unsafe {
+                    input_plane_avx2::<T, M, A>(simd, plane, &pl.g, row)
+                },
                 #[cfg(target_arch = "x86_64")]
                 (Planes::OutputGrad, true) => unsafe {
-                    grad::grad_plane_avx2::<T, M, A>(plane, &pl.g, row)
+                    grad::grad_plane_avx2::<T, M, A>(simd, plane, &pl.g, row)
                 },
                 (Planes::Input, _) => input_plane::<T, M, A>(plane, &pl.g, row),
                 (Planes::OutputGrad, _) => grad::grad_plane::<T, M, A>(plane, &pl.g, row),
@@ -944,31 +998,38 @@ struct Grid {
 }
 
 /// [`input_plane`] compiled for AVX2; for F(4×4) on rows of whole vectors,
-/// [`f4_avx2::input_plane`] (the same values).
+/// [`f4_simd`]'s, on AVX-512F vectors if `simd` says so (the same values).
 ///
 /// # Safety
-/// The CPU must have AVX2.
+/// The CPU must have `simd`'s ISA, AVX2 at least.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn input_plane_avx2<'a, T: Transform<M, A>, const M: usize, const A: usize>(
+    simd: Simd,
     plane: &[f32],
     g: &Grid,
     vrow: impl FnMut(usize, usize) -> &'a mut [f32],
 ) {
     if T::TILE == Tile::F4 && g.tv.is_multiple_of(LANES) {
-        return f4_avx2::input_plane(plane, g, vrow);
+        if simd == Simd::Avx512 {
+            // SAFETY: the caller's promise.
+            return unsafe { f4_simd::avx512::input_plane(plane, g, vrow) };
+        }
+        // SAFETY: the caller's promise.
+        return unsafe { f4_simd::avx2::input_plane(plane, g, vrow) };
     }
     input_plane::<T, M, A>(plane, g, vrow)
 }
 
 /// [`output_plane`] compiled for AVX2; for F(4×4) on rows of whole vectors,
-/// [`f4_avx2::output_plane`] (the same values).
+/// [`f4_simd`]'s, on AVX-512F vectors if `simd` says so (the same values).
 ///
 /// # Safety
-/// The CPU must have AVX2.
+/// The CPU must have `simd`'s ISA, AVX2 at least.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn output_plane_avx2<'a, T: Transform<M, A>, const M: usize, const A: usize>(
+    simd: Simd,
     mrow: impl Fn(usize, usize) -> &'a [f32],
     g: &Grid,
     o: usize,
@@ -976,7 +1037,12 @@ unsafe fn output_plane_avx2<'a, T: Transform<M, A>, const M: usize, const A: usi
     y: &mut [f32],
 ) {
     if T::TILE == Tile::F4 && g.tv.is_multiple_of(LANES) {
-        return f4_avx2::output_plane(mrow, g, o, epi, y);
+        if simd == Simd::Avx512 {
+            // SAFETY: the caller's promise.
+            return unsafe { f4_simd::avx512::output_plane(mrow, g, o, epi, y) };
+        }
+        // SAFETY: the caller's promise.
+        return unsafe { f4_simd::avx2::output_plane(mrow, g, o, epi, y) };
     }
     output_plane::<T, M, A>(mrow, g, o, epi, y)
 }
@@ -1174,13 +1240,12 @@ mod tests {
         // Each size alone, then all as the levels of one call.
         let mut runs: Vec<Vec<usize>> = (0..sizes.len()).map(|l| vec![l]).collect();
         runs.push((0..sizes.len()).collect());
-        // The AVX transforms where the CPU has them, and the portable ones.
-        let isas = if super::super::cpu::has_avx2() {
-            vec![true, false]
-        } else {
-            vec![false]
-        };
-        for (tile, &avx2) in [Tile::F2, Tile::F4]
+        // The SIMD transforms the CPU has, and the portable ones.
+        let isas: Vec<Simd> = [Simd::Portable, Simd::Avx2, Simd::Avx512]
+            .into_iter()
+            .filter(|&s| s <= Simd::cpu())
+            .collect();
+        for (tile, &simd) in [Tile::F2, Tile::F4]
             .into_iter()
             .flat_map(|t| isas.iter().map(move |a| (t, a)))
         {
@@ -1188,7 +1253,7 @@ mod tests {
                 tap_major(&g, co, ci),
                 vec![0f32; (tile.m() + 2).pow(2) * co * ci],
             );
-            transform_weights(tile, &taps, (co, ci), avx2, &mut u);
+            transform_weights(tile, &taps, (co, ci), simd.avx2(), &mut u);
             // On one thread and on 16 (the GEMMs split by output channels).
             let pools: Vec<_> = [1, 16]
                 .map(|t| {
@@ -1224,10 +1289,10 @@ mod tests {
                     pool.install(|| unsafe {
                         match tile {
                             Tile::F2 => {
-                                conv::<F2, 2, 4>(avx2, &u, &x, ci, &levels, co, dst.get(), &epi)
+                                conv::<F2, 2, 4>(simd, &u, &x, ci, &levels, co, dst.get(), &epi)
                             }
                             Tile::F4 => {
-                                conv::<F4, 4, 6>(avx2, &u, &x, ci, &levels, co, dst.get(), &epi)
+                                conv::<F4, 4, 6>(simd, &u, &x, ci, &levels, co, dst.get(), &epi)
                             }
                         }
                     });
@@ -1236,10 +1301,7 @@ mod tests {
                 let out = run_on(&pools[0]);
                 let same =
                     (out.iter().zip(&run_on(&pools[1]))).all(|(a, b)| a.to_bits() == b.to_bits());
-                assert!(
-                    same,
-                    "{tile:?} avx2 {avx2} {run:?}: 1 and 16 threads differ"
-                );
+                assert!(same, "{tile:?} {simd:?} {run:?}: 1 and 16 threads differ");
                 for (lv, &l) in levels.iter().zip(run) {
                     let (h, w, xl) = (lv.h, lv.w, &inputs[l]);
                     for o in 0..co {
@@ -1260,7 +1322,7 @@ mod tests {
                                 let got = out[lv.out + (o * h + y) * w + xx] as f64;
                                 assert!(
                                     (got - want).abs() <= 1e-3,
-                                    "{tile:?} avx2 {avx2} {run:?} {h}x{w} {o} {y} {xx}: {got} {want}"
+                                    "{tile:?} {simd:?} {run:?} {h}x{w} {o} {y} {xx}: {got} {want}"
                                 );
                             }
                         }
@@ -1270,16 +1332,20 @@ mod tests {
         }
     }
 
-    /// The AVX transforms of F(4×4) give the portable ones' values bit for
-    /// bit (same operations in the same order), on grids of one and several
-    /// vectors per tile row, with a ragged last tile row and column, and
-    /// through a bias + residual + ReLU epilogue.
+    /// The SIMD transforms of F(4×4) (AVX2, and AVX-512F where the CPU has
+    /// it) give the portable ones' values bit for bit (same operations in
+    /// the same order), on grids of one and several vectors per tile row
+    /// (16-tile vectors with and without an 8-tile one after them), with a
+    /// ragged last tile row and column, and through a bias + residual + ReLU
+    /// epilogue; the output-gradient transform likewise.
     #[cfg(target_arch = "x86_64")]
     #[test]
-    fn f4_avx2_transforms_match_the_portable_ones_exactly() {
-        if !super::super::cpu::has_avx2() {
-            return;
-        }
+    fn f4_simd_transforms_match_the_portable_ones_exactly() {
+        let isas: Vec<Simd> = [Simd::Avx2, Simd::Avx512]
+            .into_iter()
+            .filter(|&s| s <= Simd::cpu())
+            .collect();
+        let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(a, b)| a.to_bits() == b.to_bits());
         for (h, w) in [
             (60usize, 80usize),
             (30, 40),
@@ -1287,6 +1353,9 @@ mod tests {
             (13, 29),
             (4, 64),
             (1, 32),
+            (9, 70),
+            (5, 128),
+            (6, 127),
         ] {
             let (th, tw) = (h.div_ceil(4), w.div_ceil(4));
             let tv = tw.next_multiple_of(LANES);
@@ -1295,32 +1364,43 @@ mod tests {
                 .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.013)
                 .collect();
             let ts = th * tw + tv;
-            let run_in = |fast: bool| {
+            // Input (`grad` false) or output-gradient transform of `plane`.
+            let run_in = |simd: Simd, grad: bool| {
                 let mut v = vec![0f32; 36 * ts];
                 let vp = SendPtr(v.as_mut_ptr());
                 // SAFETY: row ξ's tile row `ty`: `tv` floats within `v`.
                 let vrow = |xi: usize, ty: usize| unsafe {
                     std::slice::from_raw_parts_mut(vp.get().add(xi * ts + ty * tw), tv)
                 };
-                if fast {
-                    // SAFETY: the CPU has AVX2 (checked above).
-                    unsafe { f4_avx2::input_plane(&plane, &g, vrow) }
-                } else {
-                    input_plane::<F4, 4, 6>(&plane, &g, vrow)
+                match (simd, grad) {
+                    (Simd::Portable, false) => input_plane::<F4, 4, 6>(&plane, &g, vrow),
+                    (Simd::Portable, true) => grad::grad_plane::<F4, 4, 6>(&plane, &g, vrow),
+                    // SAFETY: the CPU has `simd`'s ISA (filtered above).
+                    (_, false) => unsafe { input_plane_avx2::<F4, 4, 6>(simd, &plane, &g, vrow) },
+                    // SAFETY: as above.
+                    (_, true) => unsafe {
+                        grad::grad_plane_avx2::<F4, 4, 6>(simd, &plane, &g, vrow)
+                    },
                 }
                 v
             };
-            let (want, got) = (run_in(false), run_in(true));
-            for xi in 0..36 {
-                let (a, b) = (&want[xi * ts..][..th * tw], &got[xi * ts..][..th * tw]);
-                assert!(
-                    a.iter().zip(b).all(|(a, b)| a.to_bits() == b.to_bits()),
-                    "input {h}x{w} ξ {xi}"
-                );
+            let want = run_in(Simd::Portable, false);
+            let want_grad = run_in(Simd::Portable, true);
+            for &simd in &isas {
+                for (grad, want) in [(false, &want), (true, &want_grad)] {
+                    let got = run_in(simd, grad);
+                    for xi in 0..36 {
+                        let r = xi * ts..xi * ts + th * tw;
+                        assert!(
+                            same(&want[r.clone()], &got[r]),
+                            "{simd:?} grad {grad} {h}x{w} ξ {xi}"
+                        );
+                    }
+                }
             }
-            // The output transform of those values (as if products), through
-            // each kind of epilogue: none; bias + ReLU; bias + residual +
-            // ReLU (channel 1's).
+            // The output transform of the input transform's values (as if
+            // products), through each kind of epilogue: none; bias + ReLU;
+            // bias + residual + ReLU (channel 1's).
             let bias = [0.25f32, -0.5];
             let residual: Vec<f32> = (0..2 * h * w).map(|i| (i % 7) as f32 * 0.1 - 0.3).collect();
             let m = &want;
@@ -1337,14 +1417,13 @@ mod tests {
                     n: h * w,
                 };
                 let mut a = vec![f32::NAN; h * w];
-                let mut b = vec![f32::NAN; h * w];
                 output_plane::<F4, 4, 6>(mrow, &g, 1, &epi, &mut a);
-                // SAFETY: the CPU has AVX2.
-                unsafe { f4_avx2::output_plane(mrow, &g, 1, &epi, &mut b) };
-                assert!(
-                    a.iter().zip(&b).all(|(a, b)| a.to_bits() == b.to_bits()),
-                    "output {h}x{w} relu {relu}"
-                );
+                for &simd in &isas {
+                    let mut b = vec![f32::NAN; h * w];
+                    // SAFETY: the CPU has `simd`'s ISA.
+                    unsafe { output_plane_avx2::<F4, 4, 6>(simd, mrow, &g, 1, &epi, &mut b) };
+                    assert!(same(&a, &b), "output {simd:?} {h}x{w} relu {relu}");
+                }
             }
         }
     }
