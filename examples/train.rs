@@ -499,8 +499,25 @@ fn keep_freed_memory() {
     }
 }
 
+/// candle runs elementwise ops of 64K+ elements on a pool of its own
+/// threads, whose worker spins for a while after each op; in the training
+/// step those ops are mostly candle's sums of the gradients of tensors used
+/// twice, and the spinning worker competed with the step's rayon threads
+/// for the cores (about a tenth of a step's profile). On the calling thread
+/// alone (`CANDLE_NUM_THREADS=1`) the step ran a median 1.05x faster
+/// (24 alternating runs, faster in 15; AMD Zen 5, docs/training.md). The
+/// setting is process-wide, so the binary makes it, unless it is set.
+fn candle_ops_on_the_calling_thread() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // Before any candle op (the pool is made on first use) and any
+        // other thread.
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 fn main() -> Result<()> {
     keep_freed_memory();
+    candle_ops_on_the_calling_thread();
     let args = Args::parse();
     if let Some(t) = args.threads {
         rayon::ThreadPoolBuilder::new()
