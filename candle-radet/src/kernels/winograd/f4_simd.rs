@@ -33,6 +33,73 @@ fn six<T>(mut f: impl FnMut(usize) -> T) -> [T; 6] {
     [f(0), f(1), f(2), f(3), f(4), f(5)]
 }
 
+/// The enclosing module's vector type `V` of `L` floats and its
+/// elementwise operations, from the ISA's intrinsics, compiled for
+/// `$feature`.
+macro_rules! vector_ops {
+    ($feature:literal, $v:ty, $l:literal, $loadu:ident, $storeu:ident, $set1:ident,
+     $add:ident, $sub:ident, $mul:ident, $max:ident) => {
+        type V = $v;
+        const L: usize = $l;
+
+        /// The vector at `s[i..i + L]`, unchecked (the bounds checks cost
+        /// 20-25% of the transforms' time).
+        ///
+        /// # Safety
+        /// `i + L <= s.len()`.
+        #[inline]
+        #[target_feature(enable = $feature)]
+        unsafe fn load(s: &[f32], i: usize) -> V {
+            debug_assert!(i + L <= s.len());
+            // SAFETY: the caller's promise.
+            unsafe { $loadu(s.as_ptr().add(i)) }
+        }
+
+        /// Stores `v` at `d[i..i + L]`, unchecked.
+        ///
+        /// # Safety
+        /// `i + L <= d.len()`.
+        #[inline]
+        #[target_feature(enable = $feature)]
+        unsafe fn store(d: &mut [f32], i: usize, v: V) {
+            debug_assert!(i + L <= d.len());
+            // SAFETY: the caller's promise.
+            unsafe { $storeu(d.as_mut_ptr().add(i), v) }
+        }
+
+        #[inline]
+        #[target_feature(enable = $feature)]
+        fn splat(x: f32) -> V {
+            $set1(x)
+        }
+
+        #[inline]
+        #[target_feature(enable = $feature)]
+        fn add(a: V, b: V) -> V {
+            $add(a, b)
+        }
+
+        #[inline]
+        #[target_feature(enable = $feature)]
+        fn sub(a: V, b: V) -> V {
+            $sub(a, b)
+        }
+
+        #[inline]
+        #[target_feature(enable = $feature)]
+        fn mul(a: V, b: V) -> V {
+            $mul(a, b)
+        }
+
+        /// `max(a, b)`: `b` where either is NaN (vmaxps).
+        #[inline]
+        #[target_feature(enable = $feature)]
+        fn max(a: V, b: V) -> V {
+            $max(a, b)
+        }
+    };
+}
+
 /// The transforms over the enclosing module's vector `V` of `L` floats and
 /// its operations (`splat`, `add`, `sub`, `mul`, `max`, `load`, `store`,
 /// `split4`, `join4`), every function compiled for `$feature`. A row's
@@ -562,63 +629,18 @@ pub(super) mod avx2 {
 
     use super::{six, Epilogue, Grid, Scratch, LANES, SMALL};
 
-    type V = __m256;
-    const L: usize = 8;
-
-    /// The vector at `s[i..i + 8]`, unchecked (the bounds checks cost
-    /// 20-25% of the transforms' time).
-    ///
-    /// # Safety
-    /// `i + 8 <= s.len()`.
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    unsafe fn load(s: &[f32], i: usize) -> V {
-        debug_assert!(i + L <= s.len());
-        // SAFETY: the caller's promise.
-        unsafe { _mm256_loadu_ps(s.as_ptr().add(i)) }
-    }
-
-    /// Stores `v` at `d[i..i + 8]`, unchecked.
-    ///
-    /// # Safety
-    /// `i + 8 <= d.len()`.
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    unsafe fn store(d: &mut [f32], i: usize, v: V) {
-        debug_assert!(i + L <= d.len());
-        // SAFETY: the caller's promise.
-        unsafe { _mm256_storeu_ps(d.as_mut_ptr().add(i), v) }
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    fn splat(x: f32) -> V {
-        _mm256_set1_ps(x)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    fn add(a: V, b: V) -> V {
-        _mm256_add_ps(a, b)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    fn sub(a: V, b: V) -> V {
-        _mm256_sub_ps(a, b)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    fn mul(a: V, b: V) -> V {
-        _mm256_mul_ps(a, b)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    fn max(a: V, b: V) -> V {
-        _mm256_max_ps(a, b)
-    }
+    vector_ops!(
+        "avx2",
+        __m256,
+        8,
+        _mm256_loadu_ps,
+        _mm256_storeu_ps,
+        _mm256_set1_ps,
+        _mm256_add_ps,
+        _mm256_sub_ps,
+        _mm256_mul_ps,
+        _mm256_max_ps
+    );
 
     /// Eight tiles of four consecutive floats (`a[t]` holds tiles `2t,
     /// 2t+1`) into their four phases: `p[j][k]` is element `j` of tile `k`.
@@ -670,62 +692,18 @@ pub(super) mod avx512 {
 
     use super::{six, Epilogue, Grid, Scratch, LANES, SMALL};
 
-    type V = __m512;
-    const L: usize = 16;
-
-    /// The vector at `s[i..i + 16]`, unchecked.
-    ///
-    /// # Safety
-    /// `i + 16 <= s.len()`.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn load(s: &[f32], i: usize) -> V {
-        debug_assert!(i + L <= s.len());
-        // SAFETY: the caller's promise.
-        unsafe { _mm512_loadu_ps(s.as_ptr().add(i)) }
-    }
-
-    /// Stores `v` at `d[i..i + 16]`, unchecked.
-    ///
-    /// # Safety
-    /// `i + 16 <= d.len()`.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn store(d: &mut [f32], i: usize, v: V) {
-        debug_assert!(i + L <= d.len());
-        // SAFETY: the caller's promise.
-        unsafe { _mm512_storeu_ps(d.as_mut_ptr().add(i), v) }
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    fn splat(x: f32) -> V {
-        _mm512_set1_ps(x)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    fn add(a: V, b: V) -> V {
-        _mm512_add_ps(a, b)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    fn sub(a: V, b: V) -> V {
-        _mm512_sub_ps(a, b)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    fn mul(a: V, b: V) -> V {
-        _mm512_mul_ps(a, b)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    fn max(a: V, b: V) -> V {
-        _mm512_max_ps(a, b)
-    }
+    vector_ops!(
+        "avx512f",
+        __m512,
+        16,
+        _mm512_loadu_ps,
+        _mm512_storeu_ps,
+        _mm512_set1_ps,
+        _mm512_add_ps,
+        _mm512_sub_ps,
+        _mm512_mul_ps,
+        _mm512_max_ps
+    );
 
     /// `_mm512_permutex2var_ps`'s index vector (0-15: the first source's
     /// lanes, 16-31: the second's).
