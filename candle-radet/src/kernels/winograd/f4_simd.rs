@@ -100,11 +100,31 @@ macro_rules! vector_ops {
     };
 }
 
+/// `$f(args…)` at `$k = 0, L, 2L, …` while `$k + L <= $n`, on the
+/// enclosing module's vectors, then [`avx2`]'s `$f` in 8-lane steps while
+/// `$k + 8 <= $n` (none when `L` is 8); evaluates to where it stopped.
+/// `$f` is unsafe: the caller's block vouches for every `$k`.
+macro_rules! blocks {
+    ($n:expr, $k:ident => $f:ident($($arg:expr),*)) => {{
+        let n = $n;
+        let mut $k = 0;
+        while $k + L <= n {
+            $f($($arg),*);
+            $k += L;
+        }
+        while $k + LANES <= n {
+            super::avx2::$f($($arg),*);
+            $k += LANES;
+        }
+        $k
+    }};
+}
+
 /// The transforms over the enclosing module's vector `V` of `L` floats and
 /// its operations (`splat`, `add`, `sub`, `mul`, `max`, `load`, `store`,
 /// `split4`, `join4`), every function compiled for `$feature`. A row's
 /// blocks run `L` tiles at a time, then 8 at a time on [`avx2`]'s blocks
-/// (none when `L` is 8).
+/// ([`blocks`]).
 macro_rules! kernels {
     ($feature:literal) => {
         /// `N` vectors at `s[i + t·stride..]`, `t < N`. (Loops, not
@@ -314,18 +334,10 @@ macro_rules! kernels {
                         zeros
                     }
                 });
-                // SAFETY (both loops): the rows hold `w` floats and the
+                // SAFETY (all blocks): the rows hold `w` floats and the
                 // vectors end at or below w, so the stores at x + 1 end
                 // at or below w + 1 <= wp.
-                let mut x = 0;
-                while x + L <= w {
-                    unsafe { in_vertical(&rows, vert, wp, x) };
-                    x += L;
-                }
-                while x + LANES <= w {
-                    unsafe { super::avx2::in_vertical(&rows, vert, wp, x) };
-                    x += LANES;
-                }
+                let x = unsafe { blocks!(w, x => in_vertical(&rows, vert, wp, x)) };
                 if x < w {
                     // The last partial vector, from zero-padded copies.
                     let mut tail = [[0f32; LANES]; 6];
@@ -337,17 +349,9 @@ macro_rules! kernels {
                     unsafe { super::avx2::in_vertical(&tail, &mut vert[x..], wp, 0) };
                 }
                 for (vi, ph) in vert.chunks_exact(wp).zip(ph_row.chunks_exact_mut(4 * nb)) {
-                    // SAFETY (both loops): `k + L <= tv`: reads up to 4·tv <=
+                    // SAFETY (all blocks): `k + L <= tv`: reads up to 4·tv <=
                     // wp = vi.len(), writes up to 3·nb + tv <= 4·nb = ph.len().
-                    let mut k = 0;
-                    while k + L <= tv {
-                        unsafe { in_phases(vi, ph, nb, k) };
-                        k += L;
-                    }
-                    while k + LANES <= tv {
-                        unsafe { super::avx2::in_phases(vi, ph, nb, k) };
-                        k += LANES;
-                    }
+                    unsafe { blocks!(tv, k => in_phases(vi, ph, nb, k)) };
                     // Tile tv's phases 0 and 1, read as tile tv − 1's last
                     // columns.
                     ph[tv] = vi[4 * tv];
@@ -359,18 +363,10 @@ macro_rules! kernels {
                     let ph = &ph_row[i * 4 * nb..][..4 * nb];
                     let mut out: [&mut [f32]; 6] = six(|j| vrow(i * 6 + j, ty));
                     assert!(out.iter().all(|o| o.len() >= tv));
-                    // SAFETY (both loops): `k + L <= tv < nb`: reads up to
+                    // SAFETY (all blocks): `k + L <= tv < nb`: reads up to
                     // 3·nb + tv <= ph.len(), writes up to `tv` of each row
                     // (checked above).
-                    let mut k = 0;
-                    while k + L <= tv {
-                        unsafe { in_horizontal(ph, nb, &mut out, k) };
-                        k += L;
-                    }
-                    while k + LANES <= tv {
-                        unsafe { super::avx2::in_horizontal(ph, nb, &mut out, k) };
-                        k += LANES;
-                    }
+                    unsafe { blocks!(tv, k => in_horizontal(ph, nb, &mut out, k)) };
                 }
             }
         }
@@ -466,17 +462,9 @@ macro_rules! kernels {
                 for (ty, vert) in verts.chunks_exact_mut(24 * tv).enumerate() {
                     let rows: [&[f32]; 6] = six(|i| mrow(i * 6 + j, ty));
                     assert!(rows.iter().all(|r| r.len() >= tv));
-                    // SAFETY (both loops): `k + L <= tv`: within the rows
+                    // SAFETY (all blocks): `k + L <= tv`: within the rows
                     // (checked above) and the tile row's 24·tv values.
-                    let mut k = 0;
-                    while k + L <= tv {
-                        unsafe { out_vertical(&rows, vert, tv, j, k) };
-                        k += L;
-                    }
-                    while k + LANES <= tv {
-                        unsafe { super::avx2::out_vertical(&rows, vert, tv, j, k) };
-                        k += LANES;
-                    }
+                    unsafe { blocks!(tv, k => out_vertical(&rows, vert, tv, j, k)) };
                 }
             }
             // The epilogue (as `Epilogue::segment`: `(x + bias) +
@@ -497,18 +485,10 @@ macro_rules! kernels {
                         row: &mut *row,
                         lo: w,
                     };
-                    // SAFETY (both loops): `k + L <= tv`: reads up to
+                    // SAFETY (all blocks): `k + L <= tv`: reads up to
                     // 5·tv + tv = vr.len(); `whole` <= w, the row's and
                     // the residual's length; `row` holds 4·tv.
-                    let mut k = 0;
-                    while k + L <= tv {
-                        unsafe { out_horizontal(vr, tv, k, &mut r, e) };
-                        k += L;
-                    }
-                    while k + LANES <= tv {
-                        unsafe { super::avx2::out_horizontal(vr, tv, k, &mut r, e) };
-                        k += LANES;
-                    }
+                    unsafe { blocks!(tv, k => out_horizontal(vr, tv, k, &mut r, e)) };
                     let lo = r.lo;
                     if lo < w {
                         let yrow = &mut y[yy * w + lo..(yy + 1) * w];
@@ -582,31 +562,15 @@ macro_rules! kernels {
                         r.fill(0.0);
                     }
                 }
-                // SAFETY (both loops): `x + L <= wp`.
-                let mut x = 0;
-                while x + L <= wp {
-                    unsafe { grad_vertical(rows, vert, wp, x) };
-                    x += L;
-                }
-                while x + LANES <= wp {
-                    unsafe { super::avx2::grad_vertical(rows, vert, wp, x) };
-                    x += LANES;
-                }
+                // SAFETY (all blocks): `x + L <= wp`.
+                unsafe { blocks!(wp, x => grad_vertical(rows, vert, wp, x)) };
                 for (i, vi) in vert.chunks_exact(wp).enumerate() {
                     let mut out: [&mut [f32]; 6] = six(|j| drow(i * 6 + j, ty));
                     assert!(out.iter().all(|o| o.len() >= tv));
-                    // SAFETY (both loops): `k + L <= tv`: reads up to 4·tv
+                    // SAFETY (all blocks): `k + L <= tv`: reads up to 4·tv
                     // = vi.len(), writes up to `tv` of each row (checked
                     // above).
-                    let mut k = 0;
-                    while k + L <= tv {
-                        unsafe { grad_horizontal(vi, &mut out, k) };
-                        k += L;
-                    }
-                    while k + LANES <= tv {
-                        unsafe { super::avx2::grad_horizontal(vi, &mut out, k) };
-                        k += LANES;
-                    }
+                    unsafe { blocks!(tv, k => grad_horizontal(vi, &mut out, k)) };
                 }
             }
         }

@@ -286,7 +286,7 @@ impl Transformed {
         Self {
             f4,
             simd,
-            corrupt: corrupt.is_some() && corrupt == simd.path(),
+            corrupt: corrupt.is_some_and(|c| simd.path() == Some(c)),
             taps: tap_major(oihw, co, ci),
             co,
             ci,
