@@ -126,6 +126,11 @@ struct Args {
     /// Keep-ratio resize target, WxH.
     #[arg(long, default_value = "640x480")]
     size: String,
+    /// The input size written into the model for inference (and used by
+    /// the validation), WxH; default: --size. Choose it on a validation
+    /// split: the default model, trained at 320x240, scores best at 400x300.
+    #[arg(long)]
+    test_size: Option<String>,
     /// Peak learning rate (OneCycle).
     #[arg(long, default_value_t = 4e-4)]
     lr: f64,
@@ -232,11 +237,14 @@ impl ValAp {
     }
 }
 
-fn parse_size(s: &str) -> Result<(u32, u32)> {
-    let (w, h) = s.split_once('x').context("--size must be WxH")?;
+/// `WxH` of option `flag`.
+fn parse_size(s: &str, flag: &str) -> Result<(u32, u32)> {
+    let (w, h) = s
+        .split_once('x')
+        .with_context(|| format!("{flag} must be WxH"))?;
     Ok((
-        w.parse().context("--size width")?,
-        h.parse().context("--size height")?,
+        w.parse().with_context(|| format!("{flag} width"))?,
+        h.parse().with_context(|| format!("{flag} height"))?,
     ))
 }
 
@@ -360,7 +368,7 @@ fn bench(args: &Args) -> Result<()> {
     if args.iters == 0 || args.batch == 0 {
         bail!("--iters and --batch must be at least 1");
     }
-    let (w, h) = parse_size(&args.size)?;
+    let (w, h) = parse_size(&args.size, "--size")?;
     let names: Vec<String> = match classes(args)? {
         Some(c) => c.pairs().iter().map(|p| p.1.clone()).collect(),
         None => (0..8).map(|i| format!("class_{i}")).collect(),
@@ -534,7 +542,7 @@ fn main() -> Result<()> {
     if args.checkpoint_every == 0 {
         bail!("--checkpoint-every must be at least 1");
     }
-    let size = parse_size(&args.size)?;
+    let size = parse_size(&args.size, "--size")?;
     let sampling = Sampling::from(args.sampling);
     // Masks drive mask sampling and the random background.
     let with_masks = matches!(sampling, Sampling::Mask) || args.backgrounds.is_some();
@@ -610,7 +618,11 @@ fn main() -> Result<()> {
         );
     }
     net.set_classes(&cats, args.dataset.clone())?;
-    net.set_input_size(size);
+    let test_size = match &args.test_size {
+        Some(t) => parse_size(t, "--test-size")?,
+        None => size,
+    };
+    net.set_input_size(test_size);
     let val_ap = match (&args.val_data, &args.val_split) {
         (Some(d), Some(s)) if args.eval_every > 0 => {
             Some(ValAp::open(d, s, args.val_images, &cats)?)
@@ -633,7 +645,7 @@ fn main() -> Result<()> {
             .with_context(|| format!("resuming from {}", last.display()))?;
         // The checkpoint holds the weights; the metadata is this run's.
         trainer.net.set_classes(&cats, args.dataset.clone())?;
-        trainer.net.set_input_size(size);
+        trainer.net.set_input_size(test_size);
         (log, val_log) = truncate_log(&log_path, trainer.iter)?;
         eprintln!("resumed at iteration {}", trainer.iter);
     } else if log_path.exists() {

@@ -56,6 +56,8 @@ fn train_args(data: &Path, out: &Path, iters: u64) -> Vec<String> {
         "2",
         "--size",
         "160x120",
+        "--test-size",
+        "200x150",
         "--threads",
         "1",
         "--checkpoint-every",
@@ -156,6 +158,8 @@ fn synth_train_detect_resume() {
     let cfg = candle_radet::weights::read_config(&full.join("model.safetensors")).unwrap();
     assert_eq!(cfg.classes, ["logo_disc", "coffee_cup", "gold_coin"]);
     assert_eq!(cfg.category_ids, Some(vec![1, 2, 6]));
+    // ... and runs at the size `--test-size` asked for.
+    assert_eq!(cfg.test.input_size, (200, 150));
     let json = root.join("det.json");
     let img = data.join("train/000000/rgb/000000.png");
     let o = common::run_example(

@@ -250,20 +250,29 @@ fn part(i: usize, parts: usize, len: usize) -> (usize, usize) {
     (i * len / parts, (i + 1) * len / parts)
 }
 
-/// Whether `g` runs as Winograd, as in inference: 3x3, stride 1, padding
-/// 1, 8+ channels each way.
+/// Whether `g` runs as Winograd: 3x3, stride 1, padding 1, 8+ channels
+/// each way, as in inference, on images of at least
+/// [`WINOGRAD_MIN_PIXELS`].
 fn winograd_geom(g: &Geom) -> bool {
-    (g.k, g.stride, g.pad) == (3, 1, 1) && g.c >= 8 && g.o >= 8
+    (g.k, g.stride, g.pad) == (3, 1, 1) && g.c >= 8 && g.o >= 8 && g.h * g.w >= WINOGRAD_MIN_PIXELS
 }
 
+/// Below this many pixels per image a training conv (forward and both
+/// gradients) runs as im2col GEMMs: on the small preset's head levels
+/// (8 × 64 channels, forward and backward, alternating on Zen 5) 10x10 took
+/// 0.85–0.95x the Winograd time, 8x8 0.66–0.7x, 5x5 0.6–0.75x and 3x3
+/// 0.7x (the transforms pad such rows to whole vectors and their fixed
+/// costs dominate); 12x12 and 256-channel 10x10 were level.
+const WINOGRAD_MIN_PIXELS: usize = 128;
+
 /// The tile size the weight gradient of `g` runs on as Winograd, if it
-/// does: images of 64+ pixels (on smaller ones the im2col GEMM was as fast
-/// or faster), F(4×4) from 128 of its tiles over the batch (the length of
-/// its GEMMs' sums; below it, F(2×2)'s longer sums won, 20 against 29 ms at
-/// 8 × 10x10 × 256 channels), F(2×2) below.
+/// does: F(4×4) from 128 of its tiles over the batch (the length of its
+/// GEMMs' sums; below it, F(2×2)'s longer sums won: 20 against 29 ms at
+/// 8 × 10x10 × 256 channels, before such maps moved to im2col), F(2×2)
+/// below.
 fn winograd_grad_tile(g: &Geom) -> Option<super::winograd::Tile> {
     use super::winograd::Tile;
-    if !winograd_geom(g) || g.h * g.w < 64 {
+    if !winograd_geom(g) {
         return None;
     }
     let tiles = g.n * g.h.div_ceil(4) * g.w.div_ceil(4);
@@ -910,6 +919,8 @@ mod tests {
         check(1, 8, 36, 40, 16, 3, 1, 1);
         // The weight gradient as F(4×4): 128+ of its tiles over the batch.
         check(3, 8, 37, 42, 9, 3, 1, 1);
+        // 3x3 stride 1 below WINOGRAD_MIN_PIXELS: im2col.
+        check(2, 8, 10, 12, 8, 3, 1, 1);
     }
 
     #[test]
