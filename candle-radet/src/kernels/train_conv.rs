@@ -8,10 +8,12 @@
 //! `Y = W·cols(X)`, `dcols = Wᵀ·dY` (scattered back by col2im) and
 //! `dW = Σₙ dYₙ·cols(Xₙ)ᵀ`, as im2col GEMMs on the blocked [`sgemm`]. The
 //! columns are rebuilt in the backward pass instead of kept, so a layer
-//! holds only its input, as with candle's op. The 3x3 stride-1 convs run
-//! all three as Winograd instead: the forward and the input gradient (a
-//! conv with the transposed, flipped kernels) on the inference kernels,
-//! the weight gradient on [`super::winograd::grad_weight`].
+//! holds only its input, as with candle's op. The 3x3 stride-1 convs of
+//! 128+ pixels (or 256+ channels, [`winograd_geom`]) run all three as
+//! Winograd instead, in groups of images ([`images_per_group`]): the
+//! forward and the input gradient (a conv with the transposed, flipped
+//! kernels) on the inference kernels, the weight gradient on
+//! [`super::winograd::grad_weight`].
 //!
 //! Work splits into items of whole images and row bands (forward), channel
 //! blocks (input gradient) or output-channel blocks (weight gradient), at
@@ -252,9 +254,12 @@ fn part(i: usize, parts: usize, len: usize) -> (usize, usize) {
 
 /// Whether `g` runs as Winograd: 3x3, stride 1, padding 1, 8+ channels
 /// each way, as in inference, on images of at least
-/// [`WINOGRAD_MIN_PIXELS`].
+/// [`WINOGRAD_MIN_PIXELS`] unless both sides have 256+ channels.
 fn winograd_geom(g: &Geom) -> bool {
-    (g.k, g.stride, g.pad) == (3, 1, 1) && g.c >= 8 && g.o >= 8 && g.h * g.w >= WINOGRAD_MIN_PIXELS
+    (g.k, g.stride, g.pad) == (3, 1, 1)
+        && g.c >= 8
+        && g.o >= 8
+        && (g.h * g.w >= WINOGRAD_MIN_PIXELS || g.c.min(g.o) >= 256)
 }
 
 /// Below this many pixels per image a training conv (forward and both
@@ -262,7 +267,8 @@ fn winograd_geom(g: &Geom) -> bool {
 /// (8 × 64 channels, forward and backward, alternating on Zen 5) 10x10 took
 /// 0.85–0.95x the Winograd time, 8x8 0.66–0.7x, 5x5 0.6–0.75x and 3x3
 /// 0.7x (the transforms pad such rows to whole vectors and their fixed
-/// costs dominate); 12x12 and 256-channel 10x10 were level.
+/// costs dominate); 12x12 was level. ResNet-18's 256-channel 10x10 convs
+/// stay Winograd: as im2col they took 19 against 13 ms per step each.
 const WINOGRAD_MIN_PIXELS: usize = 128;
 
 /// The tile size the weight gradient of `g` runs on as Winograd, if it
@@ -280,41 +286,75 @@ fn winograd_grad_tile(g: &Geom) -> Option<super::winograd::Tile> {
 }
 
 /// `y = conv3x3(x, oihw)` (stride 1, padding 1) for `[N, Ci, H, W]` `x`
-/// as Winograd (the weights transformed for this call), `[N, Co, H, W]`.
-/// The images run as the levels of one convolution: their tiles are the
-/// columns of one set of GEMMs (and pick the tile size together), which
-/// made the step 1.08x faster than a set per image (median of 19 pairs,
-/// 0.76–1.34 on a noisy machine; the small maps' GEMMs were a few dozen
-/// tiles wide).
+/// as Winograd (the weights transformed once for this call), `[N, Co, H,
+/// W]`. The images run in groups of about [`GROUP_TILES`] tiles
+/// ([`images_per_group`]), one group per task: each group's images are the
+/// levels of one convolution (their tiles the columns of one set of
+/// GEMMs).
 fn winograd(
     x: &[f32],
     oihw: &[f32],
     (n, ci, co, h, w): (usize, usize, usize, usize, usize),
 ) -> Vec<f32> {
-    let opts = super::KernelOptions::default();
+    let opts = super::KernelOptions {
+        // Made once, shared by the groups.
+        keep_winograd: true,
+        ..super::KernelOptions::default()
+    };
     let tr = super::winograd::Transformed::with_options(oihw, (co, ci), &opts);
     let (per_in, per_out) = (ci * h * w, co * h * w);
-    let levels: Vec<super::winograd::Level> = (0..n)
-        .map(|i| super::winograd::Level {
-            x: i * per_in,
-            out: i * per_out,
-            h,
-            w,
-        })
-        .collect();
+    let levels = image_levels(n, (per_in, per_out), (h, w));
     let epi = |_| super::epilogue::Epilogue {
         bias: None,
         residual: None,
         relu: false,
         n: h * w,
     };
-    // SAFETY: `conv_batch` writes every level's (image's) outputs, which
-    // tile the `n · per_out` elements; the inputs are `n` images of `per_in`.
+    // SAFETY: the groups' levels (images) tile the `n · per_out` outputs,
+    // each written whole by its group's `conv_batch`, and lie within the
+    // `n` input images of `per_in`; the groups write disjoint images.
     unsafe {
         super::ptr::uninit_output(n * per_out, |dst| {
-            super::winograd::conv_batch(&tr, (x, n * per_in), &levels, (dst.get(), 0), 1, epi)
+            levels.par_chunks(images_per_group(h, w)).for_each(|group| {
+                super::winograd::conv_batch(&tr, (x, n * per_in), group, (dst.get(), 0), 1, epi)
+            })
         })
     }
+}
+
+/// One Winograd level per image of a batch of `n` images of `h × w`: image
+/// `i`'s input at `i · per_in`, its output at `i · per_out`.
+fn image_levels(
+    n: usize,
+    (per_in, per_out): (usize, usize),
+    (h, w): (usize, usize),
+) -> Vec<super::winograd::Level> {
+    (0..n)
+        .map(|i| super::winograd::Level {
+            x: i * per_in,
+            out: i * per_out,
+            h,
+            w,
+        })
+        .collect()
+}
+
+/// About how many 4×4 output tiles one group of a training Winograd conv
+/// spans ([`images_per_group`]).
+const GROUP_TILES: usize = 100;
+
+/// Images per group of a training Winograd conv (forward, input gradient
+/// and weight gradient) of `h × w` images: about [`GROUP_TILES`] 4×4
+/// tiles, at least one image. One set of GEMMs over the whole batch (as
+/// before) streamed its transformed inputs and products (2.25x the
+/// activations each for F(4×4)) through memory; groups of this size keep
+/// them near the core that made them, and each task is a whole group. The
+/// forward alone, against the whole batch at once (8 images, 2 threads,
+/// alternating on Zen 5): 64 ch 40x40 1.3–1.9x, 32 ch 80x80 1.3–1.6x, 128
+/// ch 20x20 1.1–1.2x, 64 ch 20x20 1.1x. The groups depend on the image
+/// size only, so the bits do not depend on the thread count.
+fn images_per_group(h: usize, w: usize) -> usize {
+    GROUP_TILES.div_ceil(h.div_ceil(4) * w.div_ceil(4)).max(1)
 }
 
 /// The column matrix of output rows `oy0..oy1` of image `xi`, as a
@@ -437,7 +477,12 @@ pub(super) fn grad_input(dy: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
 pub(super) fn grad_weight(x: &[f32], dy: &[f32], g: &Geom) -> Vec<f32> {
     if let Some(tile) = winograd_grad_tile(g) {
         let simd = super::winograd::simd_allowed(&super::KernelOptions::default());
-        return super::winograd::grad_weight(x, dy, (g.n, g.c, g.o, g.h, g.w), tile, simd);
+        // Each group's products are `36 · O · C` floats until they are
+        // summed: at most about 32 MB of them (R50's 512-channel convs run
+        // as one group).
+        let groups_max = ((8 << 20) / (36 * g.o * g.c).max(1)).max(1);
+        let group = images_per_group(g.h, g.w).max(g.n.div_ceil(groups_max));
+        return super::winograd::grad_weight(x, dy, (g.n, g.c, g.o, g.h, g.w), tile, simd, group);
     }
     let (l, kd) = (g.l(), g.kdim());
     let blocks = g.split(g.o.div_ceil(ROW_BLOCK));

@@ -11,8 +11,10 @@
 //! [tiles × Ci]` whose reduction runs over every tile of every image:
 //! F(4×4)'s 36 products per 16 outputs against im2col's 144.
 //!
-//! The sum over tiles runs in the order of the images and their tiles, in
-//! the `sgemm` blocks of the tile count, whatever the number of threads.
+//! The images run in groups (a given number per group), one group per
+//! task, each summing its tiles in the `sgemm` blocks of its tile count;
+//! the groups' sums are added in the order of the images, so the bits do
+//! not depend on the number of threads.
 
 use rayon::prelude::*;
 
@@ -26,14 +28,15 @@ use super::{
 
 /// `dW` `[Co, Ci, 3, 3]` of the 3x3 stride-1 padding-1 convolution of the
 /// `n` images `x` (`[n, Ci, h, w]`) whose output gradient is `dy`
-/// (`[n, Co, h, w]`), on `tile`; `simd`: the transforms' vector code, as
-/// far as the CPU has it.
+/// (`[n, Co, h, w]`), on `tile`, in groups of `group` images; `simd`: the
+/// transforms' vector code, as far as the CPU has it.
 pub(crate) fn grad_weight(
     x: &[f32],
     dy: &[f32],
     (n, ci, co, h, w): (usize, usize, usize, usize, usize),
     tile: Tile,
     simd: Simd,
+    group: usize,
 ) -> Vec<f32> {
     assert!(x.len() >= n * ci * h * w && dy.len() >= n * co * h * w);
     let simd = simd.min(Simd::cpu());
@@ -47,8 +50,8 @@ pub(crate) fn grad_weight(
         })
         .collect();
     match tile {
-        Tile::F2 => grad::<F2, 2, 4>(simd, x, dy, (ci, co), &levels),
-        Tile::F4 => grad::<F4, 4, 6>(simd, x, dy, (ci, co), &levels),
+        Tile::F2 => grad::<F2, 2, 4>(simd, x, dy, (ci, co), &levels, group),
+        Tile::F4 => grad::<F4, 4, 6>(simd, x, dy, (ci, co), &levels, group),
     }
 }
 
@@ -58,12 +61,63 @@ fn grad<T: Transform<M, A>, const M: usize, const A: usize>(
     dy: &[f32],
     (ci, co): (usize, usize),
     levels: &[Level],
+    group: usize,
 ) -> Vec<f32> {
-    let p = A * A;
     let mut dw = vec![0f32; co * ci * 9];
-    let (placed, t, written) = place::<T, M, A>(levels, simd);
-    if t == 0 || co == 0 || ci == 0 {
+    if levels.is_empty() || co == 0 || ci == 0 {
         return dw;
+    }
+    // Each group's M[ξ], then their sum in the groups' order.
+    let mut parts = levels
+        .par_chunks(group.max(1))
+        .map(|g| products::<T, M, A>(simd, x, dy, (ci, co), g))
+        .collect::<Vec<_>>()
+        .into_iter()
+        .flatten();
+    let Some(mut prods) = parts.next() else {
+        return dw;
+    };
+    for part in parts {
+        prods
+            .par_chunks_mut(4096)
+            .zip(part.par_chunks(4096))
+            .for_each(|(s, p)| {
+                for (s, p) in s.iter_mut().zip(p) {
+                    *s += p;
+                }
+            });
+    }
+    // dW = Gᵀ M G per (o, c), in f64.
+    dw.par_chunks_mut(ci * 9).enumerate().for_each(|(o, row)| {
+        for (c, k) in row.chunks_exact_mut(9).enumerate() {
+            let m = |i: usize, j: usize| prods[((i * A + j) * co + o) * ci + c] as f64;
+            // Columns first: rows[i][kx] = (Gᵀ m_i)[kx].
+            let rows: [[f64; 3]; A] =
+                std::array::from_fn(|i| T::gt(std::array::from_fn(|j| m(i, j))));
+            for kx in 0..3 {
+                let col = T::gt(std::array::from_fn(|i| rows[i][kx]));
+                for ky in 0..3 {
+                    k[ky * 3 + kx] = col[ky] as f32;
+                }
+            }
+        }
+    });
+    dw
+}
+
+/// `M[ξ] = Σ_tiles D[ξ] ⊙ V[ξ]`, `[A² × Co × Ci]`, over the tiles of
+/// `levels` (`None` if they have none).
+fn products<T: Transform<M, A>, const M: usize, const A: usize>(
+    simd: Simd,
+    x: &[f32],
+    dy: &[f32],
+    (ci, co): (usize, usize),
+    levels: &[Level],
+) -> Option<Vec<f32>> {
+    let p = A * A;
+    let (placed, t, written) = place::<T, M, A>(levels, simd);
+    if t == 0 {
+        return None;
     }
     // Only the first `t` columns are read (the reduction); the transforms
     // write up to `written`.
@@ -109,22 +163,7 @@ fn grad<T: Transform<M, A>, const M: usize, const A: usize>(
     });
     // SAFETY: the GEMMs wrote every row of every M[ξ] (`t > 0` terms).
     unsafe { prods.set_len(p * co * ci) };
-    // dW = Gᵀ M G per (o, c), in f64.
-    dw.par_chunks_mut(ci * 9).enumerate().for_each(|(o, row)| {
-        for (c, k) in row.chunks_exact_mut(9).enumerate() {
-            let m = |i: usize, j: usize| prods[((i * A + j) * co + o) * ci + c] as f64;
-            // Columns first: rows[i][kx] = (Gᵀ m_i)[kx].
-            let rows: [[f64; 3]; A] =
-                std::array::from_fn(|i| T::gt(std::array::from_fn(|j| m(i, j))));
-            for kx in 0..3 {
-                let col = T::gt(std::array::from_fn(|i| rows[i][kx]));
-                for ky in 0..3 {
-                    k[ky * 3 + kx] = col[ky] as f32;
-                }
-            }
-        }
-    });
-    dw
+    Some(prods)
 }
 
 /// [`grad_plane`] compiled for AVX2; for F(4×4) on rows of whole vectors,
