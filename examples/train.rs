@@ -162,6 +162,11 @@ struct Args {
     /// Switch off the horizontal flip (default: on, p 0.5).
     #[arg(long)]
     no_flip: bool,
+    /// Random zoom after the resize, factor drawn from LO,HI (e.g.
+    /// 0.8,1.25): crops or pads back to the training size (default: off;
+    /// not in the official pipeline).
+    #[arg(long)]
+    zoom: Option<String>,
     /// Skip unusable scenes, images and samples (counted, printed at the
     /// end) instead of stopping (default: stop at the first).
     #[arg(long)]
@@ -235,6 +240,19 @@ impl ValAp {
         let e = bop::score_detector(&net.detector()?, &self.ds, &self.images, &self.gt)?;
         Ok((e.stats.ap, e.stats.ap50))
     }
+}
+
+/// `--zoom LO,HI`: positive factors, `LO <= HI`.
+fn parse_zoom(s: &str) -> Result<(f64, f64)> {
+    let (lo, hi) = s.split_once(',').context("--zoom must be LO,HI")?;
+    let (lo, hi): (f64, f64) = (
+        lo.trim().parse().context("--zoom LO")?,
+        hi.trim().parse().context("--zoom HI")?,
+    );
+    if !(lo > 0.0 && lo <= hi && hi.is_finite()) {
+        bail!("--zoom {s}: need 0 < LO <= HI");
+    }
+    Ok((lo, hi))
 }
 
 /// `WxH` of option `flag`.
@@ -559,6 +577,7 @@ fn main() -> Result<()> {
             AugmentConfig::default().color
         },
         flip_prob: if args.no_flip { 0.0 } else { 0.5 },
+        zoom: args.zoom.as_deref().map(parse_zoom).transpose()?,
         ..AugmentConfig::default()
     };
     let data_cfg = TrainDataConfig {

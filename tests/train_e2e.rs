@@ -58,6 +58,8 @@ fn train_args(data: &Path, out: &Path, iters: u64) -> Vec<String> {
         "160x120",
         "--test-size",
         "200x150",
+        "--zoom",
+        "0.8,1.25",
         "--threads",
         "1",
         "--checkpoint-every",

@@ -1,6 +1,8 @@
 //! The official training augmentation (SPEC §6), in the official order:
 //! keep-ratio resize → random background behind the visible masks →
-//! CosyPose colour augmentation → horizontal flip.
+//! CosyPose colour augmentation → horizontal flip; and, off by default, a
+//! random zoom after the resize ([`zoom_sample`]), which the official
+//! pipeline does not have.
 //!
 //! Everything is a pure function of the sample and a `u64` seed (each stage
 //! draws from its own [`Rng`] stream derived from the seed, so switching one
@@ -100,6 +102,10 @@ pub struct AugmentConfig {
     pub color: Option<ColorAug>,
     /// Probability of a horizontal flip (0.5).
     pub flip_prob: f64,
+    /// Random zoom after the resize, its factor drawn uniformly from
+    /// `(lo, hi)` ([`zoom_sample`]; default off, not in the official
+    /// pipeline): objects at more scales than the resize alone gives.
+    pub zoom: Option<(f64, f64)>,
 }
 
 impl Default for AugmentConfig {
@@ -110,6 +116,7 @@ impl Default for AugmentConfig {
             background_prob: 0.3,
             color: Some(ColorAug::default()),
             flip_prob: 0.5,
+            zoom: None,
         }
     }
 }
@@ -178,6 +185,7 @@ impl Backgrounds {
 const STAGE_BACKGROUND: u64 = 1;
 const STAGE_COLOR: u64 = 2;
 const STAGE_FLIP: u64 = 3;
+const STAGE_ZOOM: u64 = 4;
 
 fn stage_rng(seed: u64, stage: u64) -> Rng {
     Rng::new(splitmix64(
@@ -215,6 +223,12 @@ pub fn augment(
     if cfg.resize {
         resize_sample(&mut s, cfg.size)?;
     }
+    if let Some(range) = cfg.zoom {
+        let mut rng = stage_rng(seed, STAGE_ZOOM);
+        let factor = uniform(&mut rng, range);
+        let at = (rng.next_f64(), rng.next_f64());
+        zoom_sample(&mut s, factor, at)?;
+    }
     if let (Some(bg), Some(masks)) = (backgrounds, s.masks.as_ref()) {
         let mut rng = stage_rng(seed, STAGE_BACKGROUND);
         if rng.next_f64() < cfg.background_prob {
@@ -248,6 +262,128 @@ pub fn resize_sample(s: &mut TrainSample, size: (u32, u32)) -> Result<()> {
     s.boxes = r.boxes;
     s.masks = r.masks;
     Ok(())
+}
+
+/// Zooms a sample by `factor` and puts it back on its own canvas: the
+/// image (bilinear), boxes and masks (nearest) scaled, then a window of the
+/// canvas's size cropped from it (`factor` > 1) or it placed on black
+/// (`factor` < 1), at `at` (each in 0..1) of the slack on each axis. Boxes
+/// are clipped to the canvas; instances left without a box or without a
+/// visible pixel are dropped, and a sample that would lose all of them is
+/// left as it is.
+///
+/// ```
+/// use candle_radet::train::{augment::zoom_sample, TrainSample};
+/// let mut s = TrainSample {
+///     image: image::RgbImage::new(40, 30),
+///     boxes: vec![[10.0, 10.0, 20.0, 16.0]],
+///     labels: vec![0],
+///     masks: None,
+///     source: "example".into(),
+/// };
+/// zoom_sample(&mut s, 2.0, (0.0, 0.0)).unwrap(); // the top-left quarter
+/// assert_eq!(s.image.dimensions(), (40, 30));
+/// assert_eq!(s.boxes[0], [20.0, 20.0, 40.0, 30.0]);
+/// ```
+pub fn zoom_sample(s: &mut TrainSample, factor: f64, at: (f64, f64)) -> Result<()> {
+    let (w, h) = (s.image.width() as usize, s.image.height() as usize);
+    if !(factor.is_finite() && factor > 0.0) {
+        return Err(Error::Train(format!("zoom factor {factor} is not positive")));
+    }
+    let zw = ((w as f64 * factor).round() as usize).max(1);
+    let zh = ((h as f64 * factor).round() as usize).max(1);
+    if w == 0 || h == 0 || (zw, zh) == (w, h) {
+        return Ok(());
+    }
+    // Zoomed pixel (x, y) lands at (x + dx, y + dy) of the canvas.
+    let offset = |z: usize, n: usize, a: f64| -> isize {
+        let slack = z.abs_diff(n) as f64 * a.clamp(0.0, 1.0);
+        if z >= n {
+            -(slack.floor() as isize)
+        } else {
+            slack.floor() as isize
+        }
+    };
+    let (dx, dy) = (offset(zw, w, at.0), offset(zh, h, at.1));
+    let (sx, sy) = (zw as f64 / w as f64, zh as f64 / h as f64);
+    let map = |v: f32, scale: f64, d: isize, n: usize| {
+        (v as f64 * scale + d as f64).clamp(0.0, n as f64) as f32
+    };
+    let boxes: Vec<[f32; 4]> = s
+        .boxes
+        .iter()
+        .map(|b| {
+            [
+                map(b[0], sx, dx, w),
+                map(b[1], sy, dy, h),
+                map(b[2], sx, dx, w),
+                map(b[3], sy, dy, h),
+            ]
+        })
+        .collect();
+    let masks: Option<Vec<Vec<u8>>> = s.masks.as_ref().map(|ms| {
+        ms.iter()
+            .map(|m| {
+                let z = super::prep::resize_mask_nearest(m.as_raw(), w, h, zw, zh);
+                place(&z, (zw, zh), 1, (dx, dy), (w, h))
+            })
+            .collect()
+    });
+    let keep: Vec<bool> = boxes
+        .iter()
+        .enumerate()
+        .map(|(i, b)| {
+            b[2] > b[0]
+                && b[3] > b[1]
+                && masks
+                    .as_ref()
+                    .is_none_or(|ms| ms.get(i).is_some_and(|m| m.iter().any(|&p| p != 0)))
+        })
+        .collect();
+    if !keep.iter().any(|&k| k) {
+        return Ok(());
+    }
+    let zoomed = imgops::resize_bilinear_u8(s.image.as_raw(), w, h, 3, zw, zh);
+    s.image = RgbImage::from_raw(w as u32, h as u32, place(&zoomed, (zw, zh), 3, (dx, dy), (w, h)))
+        .ok_or_else(|| Error::Train("zoomed image buffer".into()))?;
+    let kept = |i: &usize| keep[*i];
+    s.boxes = (0..boxes.len()).filter(kept).map(|i| boxes[i]).collect();
+    s.labels = (0..s.labels.len()).filter(kept).map(|i| s.labels[i]).collect();
+    if let Some(ms) = masks {
+        s.masks = Some(
+            ms.into_iter()
+                .enumerate()
+                .filter(|(i, _)| keep[*i])
+                .map(|(_, m)| {
+                    GrayImage::from_raw(w as u32, h as u32, m)
+                        .ok_or_else(|| Error::Train("zoomed mask buffer".into()))
+                })
+                .collect::<Result<_>>()?,
+        );
+    }
+    Ok(())
+}
+
+/// `src` (`z.0 × z.1` pixels of `c` channels) on a zero canvas of `n.0 ×
+/// n.1`, its pixel (x, y) at (x + d.0, y + d.1); what falls outside is cut.
+fn place(src: &[u8], z: (usize, usize), c: usize, d: (isize, isize), n: (usize, usize)) -> Vec<u8> {
+    let ((zw, zh), (dx, dy), (w, h)) = (z, d, n);
+    let mut out = vec![0u8; w * h * c];
+    let x0 = dx.clamp(0, w as isize) as usize;
+    let x1 = (dx + zw as isize).clamp(0, w as isize) as usize;
+    if x0 >= x1 {
+        return out;
+    }
+    let sx0 = (x0 as isize - dx) as usize;
+    for y in 0..h {
+        let sy = y as isize - dy;
+        if sy < 0 || sy >= zh as isize {
+            continue;
+        }
+        let from = (sy as usize * zw + sx0) * c;
+        out[(y * w + x0) * c..(y * w + x1) * c].copy_from_slice(&src[from..from + (x1 - x0) * c]);
+    }
+    out
 }
 
 /// The official `RandomBackground`: `back` is resized to the image
@@ -494,6 +630,68 @@ fn box_blur_line(line: &mut [u8], radius: f32, pad: &mut Vec<u32>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn sample(w: u32, h: u32, boxes: Vec<[f32; 4]>) -> TrainSample {
+        let img = RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, 7]));
+        let masks = boxes
+            .iter()
+            .map(|b| {
+                GrayImage::from_fn(w, h, |x, y| {
+                    let (x, y) = (x as f32 + 0.5, y as f32 + 0.5);
+                    image::Luma([u8::from(x > b[0] && x < b[2] && y > b[1] && y < b[3]) * 255])
+                })
+            })
+            .collect();
+        TrainSample {
+            image: img,
+            labels: (0..boxes.len()).collect(),
+            boxes,
+            masks: Some(masks),
+            source: "test".into(),
+        }
+    }
+
+    #[test]
+    fn zoom_in_crops_and_moves_boxes_masks_and_pixels_together() {
+        let mut s = sample(40, 30, vec![[4.0, 2.0, 12.0, 10.0], [30.0, 20.0, 38.0, 28.0]]);
+        // 2x, the window at the top left: the second object is cut away.
+        zoom_sample(&mut s, 2.0, (0.0, 0.0)).unwrap();
+        assert_eq!(s.image.dimensions(), (40, 30));
+        assert_eq!(s.boxes, vec![[8.0, 4.0, 24.0, 20.0]]);
+        assert_eq!(s.labels, vec![0]);
+        let m = &s.masks.as_ref().unwrap()[0];
+        assert_eq!(m.dimensions(), (40, 30));
+        assert_eq!(m.get_pixel(16, 12).0[0], 255);
+        assert_eq!(m.get_pixel(30, 12).0[0], 0);
+        // Canvas pixel (x, y) shows original pixel (x/2, y/2).
+        let p = s.image.get_pixel(20, 10).0;
+        assert!((p[0] as i32 - 10).abs() <= 1 && (p[1] as i32 - 5).abs() <= 1, "{p:?}");
+    }
+
+    #[test]
+    fn zoom_out_pads_with_black_at_the_offset() {
+        let mut s = sample(40, 30, vec![[4.0, 2.0, 12.0, 10.0]]);
+        // Half size, placed at the far end of the slack (20 and 15 pixels).
+        zoom_sample(&mut s, 0.5, (1.0, 1.0)).unwrap();
+        assert_eq!(s.boxes, vec![[22.0, 16.0, 26.0, 20.0]]);
+        assert_eq!(s.image.get_pixel(5, 5).0, [0, 0, 0]);
+        let m = &s.masks.as_ref().unwrap()[0];
+        assert_eq!(m.get_pixel(24, 18).0[0], 255);
+        assert_eq!(m.get_pixel(10, 10).0[0], 0);
+    }
+
+    #[test]
+    fn zoom_keeps_a_sample_it_would_empty_and_one_as_is() {
+        let orig = sample(40, 30, vec![[30.0, 20.0, 38.0, 28.0]]);
+        let mut s = orig.clone();
+        zoom_sample(&mut s, 2.0, (0.0, 0.0)).unwrap();
+        assert_eq!(s.boxes, orig.boxes);
+        assert_eq!(s.image, orig.image);
+        let mut s = orig.clone();
+        zoom_sample(&mut s, 1.0, (0.3, 0.7)).unwrap();
+        assert_eq!(s.image, orig.image);
+        assert!(zoom_sample(&mut s, 0.0, (0.0, 0.0)).is_err());
+    }
 
     #[test]
     fn box_blur_keeps_flat_lines_and_matches_direct_sum() {
