@@ -288,7 +288,9 @@ pub fn resize_sample(s: &mut TrainSample, size: (u32, u32)) -> Result<()> {
 pub fn zoom_sample(s: &mut TrainSample, factor: f64, at: (f64, f64)) -> Result<()> {
     let (w, h) = (s.image.width() as usize, s.image.height() as usize);
     if !(factor.is_finite() && factor > 0.0) {
-        return Err(Error::Train(format!("zoom factor {factor} is not positive")));
+        return Err(Error::Train(format!(
+            "zoom factor {factor} is not positive"
+        )));
     }
     let zw = ((w as f64 * factor).round() as usize).max(1);
     let zh = ((h as f64 * factor).round() as usize).max(1);
@@ -344,11 +346,18 @@ pub fn zoom_sample(s: &mut TrainSample, factor: f64, at: (f64, f64)) -> Result<(
         return Ok(());
     }
     let zoomed = imgops::resize_bilinear_u8(s.image.as_raw(), w, h, 3, zw, zh);
-    s.image = RgbImage::from_raw(w as u32, h as u32, place(&zoomed, (zw, zh), 3, (dx, dy), (w, h)))
-        .ok_or_else(|| Error::Train("zoomed image buffer".into()))?;
+    s.image = RgbImage::from_raw(
+        w as u32,
+        h as u32,
+        place(&zoomed, (zw, zh), 3, (dx, dy), (w, h)),
+    )
+    .ok_or_else(|| Error::Train("zoomed image buffer".into()))?;
     let kept = |i: &usize| keep[*i];
     s.boxes = (0..boxes.len()).filter(kept).map(|i| boxes[i]).collect();
-    s.labels = (0..s.labels.len()).filter(kept).map(|i| s.labels[i]).collect();
+    s.labels = (0..s.labels.len())
+        .filter(kept)
+        .map(|i| s.labels[i])
+        .collect();
     if let Some(ms) = masks {
         s.masks = Some(
             ms.into_iter()
@@ -653,7 +662,11 @@ mod tests {
 
     #[test]
     fn zoom_in_crops_and_moves_boxes_masks_and_pixels_together() {
-        let mut s = sample(40, 30, vec![[4.0, 2.0, 12.0, 10.0], [30.0, 20.0, 38.0, 28.0]]);
+        let mut s = sample(
+            40,
+            30,
+            vec![[4.0, 2.0, 12.0, 10.0], [30.0, 20.0, 38.0, 28.0]],
+        );
         // 2x, the window at the top left: the second object is cut away.
         zoom_sample(&mut s, 2.0, (0.0, 0.0)).unwrap();
         assert_eq!(s.image.dimensions(), (40, 30));
@@ -665,7 +678,10 @@ mod tests {
         assert_eq!(m.get_pixel(30, 12).0[0], 0);
         // Canvas pixel (x, y) shows original pixel (x/2, y/2).
         let p = s.image.get_pixel(20, 10).0;
-        assert!((p[0] as i32 - 10).abs() <= 1 && (p[1] as i32 - 5).abs() <= 1, "{p:?}");
+        assert!(
+            (p[0] as i32 - 10).abs() <= 1 && (p[1] as i32 - 5).abs() <= 1,
+            "{p:?}"
+        );
     }
 
     #[test]
