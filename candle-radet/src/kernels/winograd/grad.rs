@@ -105,8 +105,8 @@ fn grad<T: Transform<M, A>, const M: usize, const A: usize>(
     dw
 }
 
-/// `M[ξ] = Σ_tiles D[ξ] ⊙ V[ξ]`, `[A² × Co × Ci]`, over the tiles of
-/// `levels` (`None` if they have none).
+/// `M[ξ] = D[ξ] · V[ξ]ᵀ` (`[A² × Co × Ci]`, the sum over the tiles of
+/// `levels`; `None` if they have none).
 fn products<T: Transform<M, A>, const M: usize, const A: usize>(
     simd: Simd,
     x: &[f32],
