@@ -268,14 +268,13 @@ fn winograd_geom(g: &Geom) -> bool {
 /// 0.85–0.95x the Winograd time, 8x8 0.66–0.7x, 5x5 0.6–0.75x and 3x3
 /// 0.7x (the transforms pad such rows to whole vectors and their fixed
 /// costs dominate); 12x12 was level. ResNet-18's 256-channel 10x10 convs
-/// stay Winograd: as im2col they took 19 against 13 ms per step each.
+/// stay Winograd: as im2col they took 19 against 13–16 ms per conv.
 const WINOGRAD_MIN_PIXELS: usize = 128;
 
 /// The tile size the weight gradient of `g` runs on as Winograd, if it
 /// does: F(4×4) from 128 of its tiles over the batch (the length of its
 /// GEMMs' sums; below it, F(2×2)'s longer sums won: 20 against 29 ms at
-/// 8 × 10x10 × 256 channels, before such maps moved to im2col), F(2×2)
-/// below.
+/// 8 × 10x10 × 256 channels), F(2×2) below.
 fn winograd_grad_tile(g: &Geom) -> Option<super::winograd::Tile> {
     use super::winograd::Tile;
     if !winograd_geom(g) {
@@ -303,7 +302,7 @@ fn winograd(
     };
     let tr = super::winograd::Transformed::with_options(oihw, (co, ci), &opts);
     let (per_in, per_out) = (ci * h * w, co * h * w);
-    let levels = image_levels(n, (per_in, per_out), (h, w));
+    let levels = super::winograd::Level::images(n, (per_in, per_out), (h, w));
     let epi = |_| super::epilogue::Epilogue {
         bias: None,
         residual: None,
@@ -320,23 +319,6 @@ fn winograd(
             })
         })
     }
-}
-
-/// One Winograd level per image of a batch of `n` images of `h × w`: image
-/// `i`'s input at `i · per_in`, its output at `i · per_out`.
-fn image_levels(
-    n: usize,
-    (per_in, per_out): (usize, usize),
-    (h, w): (usize, usize),
-) -> Vec<super::winograd::Level> {
-    (0..n)
-        .map(|i| super::winograd::Level {
-            x: i * per_in,
-            out: i * per_out,
-            h,
-            w,
-        })
-        .collect()
 }
 
 /// About how many 4×4 output tiles one group of a training Winograd conv

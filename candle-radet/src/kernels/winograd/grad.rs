@@ -41,14 +41,7 @@ pub(crate) fn grad_weight(
     assert!(x.len() >= n * ci * h * w && dy.len() >= n * co * h * w);
     let simd = simd.min(Simd::cpu());
     // One level per image: `x` of its input, `out` of its output gradient.
-    let levels: Vec<Level> = (0..n)
-        .map(|i| Level {
-            x: i * ci * h * w,
-            out: i * co * h * w,
-            h,
-            w,
-        })
-        .collect();
+    let levels = Level::images(n, (ci * h * w, co * h * w), (h, w));
     match tile {
         Tile::F2 => grad::<F2, 2, 4>(simd, x, dy, (ci, co), &levels, group),
         Tile::F4 => grad::<F4, 4, 6>(simd, x, dy, (ci, co), &levels, group),

@@ -653,6 +653,25 @@ pub(crate) struct Level {
     pub(crate) w: usize,
 }
 
+impl Level {
+    /// One level per image of a batch of `n` images of `h × w`: image `i`'s
+    /// input at `i · per_in`, its output at `i · per_out`.
+    pub(crate) fn images(
+        n: usize,
+        (per_in, per_out): (usize, usize),
+        (h, w): (usize, usize),
+    ) -> Vec<Level> {
+        (0..n)
+            .map(|i| Level {
+                x: i * per_in,
+                out: i * per_out,
+                h,
+                w,
+            })
+            .collect()
+    }
+}
+
 /// `out[Co × H·W] = epi(conv3x3(x))` (stride 1, padding 1) for one image
 /// `x` of `[Ci, H, W]` and the OIHW weights `oihw()`, on the tile size
 /// [`Transformed::tile`] picks (its weights transformed on first use).
