@@ -398,12 +398,14 @@ pub(super) fn grad_input(dy: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
         // The conv of dY with the kernels transposed and flipped.
         let (o, c) = (g.o, g.c);
         let mut wt = vec![0f32; c * o * 9];
-        for oo in 0..o {
-            for cc in 0..c {
-                for k in 0..9 {
-                    wt[(cc * o + oo) * 9 + 8 - k] = w[(oo * c + cc) * 9 + k];
+        if o > 0 {
+            wt.par_chunks_mut(o * 9).enumerate().for_each(|(cc, row)| {
+                for (oo, kern) in row.chunks_exact_mut(9).enumerate() {
+                    for k in 0..9 {
+                        kern[8 - k] = w[(oo * c + cc) * 9 + k];
+                    }
                 }
-            }
+            });
         }
         return winograd(dy, &wt, (g.n, o, c, g.h, g.w));
     }
@@ -412,40 +414,43 @@ pub(super) fn grad_input(dy: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
     // rows (`k²` per channel) at multiples of 16 ([`row_part`]).
     let blocks = g.split(g.c.div_ceil(ROW_BLOCK));
     let plane = g.h * g.w;
-    let mut dx = vec![0f32; g.n * g.c * plane];
-    let dxp = SendPtr(dx.as_mut_ptr());
-    (0..g.n * blocks).into_par_iter().for_each(|item| {
-        let (img, blk) = (item / blocks, item % blocks);
-        let (c0, c1) = row_part(blk, blocks, g.c);
-        if c0 == c1 {
-            return;
-        }
-        let dyi = &dy[img * g.o * l..(img + 1) * g.o * l];
-        // SAFETY: item (img, blk) owns channels c0..c1 of image img.
-        let out = unsafe {
-            std::slice::from_raw_parts_mut(
-                dxp.get().add((img * g.c + c0) * plane),
-                (c1 - c0) * plane,
-            )
-        };
-        let m = (c1 - c0) * kk;
-        // Wᵀ rows c0·k²..c1·k²: element (r, o) at w[o·K + r].
-        let a = w[c0 * kk..].as_ptr();
-        // A pointwise conv's columns are the gradient itself; the others
-        // go to a reused buffer (written whole by the GEMM).
-        let mut cols = (!g.pointwise()).then(|| Scratch::take(SMALL, m * l));
-        let dst = match &mut cols {
-            None => out.as_mut_ptr(),
-            Some(cols) => cols.as_mut_ptr(),
-        };
-        // SAFETY: `dst` is [m, L]; `a` is read at strides (1, K) for m rows
-        // and O columns, `dyi` is [O, L].
-        unsafe { sgemm(m, l, g.o, dst, l, false, a, 1, kd, dyi.as_ptr(), l) };
-        if let Some(cols) = &cols {
-            col2im(cols, g, (c0, c1), out);
-        }
-    });
-    dx
+    // Not zeroed first: each item writes its channels whole (the GEMM, or
+    // `col2im`, which zeroes them on the item's thread).
+    let fill = |dxp: SendPtr| {
+        (0..g.n * blocks).into_par_iter().for_each(|item| {
+            let (img, blk) = (item / blocks, item % blocks);
+            let (c0, c1) = row_part(blk, blocks, g.c);
+            if c0 == c1 {
+                return;
+            }
+            let dyi = &dy[img * g.o * l..(img + 1) * g.o * l];
+            // SAFETY: item (img, blk) owns channels c0..c1 of image img.
+            let out = unsafe {
+                std::slice::from_raw_parts_mut(
+                    dxp.get().add((img * g.c + c0) * plane),
+                    (c1 - c0) * plane,
+                )
+            };
+            let m = (c1 - c0) * kk;
+            // Wᵀ rows c0·k²..c1·k²: element (r, o) at w[o·K + r].
+            let a = w[c0 * kk..].as_ptr();
+            // A pointwise conv's columns are the gradient itself; the others
+            // go to a reused buffer (written whole by the GEMM).
+            let mut cols = (!g.pointwise()).then(|| Scratch::take(SMALL, m * l));
+            let dst = match &mut cols {
+                None => out.as_mut_ptr(),
+                Some(cols) => cols.as_mut_ptr(),
+            };
+            // SAFETY: `dst` is [m, L]; `a` is read at strides (1, K) for m rows
+            // and O columns, `dyi` is [O, L].
+            unsafe { sgemm(m, l, g.o, dst, l, false, a, 1, kd, dyi.as_ptr(), l) };
+            if let Some(cols) = &cols {
+                col2im(cols, g, (c0, c1), out);
+            }
+        })
+    };
+    // SAFETY: the items' channel blocks cover every channel of every image.
+    unsafe { super::ptr::uninit_output(g.n * g.c * plane, fill) }
 }
 
 /// `dW = Σₙ dY[n] · cols(X[n])ᵀ`, `[O, K]`, the images summed in order.

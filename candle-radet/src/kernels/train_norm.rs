@@ -128,20 +128,17 @@ impl candle_core::CustomOp2 for AddRelu {
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (a, b) = (slice(s1, l1, "input")?, slice(s2, l2, "residual")?);
-        let y = a
-            .par_chunks(1 << 14)
-            .zip(b.par_chunks(1 << 14))
-            .flat_map_iter(|(a, b)| {
-                a.iter().zip(b).map(|(&u, &v)| {
-                    let t = u + v;
-                    if t > 0.0 || t.is_nan() {
-                        t
-                    } else {
-                        0.0
-                    }
-                })
-            })
-            .collect();
+        if a.len() != b.len() {
+            candle_core::bail!("add_relu: {} and {} elements", a.len(), b.len());
+        }
+        let y = zip_map(a, b, |u, v| {
+            let t = u + v;
+            if t > 0.0 || t.is_nan() {
+                t
+            } else {
+                0.0
+            }
+        });
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -365,21 +362,32 @@ fn plane_sum<const K: usize>(
     (a.iter().sum(), b.iter().sum())
 }
 
-/// `f(plane)` on each plane (`hw` elements of `out`) in parallel, compiled
-/// for AVX2 where the CPU has it.
-fn per_plane(out: &mut [f32], hw: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+/// An output of `len` elements made by `f(plane, its hw elements)` on each
+/// plane in parallel, compiled for AVX2 where the CPU has it. `f` must
+/// write every element it is given.
+fn per_plane(len: usize, hw: usize, f: impl Fn(usize, &mut [f32]) + Sync) -> Vec<f32> {
     if hw == 0 {
-        return;
+        return vec![0.0; len];
     }
     let avx2 = super::cpu::has_avx2();
-    out.par_chunks_mut(hw).enumerate().for_each(|(p, o)| {
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY: the CPU has AVX2.
-            return unsafe { plane_avx2(p, o, &f) };
-        }
-        f(p, o)
-    });
+    let planes = len / hw;
+    // Not zeroed first (zeroing on the calling thread was a serial pass as
+    // long as the parallel one); `f` writes every element of its plane.
+    // SAFETY: the planes are disjoint runs of `hw` within `len`, each
+    // written whole by `f` (its contract) before the output is used.
+    unsafe {
+        super::ptr::uninit_output(len, |base| {
+            (0..planes).into_par_iter().for_each(|p| {
+                let o = std::slice::from_raw_parts_mut(base.get().add(p * hw), hw);
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY: the CPU has AVX2.
+                    return plane_avx2(p, o, &f);
+                }
+                f(p, o)
+            })
+        })
+    }
 }
 
 /// One plane of [`per_plane`] compiled for AVX2.
@@ -402,8 +410,7 @@ impl NormAct {
         (n, c, hw): (usize, usize, usize),
     ) -> (Vec<f32>, Stats) {
         let st = self.stats(x, (n, c, hw));
-        let mut y = vec![0f32; x.len()];
-        per_plane(&mut y, hw, |p, out| {
+        let y = per_plane(x.len(), hw, |p, out| {
             let (ni, ci) = (p / c, p % c);
             let s = self.kind.stat(ni, ci, c);
             let a = st.inv[s] * gamma[ci] as f64;
@@ -575,8 +582,7 @@ impl NormAct {
                 )
             }
         };
-        let mut dx = vec![0f32; x.len()];
-        per_plane(&mut dx, hw, |p, out| {
+        let dx = per_plane(x.len(), hw, |p, out| {
             let ci = p % c;
             let s = kind.stat(p / c, ci, c);
             let (mean, inv) = pm[p];
@@ -610,13 +616,7 @@ impl CustomOp1 for Relu {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = slice(s, l, "input")?;
-        let y = x
-            .par_chunks(1 << 14)
-            .flat_map_iter(|c| {
-                c.iter()
-                    .map(|&v| if v > 0.0 || v.is_nan() { v } else { 0.0 })
-            })
-            .collect();
+        let y = zip_map(x, x, |v, _| if v > 0.0 || v.is_nan() { v } else { 0.0 });
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
 
@@ -625,20 +625,38 @@ impl CustomOp1 for Relu {
     }
 }
 
+/// `f(a[i], b[i])` for every `i` (`a` and `b` of one length), in runs on
+/// all threads written straight into the output (a `collect` of the runs
+/// concatenated them afterwards, on the calling thread).
+fn zip_map(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
+    const RUN: usize = 1 << 14;
+    assert_eq!(a.len(), b.len());
+    // SAFETY: run `i` writes elements i·RUN.. of its own length, all of them.
+    unsafe {
+        super::ptr::uninit_output(a.len(), |base| {
+            a.par_chunks(RUN)
+                .zip(b.par_chunks(RUN))
+                .enumerate()
+                .for_each(|(i, (a, b))| {
+                    let o = std::slice::from_raw_parts_mut(base.get().add(i * RUN), a.len());
+                    for ((o, &u), &v) in o.iter_mut().zip(a).zip(b) {
+                        *o = f(u, v);
+                    }
+                })
+        })
+    }
+}
+
 /// The gradient `dy` where `v` is positive, zero elsewhere (at 0 and NaN).
 fn pass_where_positive(v: &Tensor, dy: &Tensor) -> candle_core::Result<Tensor> {
     let g = with_f32(v, "input", |v| {
-        with_f32(dy, "gradient", |dy| -> Vec<f32> {
-            v.par_chunks(1 << 14)
-                .zip(dy.par_chunks(1 << 14))
-                .flat_map_iter(|(v, d)| {
-                    v.iter()
-                        .zip(d)
-                        .map(|(&v, &g)| if v > 0.0 { g } else { 0.0 })
-                })
-                .collect()
+        with_f32(dy, "gradient", |dy| -> candle_core::Result<Vec<f32>> {
+            if v.len() != dy.len() {
+                candle_core::bail!("relu backward: {} values, {} gradients", v.len(), dy.len());
+            }
+            Ok(zip_map(v, dy, |v, g| if v > 0.0 { g } else { 0.0 }))
         })
-    })??;
+    })???;
     Tensor::from_vec(g, v.shape(), v.device())
 }
 

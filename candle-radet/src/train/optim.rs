@@ -2,6 +2,8 @@
 //! semantics, `clip_grad_norm_`, and mmcv's OneCycle schedule
 //! (`configs/base/default_runtime.py`).
 
+use rayon::prelude::*;
+
 use crate::error::{Error, Result};
 
 /// AdamW settings (official values by default).
@@ -101,16 +103,30 @@ impl AdamW {
         let sqrt_bc2 = bc2.sqrt() as f32;
         let eps = c.eps as f32;
         let step_size = (lr / bc1) as f32;
+        // Elementwise, so the bits do not depend on how the work is split:
+        // runs of at most CHUNK values of every parameter, on all threads.
+        const CHUNK: usize = 1 << 15;
+        let mut runs = Vec::new();
         for ((p, g), m) in params.iter_mut().zip(grads).zip(&mut self.moments) {
-            for k in 0..p.len() {
-                let gk = g[k];
-                p[k] *= decay;
-                m.exp_avg[k] = m.exp_avg[k] * b1 + gk * ob1;
-                m.exp_avg_sq[k] = m.exp_avg_sq[k] * b2 + gk * gk * ob2;
-                let denom = m.exp_avg_sq[k].sqrt() / sqrt_bc2 + eps;
-                p[k] -= step_size * (m.exp_avg[k] / denom);
-            }
+            let runs_of = |n: usize| n.div_ceil(CHUNK).max(1);
+            let k = runs_of(p.len());
+            let chunk = p.len().div_ceil(k).max(1);
+            runs.extend(
+                p.chunks_mut(chunk)
+                    .zip(g.chunks(chunk))
+                    .zip(m.exp_avg.chunks_mut(chunk))
+                    .zip(m.exp_avg_sq.chunks_mut(chunk)),
+            );
         }
+        runs.into_par_iter().for_each(|(((p, g), ea), eas)| {
+            for (((p, &gk), m), v) in p.iter_mut().zip(g).zip(ea).zip(eas) {
+                *p *= decay;
+                *m = *m * b1 + gk * ob1;
+                *v = *v * b2 + gk * gk * ob2;
+                let denom = v.sqrt() / sqrt_bc2 + eps;
+                *p -= step_size * (*m / denom);
+            }
+        });
         Ok(())
     }
 }
@@ -127,17 +143,19 @@ impl AdamW {
 /// assert!((g[0][0] - 0.6).abs() < 1e-6 && (g[1][0] - 0.8).abs() < 1e-6);
 /// ```
 pub fn clip_grad_norm(grads: &mut [&mut [f32]], max_norm: f64) -> f64 {
-    let total = grads
-        .iter()
+    // Each gradient's sum on a thread of its own, the sums then added in
+    // order: the same bits as one thread.
+    let sums: Vec<f64> = grads
+        .par_iter()
         .map(|g| g.iter().map(|&v| (v as f64) * (v as f64)).sum::<f64>())
-        .sum::<f64>()
-        .sqrt();
+        .collect();
+    let total = sums.iter().sum::<f64>().sqrt();
     let coef = max_norm / (total + 1e-6);
     if coef < 1.0 {
         let c = coef as f32;
-        for g in grads.iter_mut() {
-            g.iter_mut().for_each(|v| *v *= c);
-        }
+        grads
+            .par_iter_mut()
+            .for_each(|g| g.iter_mut().for_each(|v| *v *= c));
     }
     total
 }

@@ -8,6 +8,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
+use rayon::prelude::*;
 
 use super::losses::{radet_losses, LossConfig};
 use super::net::{write_tensors, TrainNet};
@@ -242,8 +243,10 @@ impl Trainer {
         let grads = losses.total()?.backward()?;
         lap(&mut timing.backward);
         let vars = self.net.trainable();
+        // Copies out and back on all threads (the step's serial part
+        // otherwise).
         let mut g: Vec<Vec<f32>> = vars
-            .iter()
+            .par_iter()
             .map(|(_, v)| match grads.get(v.as_tensor()) {
                 Some(t) => t.flatten_all()?.to_vec1::<f32>(),
                 None => Ok(vec![0.0; v.as_tensor().elem_count()]),
@@ -255,7 +258,7 @@ impl Trainer {
         };
         let lr = self.schedule.lr(self.iter);
         let mut p: Vec<Vec<f32>> = vars
-            .iter()
+            .par_iter()
             .map(|(_, v)| v.as_tensor().flatten_all()?.to_vec1::<f32>())
             .collect::<candle_core::Result<_>>()?;
         {
@@ -263,10 +266,12 @@ impl Trainer {
             let gr: Vec<&[f32]> = g.iter().map(|v| &v[..]).collect();
             self.opt.step(&mut pr, &gr, lr)?;
         }
-        for ((_, v), vals) in vars.iter().zip(p) {
-            let t = Tensor::from_vec(vals, v.as_tensor().dims(), v.as_tensor().device())?;
-            v.set(&t)?;
-        }
+        vars.par_iter()
+            .zip(p)
+            .try_for_each(|((_, v), vals)| -> Result<()> {
+                let t = Tensor::from_vec(vals, v.as_tensor().dims(), v.as_tensor().device())?;
+                Ok(v.set(&t)?)
+            })?;
         lap(&mut timing.optimizer);
         let stats = StepStats {
             iter: self.iter,

@@ -357,9 +357,15 @@ impl Transformed {
         let len = a * a * co * ci;
         if self.keep {
             let u = self.kept[tile as usize].get_or_init(|| {
-                let mut u = vec![0f32; len];
-                transform_weights(tile, &self.taps, (co, ci), avx2, &mut u);
-                u
+                // Not zeroed first (a serial pass of up to 9 MB per call in
+                // training, which keeps U for one call only).
+                // SAFETY: `transform_weights` writes all `len` elements.
+                unsafe {
+                    crate::kernels::ptr::uninit_output(len, |p| {
+                        let u = std::slice::from_raw_parts_mut(p.get(), len);
+                        transform_weights(tile, &self.taps, (co, ci), avx2, u)
+                    })
+                }
             });
             return f(u);
         }
@@ -435,13 +441,26 @@ const WEIGHTS: usize = 1;
 
 /// `[Co, 9, Ci]` from `[Co, Ci, 3, 3]`.
 fn tap_major(oihw: &[f32], co: usize, ci: usize) -> Vec<f32> {
-    // Written in order; each output channel's reads lie within 9·Ci values.
-    let mut taps = Vec::with_capacity(co * ci * 9);
-    for o in 0..co {
-        let g = &oihw[o * ci * 9..(o + 1) * ci * 9];
-        for k in 0..9 {
-            taps.extend((0..ci).map(|c| g[c * 9 + k]));
+    // Each output channel's reads lie within its 9·Ci values; on all
+    // threads when there are many (training transforms every conv's
+    // weights on every call, on the calling thread otherwise).
+    let mut taps = vec![0f32; co * ci * 9];
+    let channel = |(t, g): (&mut [f32], &[f32])| {
+        for (k, row) in t.chunks_exact_mut(ci).enumerate() {
+            row.iter_mut()
+                .zip(g[k..].iter().step_by(9))
+                .for_each(|(d, &s)| *d = s);
         }
+    };
+    if ci == 0 {
+        return taps;
+    }
+    if co * ci >= 1 << 12 {
+        let src = oihw[..co * ci * 9].par_chunks_exact(9 * ci);
+        taps.par_chunks_exact_mut(9 * ci).zip(src).for_each(channel);
+    } else {
+        let src = oihw[..co * ci * 9].chunks_exact(9 * ci);
+        taps.chunks_exact_mut(9 * ci).zip(src).for_each(channel);
     }
     taps
 }
@@ -822,8 +841,26 @@ unsafe fn conv<T: Transform<M, A>, const M: usize, const A: usize>(
             });
             // Output transform and epilogue, one channel per task.
             let dst = SendPtr(out);
+            // Rows (ξ, o) of M for the level's tiles.
+            let m_rows = |pl: &Placed, o: usize, xi: usize| {
+                let len = pl.g.th * pl.tw;
+                // SAFETY: within row (ξ, o), complete (the GEMMs are done).
+                unsafe {
+                    std::slice::from_raw_parts(mp.get().add((xi * co + o) * ts + pl.col), len)
+                }
+            };
             (0..co).into_par_iter().for_each(|o| {
-                for pl in &placed {
+                for (i, pl) in placed.iter().enumerate() {
+                    // The A² rows this task reads next, fetched into L2
+                    // while this level is transformed: A² streams at once
+                    // are more than the hardware prefetcher follows.
+                    let next = match placed.get(i + 1) {
+                        Some(next) => Some((next, o)),
+                        None => (o + 1 < co).then(|| (&placed[0], o + 1)),
+                    };
+                    if let Some((pn, on)) = next {
+                        (0..p).for_each(|xi| prefetch_l2(m_rows(pn, on, xi)));
+                    }
                     let n = pl.g.h * pl.g.w;
                     // SAFETY: this task writes channel `o` of the level's
                     // output only.
@@ -944,11 +981,21 @@ unsafe fn spread_planes<T: Transform<M, A>, const M: usize, const A: usize>(
     buf: SendPtr,
 ) {
     let p = A * A;
+    let plane_of = |pl: &Placed, c: usize| {
+        let n = pl.g.h * pl.g.w;
+        let at = if kind == Planes::Input { pl.x } else { pl.out };
+        &src[at + c * n..][..n]
+    };
     (0..channels).into_par_iter().for_each(|c| {
-        for pl in placed {
-            let n = pl.g.h * pl.g.w;
-            let at = if kind == Planes::Input { pl.x } else { pl.out };
-            let plane = &src[at + c * n..][..n];
+        for (i, pl) in placed.iter().enumerate() {
+            let plane = plane_of(pl, c);
+            // The plane this task transforms next, fetched into L2 while
+            // this one is (each plane is a new stream for the prefetchers).
+            match placed.get(i + 1) {
+                Some(next) => prefetch_l2(plane_of(next, c)),
+                None if c + 1 < channels => prefetch_l2(plane_of(&placed[0], c + 1)),
+                None => {}
+            }
             // SAFETY: rows (ξ, c) of the buffer from the level's tile row
             // `ty`, `tv` tiles: within the row and its padding; the tasks
             // own their channel, and the transform uses one such slice at
@@ -987,6 +1034,26 @@ unsafe fn spread_planes<T: Transform<M, A>, const M: usize, const A: usize>(
             }
         }
     });
+}
+
+/// Prefetches every cache line of `s` into L2 (a no-op off x86-64).
+#[inline]
+fn prefetch_l2(s: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
+        let base = s.as_ptr() as *const i8;
+        // From the line holding s[0] to the one holding the last float.
+        let mut at = base.wrapping_sub(base as usize & 63);
+        let end = base.wrapping_add(4 * s.len());
+        while at < end {
+            // SAFETY: a prefetch does not fault.
+            unsafe { _mm_prefetch::<_MM_HINT_T1>(at) };
+            at = at.wrapping_add(64);
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = s;
 }
 
 /// `f(ξ, o0, o1)` for the `p` GEMMs of rows `0..co` each, in parallel,
