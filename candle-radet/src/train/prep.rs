@@ -110,25 +110,52 @@ pub fn normalize_pad(
     pad_h: usize,
     pad_w: usize,
 ) -> Result<Vec<f32>> {
+    let mut chw = vec![0f32; 3 * pad_h * pad_w];
+    normalize_pad_into(image, mean, std, (pad_h, pad_w), &mut chw)?;
+    Ok(chw)
+}
+
+/// [`normalize_pad`] into `out` (`3 · pad_h · pad_w` values, every one
+/// written, the padding with zeros).
+pub fn normalize_pad_into(
+    image: &image::RgbImage,
+    mean: [f32; 3],
+    std: [f32; 3],
+    (pad_h, pad_w): (usize, usize),
+    out: &mut [f32],
+) -> Result<()> {
     let (w, h) = (image.width() as usize, image.height() as usize);
     if pad_h < h || pad_w < w {
         return Err(Error::Train(format!(
             "pad size {pad_w}x{pad_h} smaller than the {w}x{h} image"
         )));
     }
+    if out.len() != 3 * pad_h * pad_w {
+        return Err(Error::Train(format!(
+            "normalize_pad: {} values for 3x{pad_h}x{pad_w}",
+            out.len()
+        )));
+    }
+    if out.is_empty() {
+        return Ok(());
+    }
     let raw = image.as_raw();
-    let mut chw = vec![0f32; 3 * pad_h * pad_w];
-    for c in 0..3 {
+    for (c, plane) in out.chunks_exact_mut(pad_h * pad_w).enumerate() {
         let m = mean[c];
         let inv = (1.0 / std[c] as f64) as f32;
-        let plane = &mut chw[c * pad_h * pad_w..(c + 1) * pad_h * pad_w];
-        for y in 0..h {
-            for x in 0..w {
-                plane[y * pad_w + x] = (raw[(y * w + x) * 3 + c] as f32 - m) * inv;
+        for (y, row) in plane.chunks_exact_mut(pad_w).enumerate() {
+            if y >= h {
+                row.fill(0.0);
+                continue;
             }
+            let src = &raw[y * w * 3..(y + 1) * w * 3];
+            for (d, px) in row[..w].iter_mut().zip(src.chunks_exact(3)) {
+                *d = (px[c] as f32 - m) * inv;
+            }
+            row[w..].fill(0.0);
         }
     }
-    Ok(chw)
+    Ok(())
 }
 
 /// `n` rounded up to a multiple of `div`.
@@ -150,6 +177,25 @@ mod tests {
         );
         // Shrinking 4 → 2: 0, 2.
         assert_eq!(resize_mask_nearest(&src, 4, 1, 2, 1), vec![10, 30]);
+    }
+
+    #[test]
+    fn normalize_pad_writes_every_value() {
+        let img = image::RgbImage::from_raw(2, 1, vec![10, 20, 30, 40, 50, 60]).unwrap();
+        let (mean, std) = ([10.0, 20.0, 30.0], [2.0, 4.0, 5.0]);
+        // A stale buffer: the padding must come out zero.
+        let mut out = vec![f32::NAN; 3 * 2 * 3];
+        normalize_pad_into(&img, mean, std, (2, 3), &mut out).unwrap();
+        #[rustfmt::skip]
+        let want = [
+            0.0, 15.0, 0.0, 0.0, 0.0, 0.0,
+            0.0, 7.5, 0.0, 0.0, 0.0, 0.0,
+            0.0, 6.0, 0.0, 0.0, 0.0, 0.0,
+        ];
+        assert_eq!(out, want);
+        assert_eq!(normalize_pad(&img, mean, std, 2, 3).unwrap(), want);
+        assert!(normalize_pad_into(&img, mean, std, (2, 3), &mut out[1..]).is_err());
+        assert!(normalize_pad(&img, mean, std, 1, 1).is_err());
     }
 
     #[test]

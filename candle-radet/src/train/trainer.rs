@@ -13,7 +13,7 @@ use rayon::prelude::*;
 use super::losses::{radet_losses, LossConfig};
 use super::net::{write_tensors, TrainNet};
 use super::optim::{clip_grad_norm, AdamW, AdamWConfig, Moments, OneCycle};
-use super::prep::{normalize_pad, pad_to, TRAIN_SIZE_DIVISOR};
+use super::prep::{normalize_pad_into, pad_to, TRAIN_SIZE_DIVISOR};
 use super::targets::{image_targets, BatchTargets};
 use super::{splitmix64, TrainSample};
 use crate::assign::{self, AssignConfig, Grid, Rng};
@@ -152,10 +152,11 @@ impl Trainer {
         }
         let (ph, pw) = (pad_to(h, TRAIN_SIZE_DIVISOR), pad_to(w, TRAIN_SIZE_DIVISOR));
         let t = crate::TestConfig::default();
-        let mut data = Vec::with_capacity(samples.len() * 3 * ph * pw);
-        for s in samples {
-            data.extend(normalize_pad(&s.image, t.mean, t.std, ph, pw)?);
-        }
+        // One image per task (a serial pass of the step otherwise).
+        let mut data = vec![0f32; samples.len() * 3 * ph * pw];
+        data.par_chunks_mut(3 * ph * pw)
+            .zip(samples)
+            .try_for_each(|(out, s)| normalize_pad_into(&s.image, t.mean, t.std, (ph, pw), out))?;
         let x = Tensor::from_vec(data, (samples.len(), 3, ph, pw), self.net.device())?;
         Ok((x, (h, w)))
     }
