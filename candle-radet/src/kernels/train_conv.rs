@@ -276,22 +276,12 @@ const WINOGRAD_MIN_PIXELS: usize = 128;
 /// GEMMs' sums; below it, F(2×2)'s longer sums won: 20 against 29 ms at
 /// 8 × 10x10 × 256 channels), F(2×2) below.
 fn winograd_grad_tile(g: &Geom) -> Option<super::winograd::Tile> {
-    winograd_geom(g).then(|| batch_tile(g.n, g.h, g.w))
-}
-
-/// F(4×4) when the batch of `n` `h × w` images spans 128 of its tiles,
-/// else F(2×2), for the weight gradient ([`winograd_grad_tile`]) and the
-/// forward and input gradient alike: below it F(4×4)'s 36 GEMMs are too
-/// narrow for their weights (ResNet-18's 256-channel convs at 10x10, 72
-/// tiles over 8 images: conv, BN and ReLU forward and backward took 24–25
-/// ms per conv as F(2×2) against 26–29 ms, alternating on Zen 5).
-fn batch_tile(n: usize, h: usize, w: usize) -> super::winograd::Tile {
     use super::winograd::Tile;
-    if n * h.div_ceil(4) * w.div_ceil(4) >= 128 {
-        Tile::F4
-    } else {
-        Tile::F2
+    if !winograd_geom(g) {
+        return None;
     }
+    let tiles = g.n * g.h.div_ceil(4) * g.w.div_ceil(4);
+    Some(if tiles >= 128 { Tile::F4 } else { Tile::F2 })
 }
 
 /// `y = conv3x3(x, oihw)` (stride 1, padding 1) for `[N, Ci, H, W]` `x`
@@ -308,10 +298,6 @@ fn winograd(
     let opts = super::KernelOptions {
         // Made once, shared by the groups.
         keep_winograd: true,
-        winograd: match batch_tile(n, h, w) {
-            super::winograd::Tile::F4 => super::Winograd::F4,
-            super::winograd::Tile::F2 => super::Winograd::F2,
-        },
         ..super::KernelOptions::default()
     };
     let tr = super::winograd::Transformed::with_options(oihw, (co, ci), &opts);
