@@ -97,7 +97,7 @@ pub use pool::{max_pool2d, max_pool2d_candle};
 pub use resize::{upsample_nearest, upsample_nearest_candle};
 pub use sum::PackedConvSum;
 pub use train_conv::{add_bias, conv2d_bias_train, conv2d_train};
-pub use train_fused::{conv_norm_act, ConvNorm};
+pub use train_fused::{conv_norm_act, conv_norm_add_relu, ConvNorm};
 pub use train_norm::{add_relu_train, norm_act, relu_train, Norm, NormOutput};
 pub use train_pool::max_pool_3x3_s2;
 pub use train_upsample::add_upsampled;

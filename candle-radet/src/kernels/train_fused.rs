@@ -139,7 +139,7 @@ impl CustomOp3 for ConvNormAct {
         }
         let y = train_conv::forward(f32s(s1, l1, "input")?, f32s(s2, l2, "weight")?, &g);
         let dims = (g.n, g.o, g.ho * g.wo);
-        let (z, st) = self.norm.apply(&y, &gb[..g.o], &gb[g.o..], dims);
+        let (z, st) = self.norm.apply(&y, &gb[..g.o], &gb[g.o..], None, dims);
         // A repeated forward of the same op (not done by candle) keeps the first.
         let _ = self.norm.stats.set(st);
         let _ = self.conv_out.set(y);
@@ -181,18 +181,15 @@ impl CustomOp3 for ConvNormAct {
             })
         })???;
         let dev = x.device();
-        let dx = if x.track_op() {
-            let dx = with_f32(w, "weight", |w| train_conv::grad_input(&dy, w, &g))?;
-            Some(Tensor::from_vec(dx, x.shape(), dev)?)
-        } else {
-            None
-        };
-        let dw = if w.track_op() {
-            let dw = with_f32(x, "input", |x| train_conv::grad_weight(x, &dy, &g))?;
-            Some(Tensor::from_vec(dw, w.shape(), dev)?)
-        } else {
-            None
-        };
+        let (dx, dw) = with_f32(w, "weight", |wv| {
+            conv_grads(x, wv, &dy, &g, (x.track_op(), w.track_op()))
+        })??;
+        let dx = dx
+            .map(|v| Tensor::from_vec(v, x.shape(), dev))
+            .transpose()?;
+        let dw = dw
+            .map(|v| Tensor::from_vec(v, w.shape(), dev))
+            .transpose()?;
         let dgb = if gb.track_op() {
             let v: Vec<f32> = dgamma.into_iter().chain(dbeta).collect();
             Some(Tensor::from_vec(v, gb.shape(), dev)?)
@@ -200,6 +197,201 @@ impl CustomOp3 for ConvNormAct {
             None
         };
         Ok((dx, dw, dgb))
+    }
+}
+
+/// The conv's input and weight gradients from its output gradient `dy`,
+/// each only if asked for.
+type ConvGrads = (Option<Vec<f32>>, Option<Vec<f32>>);
+fn conv_grads(
+    x: &Tensor,
+    w: &[f32],
+    dy: &[f32],
+    g: &Geom,
+    (want_dx, want_dw): (bool, bool),
+) -> candle_core::Result<ConvGrads> {
+    let dx = want_dx.then(|| train_conv::grad_input(dy, w, g));
+    let dw = if want_dw {
+        Some(with_f32(x, "input", |x| train_conv::grad_weight(x, dy, g))?)
+    } else {
+        None
+    };
+    Ok((dx, dw))
+}
+
+/// `relu(norm(conv(x, w)) + residual)`: a residual block's last layer and
+/// its shortcut add as one op, so candle's autograd gives no buffer to the
+/// norm's output (see the module doc) and the add and ReLU run inside the
+/// norm's pass. The same values and gradients as [`conv_norm_act`] without
+/// ReLU followed by [`super::add_relu_train`]. `spec.relu` must be set and
+/// `spec.pool` not.
+///
+/// ```
+/// use candle_core::{Device, Tensor};
+/// use candle_radet::kernels::{conv_norm_add_relu, ConvNorm, Norm};
+/// let dev = Device::Cpu;
+/// let x = Tensor::new(&[[[[1f32, 2.], [3., 4.]]]], &dev)?;
+/// let w = Tensor::new(&[[[[2f32]]]], &dev)?;
+/// let (g, b) = (Tensor::new(&[1f32], &dev)?, Tensor::new(&[0f32], &dev)?);
+/// let r = Tensor::new(&[[[[10f32, 0.], [0., 0.]]]], &dev)?;
+/// let spec = ConvNorm { stride: 1, pad: 0, norm: Norm::Batch, eps: 1e-5, relu: true, pool: false };
+/// let y = conv_norm_add_relu(&x, &w, &g, &b, &r, spec)?.y.flatten_all()?.to_vec1::<f32>()?;
+/// // The normalised conv output is about (−1.34, −0.45, 0.45, 1.34).
+/// assert!(y[0] > 8.6 && y[1] == 0.0 && y[3] > 1.3);
+/// # Ok::<(), candle_core::Error>(())
+/// ```
+pub fn conv_norm_add_relu(
+    x: &Tensor,
+    w: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    residual: &Tensor,
+    spec: ConvNorm<'_>,
+) -> candle_core::Result<NormOutput> {
+    if !spec.relu || spec.pool {
+        candle_core::bail!("conv_norm_add_relu: needs the ReLU and no pool");
+    }
+    let o = w.dims4()?.0;
+    if gamma.dims1()? != o || beta.dims1()? != o {
+        candle_core::bail!("conv_norm_add_relu: γ and β must have {o} elements");
+    }
+    let fused = [x, w, gamma, beta, residual]
+        .iter()
+        .all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
+    if !fused {
+        let plain = ConvNorm {
+            relu: false,
+            ..spec
+        };
+        let mut out = conv_norm_act(x, w, gamma, beta, plain)?;
+        out.y = super::add_relu_train(&out.y, residual)?;
+        return Ok(out);
+    }
+    let op = ConvNormAddRelu {
+        stride: spec.stride,
+        pad: spec.pad,
+        w_shape: w.shape().clone(),
+        norm: NormAct {
+            kind: Kind::new(spec.norm, o)?,
+            eps: spec.eps,
+            relu: true,
+            stats: Arc::new(OnceLock::new()),
+        },
+        conv_out: OnceLock::new(),
+    };
+    let stats = op.norm.stats.clone();
+    // Three inputs at most per op: the weights, γ and β travel as one.
+    let wgb = Tensor::cat(&[&w.flatten_all()?, gamma, beta], 0)?;
+    let y = x
+        .contiguous()?
+        .apply_op3(&wgb, &residual.contiguous()?, op)?;
+    let s = stats.get().expect("the forward sets the statistics");
+    Ok(NormOutput {
+        y,
+        mean: s.mean.clone(),
+        var: s.var.clone(),
+    })
+}
+
+/// The op: `(x, [w; γ; β], residual) → out`.
+struct ConvNormAddRelu {
+    stride: usize,
+    pad: usize,
+    w_shape: Shape,
+    norm: NormAct,
+    /// The conv's output (the norm's input), for the backward.
+    conv_out: OnceLock<Vec<f32>>,
+}
+
+impl ConvNormAddRelu {
+    fn geom(&self, x: &Shape) -> candle_core::Result<Geom> {
+        Geom::of(x, &self.w_shape, self.stride, self.pad)
+    }
+}
+
+impl CustomOp3 for ConvNormAddRelu {
+    fn name(&self) -> &'static str {
+        "radet-train-conv-norm-add-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let g = self.geom(l1.shape())?;
+        let wgb = f32s(s2, l2, "weights, γ and β")?;
+        let nw = self.w_shape.elem_count();
+        if wgb.len() != nw + 2 * g.o {
+            candle_core::bail!(
+                "conv_norm_add_relu: {} values for the weights, γ and β",
+                wgb.len()
+            );
+        }
+        let out_shape = Shape::from((g.n, g.o, g.ho, g.wo));
+        if l3.shape() != &out_shape {
+            candle_core::bail!(
+                "conv_norm_add_relu: residual {:?}, output {:?}",
+                l3.shape().dims(),
+                out_shape.dims()
+            );
+        }
+        let res = f32s(s3, l3, "residual")?;
+        let y = train_conv::forward(f32s(s1, l1, "input")?, &wgb[..nw], &g);
+        let (gamma, beta) = wgb[nw..].split_at(g.o);
+        let (z, st) = self
+            .norm
+            .apply(&y, gamma, beta, Some(res), (g.n, g.o, g.ho * g.wo));
+        let _ = self.norm.stats.set(st);
+        let _ = self.conv_out.set(y);
+        Ok((CpuStorage::F32(z), out_shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wgb: &Tensor,
+        residual: &Tensor,
+        res: &Tensor,
+        dout: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let missing =
+            || candle_core::Error::Msg("conv_norm_add_relu: backward before forward".into());
+        let g = self.geom(x.shape())?;
+        let y = self.conv_out.get().ok_or_else(missing)?;
+        let st = self.norm.stats.get().ok_or_else(missing)?;
+        let nw = self.w_shape.elem_count();
+        let wgbv: Vec<f32> = wgb.to_vec1()?;
+        let dims = (g.n, g.o, g.ho * g.wo);
+        // The ReLU's mask is the output's (positive where the sum is).
+        let (dy, dgamma, dbeta) = with_f32(res, "output", |out| {
+            with_f32(dout, "gradient", |d| {
+                self.norm
+                    .backward(y, Some(out), d, &wgbv[nw..nw + g.o], st, dims)
+            })
+        })???;
+        let dev = x.device();
+        let dres = if residual.track_op() {
+            Some(super::train_norm::pass_where_positive(res, dout)?)
+        } else {
+            None
+        };
+        let (dx, dw) = conv_grads(x, &wgbv[..nw], &dy, &g, (x.track_op(), wgb.track_op()))?;
+        let dx = dx
+            .map(|v| Tensor::from_vec(v, x.shape(), dev))
+            .transpose()?;
+        let dwgb = match dw {
+            Some(dw) => {
+                let v: Vec<f32> = dw.into_iter().chain(dgamma).chain(dbeta).collect();
+                Some(Tensor::from_vec(v, wgb.shape(), dev)?)
+            }
+            None => None,
+        };
+        Ok((dx, dwgb, dres))
     }
 }
 
@@ -289,6 +481,112 @@ mod tests {
             if relu {
                 assert!(want[0].contains(&0.0), "case {k}: no zeros");
             }
+        }
+        Ok(())
+    }
+
+    /// The residual op against conv-norm (no ReLU) → add-ReLU, in f32:
+    /// the same output, statistics and gradients of `x`, `w`, `γ`, `β` and
+    /// the residual, exactly.
+    #[test]
+    fn add_relu_matches_the_composed_ops() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let (fm, fv) = (rand(8, 51), rand(8, 52));
+        let fv: Vec<f32> = fv.iter().map(|v| v.abs() + 0.5).collect();
+        let frozen = Norm::Frozen {
+            mean: &fm,
+            var: &fv,
+        };
+        let cases = [
+            // (n, c, h, w, o, k, stride, pad), norm
+            ((2, 8, 9, 7, 8, 3, 1, 1), Norm::Batch),
+            ((3, 8, 10, 10, 8, 3, 2, 1), Norm::Batch),
+            ((2, 6, 8, 6, 8, 1, 1, 0), frozen),
+            ((2, 8, 7, 9, 8, 3, 1, 1), Norm::Group(4)),
+            // Winograd-sized (3x3, stride 1, 8+ channels, 128+ pixels).
+            ((2, 8, 16, 12, 16, 3, 1, 1), Norm::Batch),
+        ];
+        for (k, &((n, c, h, w, o, ks, stride, pad), norm)) in cases.iter().enumerate() {
+            let k = k as u64;
+            let xv: Vec<f32> = rand(n * c * h * w, 61 + k)
+                .iter()
+                .map(|v| (v * 2.0).round())
+                .collect();
+            let wv = rand(o * c * ks * ks, 70 + k);
+            let gv: Vec<f32> = rand(o, 80 + k).iter().map(|v| v + 1.5).collect();
+            let bv = rand(o, 90 + k);
+            let (ho, wo) = (
+                (h + 2 * pad - ks) / stride + 1,
+                (w + 2 * pad - ks) / stride + 1,
+            );
+            let rv = rand(n * o * ho * wo, 100 + k);
+            let run = |fuse: bool| -> candle_core::Result<(Vec<Vec<f32>>, Vec<f64>)> {
+                let x = Var::from_slice(&xv, (n, c, h, w), &dev)?;
+                let wt = Var::from_slice(&wv, (o, c, ks, ks), &dev)?;
+                let g = Var::from_slice(&gv, o, &dev)?;
+                let b = Var::from_slice(&bv, o, &dev)?;
+                let r = Var::from_slice(&rv, (n, o, ho, wo), &dev)?;
+                let spec = ConvNorm {
+                    stride,
+                    pad,
+                    norm,
+                    eps: 1e-5,
+                    relu: true,
+                    pool: false,
+                };
+                let ts = [
+                    x.as_tensor(),
+                    wt.as_tensor(),
+                    g.as_tensor(),
+                    b.as_tensor(),
+                    r.as_tensor(),
+                ];
+                let out = if fuse {
+                    conv_norm_add_relu(ts[0], ts[1], ts[2], ts[3], ts[4], spec)?
+                } else {
+                    let plain = ConvNorm {
+                        relu: false,
+                        ..spec
+                    };
+                    let mut out = conv_norm_act(ts[0], ts[1], ts[2], ts[3], plain)?;
+                    out.y = crate::kernels::add_relu_train(&out.y, ts[4])?;
+                    out
+                };
+                let up = Tensor::from_vec(rand(out.y.elem_count(), 199), out.y.shape(), &dev)?;
+                let grads = (&out.y * &up)?.sum_all()?.backward()?;
+                let mut v = vec![out.y.flatten_all()?.to_vec1::<f32>()?];
+                for t in ts {
+                    v.push(grads.get(t).expect("a gradient").flatten_all()?.to_vec1()?);
+                }
+                let stats = out.mean.into_iter().chain(out.var).collect();
+                Ok((v, stats))
+            };
+            let (want, want_stats) = run(false)?;
+            let (got, got_stats) = run(true)?;
+            assert_eq!(got_stats, want_stats, "case {k}: statistics");
+            for (i, what) in ["output", "dx", "dw", "dγ", "dβ", "dresidual"]
+                .iter()
+                .enumerate()
+            {
+                assert_eq!(got[i], want[i], "case {k}: {what}");
+            }
+            assert!(want[0].contains(&0.0), "case {k}: no zeros");
+            assert!(want[0].iter().any(|&v| v > 0.0), "case {k}: all zero");
+        }
+        // Without the ReLU, or with the pool: refused.
+        let t = Tensor::zeros((1, 1, 2, 2), DType::F32, &dev)?;
+        let one = Tensor::ones(1, DType::F32, &dev)?;
+        let w1 = Tensor::ones((1, 1, 1, 1), DType::F32, &dev)?;
+        for (relu, pool) in [(false, false), (true, true)] {
+            let spec = ConvNorm {
+                stride: 1,
+                pad: 0,
+                norm: Norm::Batch,
+                eps: 1e-5,
+                relu,
+                pool,
+            };
+            assert!(conv_norm_add_relu(&t, &w1, &one, &one, &t, spec).is_err());
         }
         Ok(())
     }

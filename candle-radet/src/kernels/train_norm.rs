@@ -402,23 +402,37 @@ unsafe fn plane_avx2(p: usize, o: &mut [f32], f: &impl Fn(usize, &mut [f32])) {
 
 impl NormAct {
     /// The normalised (and rectified) `x` and its statistics.
+    /// `residual` (as long as `x`) is added after the norm, before the
+    /// ReLU: `relu(norm(x) + r)`, rounded as the norm and then the add.
     pub(super) fn apply(
         &self,
         x: &[f32],
         gamma: &[f32],
         beta: &[f32],
+        residual: Option<&[f32]>,
         (n, c, hw): (usize, usize, usize),
     ) -> (Vec<f32>, Stats) {
         let st = self.stats(x, (n, c, hw));
+        let relu = |t: f32| if self.relu && t <= 0.0 { 0.0 } else { t };
         let y = per_plane(x.len(), hw, |p, out| {
             let (ni, ci) = (p / c, p % c);
             let s = self.kind.stat(ni, ci, c);
             let a = st.inv[s] * gamma[ci] as f64;
             let b = beta[ci] as f64 - st.mean[s] * a;
             let (a, b) = (a as f32, b as f32);
-            for (o, &v) in out.iter_mut().zip(&x[p * hw..(p + 1) * hw]) {
-                let t = v * a + b;
-                *o = if self.relu && t <= 0.0 { 0.0 } else { t };
+            let r = p * hw..(p + 1) * hw;
+            match residual {
+                None => {
+                    for (o, &v) in out.iter_mut().zip(&x[r]) {
+                        *o = relu(v * a + b);
+                    }
+                }
+                Some(res) => {
+                    for ((o, &v), &e) in out.iter_mut().zip(&x[r.clone()]).zip(&res[r]) {
+                        let t = v * a + b;
+                        *o = relu(t + e);
+                    }
+                }
             }
         });
         (y, st)
@@ -474,7 +488,7 @@ impl CustomOp3 for NormAct {
         let x = slice(s1, l1, "input")?;
         let gamma = slice(s2, l2, "γ")?;
         let beta = slice(s3, l3, "β")?;
-        let (y, st) = self.apply(x, gamma, beta, (n, c, hw));
+        let (y, st) = self.apply(x, gamma, beta, None, (n, c, hw));
         // A repeated forward of the same op (not done by candle) keeps the first.
         let _ = self.stats.set(st);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
@@ -648,7 +662,7 @@ fn zip_map(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32>
 }
 
 /// The gradient `dy` where `v` is positive, zero elsewhere (at 0 and NaN).
-fn pass_where_positive(v: &Tensor, dy: &Tensor) -> candle_core::Result<Tensor> {
+pub(super) fn pass_where_positive(v: &Tensor, dy: &Tensor) -> candle_core::Result<Tensor> {
     let g = with_f32(v, "input", |v| {
         with_f32(dy, "gradient", |dy| -> candle_core::Result<Vec<f32>> {
             if v.len() != dy.len() {

@@ -25,7 +25,7 @@ use candle_nn::VarMap;
 
 use crate::config::{Config, FORMAT_KEY, FORMAT_VERSION, METADATA_KEY};
 use crate::error::{Error, Result};
-use crate::kernels::{conv_norm_act, ConvNorm, Norm};
+use crate::kernels::{conv_norm_act, conv_norm_add_relu, ConvNorm, Norm};
 use crate::visibility::Rng;
 use crate::weights::{self, expected_tensors, SrcDtype, TensorView};
 
@@ -338,7 +338,7 @@ impl TrainNet {
         let bb = &self.cfg.backbone;
         let blocks = bb.stage_blocks()?;
         let w = self.p("backbone.conv1.weight")?;
-        let mut x = self.conv_bn(x, &w, "backbone.bn1", (2, 3), train, (true, true))?;
+        let mut x = self.conv_bn(x, &w, "backbone.bn1", (2, 3), train, (true, true), None)?;
         let mut outs = Vec::with_capacity(4);
         for (i, &n) in blocks.iter().enumerate() {
             for b in 0..n {
@@ -352,34 +352,52 @@ impl TrainNet {
     }
 
     fn block(&self, x: &Tensor, pre: &str, stride: usize, train: bool) -> Result<Tensor> {
-        // conv `i` then bn `i`, at (stride, padding), with or without ReLU.
-        let layer = |x: &Tensor, i: usize, at: (usize, usize), relu: bool| {
-            let w = self.p(&format!("{pre}.conv{i}.weight"))?;
-            self.conv_bn(x, &w, &format!("{pre}.bn{i}"), at, train, (relu, false))
-        };
-        let y = if self.cfg.backbone.bottleneck() {
-            let y = layer(x, 1, (1, 0), true)?;
-            let y = layer(&y, 2, (stride, 1), true)?;
-            layer(&y, 3, (1, 0), false)?
-        } else {
-            let y = layer(x, 1, (stride, 1), true)?;
-            layer(&y, 2, (1, 1), false)?
-        };
         let ds = format!("{pre}.downsample.0.weight");
         let short = if self.vars.contains_key(&ds) {
             let bn = format!("{pre}.downsample.1");
-            self.conv_bn(x, &self.p(&ds)?, &bn, (stride, 0), train, (false, false))?
+            self.conv_bn(
+                x,
+                &self.p(&ds)?,
+                &bn,
+                (stride, 0),
+                train,
+                (false, false),
+                None,
+            )?
         } else {
             x.clone()
         };
-        crate::kernels::add_relu_train(&y, &short).map_err(Into::into)
+        // conv `i` then bn `i`, at (stride, padding), then ReLU; the last
+        // one adds the shortcut before its ReLU (one op).
+        let layer = |x: &Tensor, i: usize, at: (usize, usize), residual: Option<&Tensor>| {
+            let w = self.p(&format!("{pre}.conv{i}.weight"))?;
+            self.conv_bn(
+                x,
+                &w,
+                &format!("{pre}.bn{i}"),
+                at,
+                train,
+                (true, false),
+                residual,
+            )
+        };
+        if self.cfg.backbone.bottleneck() {
+            let y = layer(x, 1, (1, 0), None)?;
+            let y = layer(&y, 2, (stride, 1), None)?;
+            layer(&y, 3, (1, 0), Some(&short))
+        } else {
+            let y = layer(x, 1, (stride, 1), None)?;
+            layer(&y, 2, (1, 1), Some(&short))
+        }
     }
 
     /// `conv(x, w)` at `(stride, padding)`, then BatchNorm `pre` (then ReLU
-    /// and the stem's max pool as `(relu, pool)` say), as one op
-    /// ([`conv_norm_act`]): batch statistics when training a
+    /// and the stem's max pool as `(relu, pool)` say; with `residual`, it
+    /// is added before the ReLU), as one op ([`conv_norm_act`],
+    /// [`conv_norm_add_relu`]): batch statistics when training a
     /// [`BnMode::Batch`] network (updating the running averages), the
     /// running statistics otherwise.
+    #[allow(clippy::too_many_arguments)]
     fn conv_bn(
         &self,
         x: &Tensor,
@@ -388,9 +406,16 @@ impl TrainNet {
         (stride, pad): (usize, usize),
         train: bool,
         (relu, pool): (bool, bool),
+        residual: Option<&Tensor>,
     ) -> Result<Tensor> {
         let gamma = self.p(&format!("{pre}.weight"))?;
         let beta = self.p(&format!("{pre}.bias"))?;
+        let fused = |spec: ConvNorm<'_>| -> Result<crate::kernels::NormOutput> {
+            Ok(match residual {
+                None => conv_norm_act(x, w, &gamma, &beta, spec)?,
+                Some(r) => conv_norm_add_relu(x, w, &gamma, &beta, r, spec)?,
+            })
+        };
         let spec = |norm| ConvNorm {
             stride,
             pad,
@@ -401,7 +426,7 @@ impl TrainNet {
         };
         match (self.opts.bn, train) {
             (BnMode::Batch { momentum }, true) => {
-                let out = conv_norm_act(x, w, &gamma, &beta, spec(Norm::Batch))?;
+                let out = fused(spec(Norm::Batch))?;
                 // Running averages (PyTorch: unbiased batch variance) over
                 // the conv's output, `n · ho · wo` values per channel.
                 let (n, _, h, wd) = x.dims4()?;
@@ -438,7 +463,7 @@ impl TrainNet {
                     mean: &mean,
                     var: &var,
                 };
-                Ok(conv_norm_act(x, w, &gamma, &beta, spec(frozen))?.y)
+                Ok(fused(spec(frozen))?.y)
             }
         }
     }
