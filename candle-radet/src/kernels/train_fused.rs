@@ -407,14 +407,19 @@ mod tests {
             .collect()
     }
 
+    /// Frozen BN statistics of 8 channels (positive variances).
+    fn frozen_stats(seed: u64) -> (Vec<f32>, Vec<f32>) {
+        let var = rand(8, seed + 1).iter().map(|v| v.abs() + 0.5).collect();
+        (rand(8, seed), var)
+    }
+
     /// The fused op against the composed ops it replaces, in f32: the same
     /// output and statistics, and the same gradients of `x`, `w`, `γ`, `β`
     /// (every one exactly equal: the same kernels run on the same values).
     #[test]
     fn matches_the_composed_ops() -> candle_core::Result<()> {
         let dev = Device::Cpu;
-        let (fm, fv) = (rand(8, 11), rand(8, 12));
-        let fv: Vec<f32> = fv.iter().map(|v| v.abs() + 0.5).collect();
+        let (fm, fv) = frozen_stats(11);
         let frozen = Norm::Frozen {
             mean: &fm,
             var: &fv,
@@ -491,8 +496,7 @@ mod tests {
     #[test]
     fn add_relu_matches_the_composed_ops() -> candle_core::Result<()> {
         let dev = Device::Cpu;
-        let (fm, fv) = (rand(8, 51), rand(8, 52));
-        let fv: Vec<f32> = fv.iter().map(|v| v.abs() + 0.5).collect();
+        let (fm, fv) = frozen_stats(51);
         let frozen = Norm::Frozen {
             mean: &fm,
             var: &fv,
