@@ -14,7 +14,7 @@
 
 use std::sync::{Arc, OnceLock};
 
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 
 use super::train_conv::{self, Geom};
 use super::train_norm::{with_f32, Kind, NormAct};
@@ -63,43 +63,59 @@ pub fn conv_norm_act(
     beta: &Tensor,
     spec: ConvNorm<'_>,
 ) -> candle_core::Result<NormOutput> {
-    let o = w.dims4()?.0;
-    if gamma.dims1()? != o || beta.dims1()? != o {
-        candle_core::bail!("conv_norm_act: γ and β must have {o} elements");
-    }
-    let fused = [x, w, gamma, beta]
-        .iter()
-        .all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
-    if !fused {
+    let Some(norm) = fused_norm("conv_norm_act", &[x, w, gamma, beta], spec)? else {
         let y = super::conv2d_train(x, w, spec.stride, spec.pad)?;
         let mut out = super::norm_act(&y, gamma, beta, spec.norm, spec.eps, spec.relu)?;
         if spec.pool {
             out.y = super::max_pool_3x3_s2(&out.y)?;
         }
         return Ok(out);
-    }
+    };
+    let stats = norm.stats.clone();
     let op = ConvNormAct {
         stride: spec.stride,
         pad: spec.pad,
-        norm: NormAct {
-            kind: Kind::new(spec.norm, o)?,
-            eps: spec.eps,
-            relu: spec.relu,
-            stats: Arc::new(OnceLock::new()),
-        },
+        norm,
         pool: spec.pool,
         conv_out: OnceLock::new(),
         argmax: OnceLock::new(),
     };
-    let stats = op.norm.stats.clone();
     let gb = Tensor::cat(&[gamma, beta], 0)?;
     let y = x.contiguous()?.apply_op3(&w.contiguous()?, &gb, op)?;
+    Ok(norm_output(y, &stats))
+}
+
+/// The checks both fused layers share: `[x, w, γ, β, …]` with γ and β of
+/// `w`'s output channels. The op's norm when every tensor is f32 on the
+/// CPU, `None` when the composed ops must run instead.
+fn fused_norm(
+    what: &str,
+    ts: &[&Tensor],
+    spec: ConvNorm<'_>,
+) -> candle_core::Result<Option<NormAct>> {
+    let o = ts[1].dims4()?.0;
+    if ts[2].dims1()? != o || ts[3].dims1()? != o {
+        candle_core::bail!("{what}: γ and β must have {o} elements");
+    }
+    if !ts.iter().all(|t| super::cpu::cpu_f32(t)) {
+        return Ok(None);
+    }
+    Ok(Some(NormAct {
+        kind: Kind::new(spec.norm, o)?,
+        eps: spec.eps,
+        relu: spec.relu,
+        stats: Arc::new(OnceLock::new()),
+    }))
+}
+
+/// The op's output with the statistics its forward set.
+fn norm_output(y: Tensor, stats: &OnceLock<super::train_norm::Stats>) -> NormOutput {
     let s = stats.get().expect("the forward sets the statistics");
-    Ok(NormOutput {
+    NormOutput {
         y,
         mean: s.mean.clone(),
         var: s.var.clone(),
-    })
+    }
 }
 
 /// The op: `(x, w, [γ; β]) → out`.
@@ -184,9 +200,6 @@ impl CustomOp3 for ConvNormAct {
         let (dx, dw) = with_f32(w, "weight", |wv| {
             conv_grads(x, wv, &dy, &g, (x.track_op(), w.track_op()))
         })??;
-        let dx = dx
-            .map(|v| Tensor::from_vec(v, x.shape(), dev))
-            .transpose()?;
         let dw = dw
             .map(|v| Tensor::from_vec(v, w.shape(), dev))
             .transpose()?;
@@ -200,9 +213,9 @@ impl CustomOp3 for ConvNormAct {
     }
 }
 
-/// The conv's input and weight gradients from its output gradient `dy`,
-/// each only if asked for.
-type ConvGrads = (Option<Vec<f32>>, Option<Vec<f32>>);
+/// The conv's input gradient (as a tensor like `x`) and weight gradient
+/// from its output gradient `dy`, each only if asked for.
+type ConvGrads = (Option<Tensor>, Option<Vec<f32>>);
 fn conv_grads(
     x: &Tensor,
     w: &[f32],
@@ -210,7 +223,9 @@ fn conv_grads(
     g: &Geom,
     (want_dx, want_dw): (bool, bool),
 ) -> candle_core::Result<ConvGrads> {
-    let dx = want_dx.then(|| train_conv::grad_input(dy, w, g));
+    let dx = want_dx
+        .then(|| Tensor::from_vec(train_conv::grad_input(dy, w, g), x.shape(), x.device()))
+        .transpose()?;
     let dw = if want_dw {
         Some(with_f32(x, "input", |x| train_conv::grad_weight(x, dy, g))?)
     } else {
@@ -251,14 +266,8 @@ pub fn conv_norm_add_relu(
     if !spec.relu || spec.pool {
         candle_core::bail!("conv_norm_add_relu: needs the ReLU and no pool");
     }
-    let o = w.dims4()?.0;
-    if gamma.dims1()? != o || beta.dims1()? != o {
-        candle_core::bail!("conv_norm_add_relu: γ and β must have {o} elements");
-    }
-    let fused = [x, w, gamma, beta, residual]
-        .iter()
-        .all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
-    if !fused {
+    let ts = [x, w, gamma, beta, residual];
+    let Some(norm) = fused_norm("conv_norm_add_relu", &ts, spec)? else {
         let plain = ConvNorm {
             relu: false,
             ..spec
@@ -266,31 +275,21 @@ pub fn conv_norm_add_relu(
         let mut out = conv_norm_act(x, w, gamma, beta, plain)?;
         out.y = super::add_relu_train(&out.y, residual)?;
         return Ok(out);
-    }
+    };
+    let stats = norm.stats.clone();
     let op = ConvNormAddRelu {
         stride: spec.stride,
         pad: spec.pad,
         w_shape: w.shape().clone(),
-        norm: NormAct {
-            kind: Kind::new(spec.norm, o)?,
-            eps: spec.eps,
-            relu: true,
-            stats: Arc::new(OnceLock::new()),
-        },
+        norm,
         conv_out: OnceLock::new(),
     };
-    let stats = op.norm.stats.clone();
     // Three inputs at most per op: the weights, γ and β travel as one.
     let wgb = Tensor::cat(&[&w.flatten_all()?, gamma, beta], 0)?;
     let y = x
         .contiguous()?
         .apply_op3(&wgb, &residual.contiguous()?, op)?;
-    let s = stats.get().expect("the forward sets the statistics");
-    Ok(NormOutput {
-        y,
-        mean: s.mean.clone(),
-        var: s.var.clone(),
-    })
+    Ok(norm_output(y, &stats))
 }
 
 /// The op: `(x, [w; γ; β], residual) → out`.
@@ -365,32 +364,29 @@ impl CustomOp3 for ConvNormAddRelu {
         let y = self.conv_out.get().ok_or_else(missing)?;
         let st = self.norm.stats.get().ok_or_else(missing)?;
         let nw = self.w_shape.elem_count();
-        let wgbv: Vec<f32> = wgb.to_vec1()?;
         let dims = (g.n, g.o, g.ho * g.wo);
-        // The ReLU's mask is the output's (positive where the sum is).
-        let (dy, dgamma, dbeta) = with_f32(res, "output", |out| {
-            with_f32(dout, "gradient", |d| {
-                self.norm
-                    .backward(y, Some(out), d, &wgbv[nw..nw + g.o], st, dims)
-            })
-        })???;
-        let dev = x.device();
         let dres = if residual.track_op() {
             Some(super::train_norm::pass_where_positive(res, dout)?)
         } else {
             None
         };
-        let (dx, dw) = conv_grads(x, &wgbv[..nw], &dy, &g, (x.track_op(), wgb.track_op()))?;
-        let dx = dx
-            .map(|v| Tensor::from_vec(v, x.shape(), dev))
-            .transpose()?;
-        let dwgb = match dw {
-            Some(dw) => {
-                let v: Vec<f32> = dw.into_iter().chain(dgamma).chain(dbeta).collect();
-                Some(Tensor::from_vec(v, wgb.shape(), dev)?)
-            }
-            None => None,
-        };
+        let (dx, dwgb) = with_f32(wgb, "weights, γ and β", |wgbv| {
+            // The ReLU's mask is the output's (positive where the sum is).
+            let (dy, dgamma, dbeta) = with_f32(res, "output", |out| {
+                with_f32(dout, "gradient", |d| {
+                    self.norm
+                        .backward(y, Some(out), d, &wgbv[nw..nw + g.o], st, dims)
+                })
+            })???;
+            let (dx, dw) = conv_grads(x, &wgbv[..nw], &dy, &g, (x.track_op(), wgb.track_op()))?;
+            let dwgb = dw
+                .map(|dw| {
+                    let v: Vec<f32> = dw.into_iter().chain(dgamma).chain(dbeta).collect();
+                    Tensor::from_vec(v, wgb.shape(), x.device())
+                })
+                .transpose()?;
+            candle_core::Result::Ok((dx, dwgb))
+        })??;
         Ok((dx, dwgb, dres))
     }
 }
@@ -398,7 +394,7 @@ impl CustomOp3 for ConvNormAddRelu {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{Device, Var};
+    use candle_core::{DType, Device, Var};
 
     fn rand(n: usize, seed: u64) -> Vec<f32> {
         crate::train::uniform(n, seed)

@@ -108,9 +108,8 @@ impl AdamW {
         const CHUNK: usize = 1 << 15;
         let mut runs = Vec::new();
         for ((p, g), m) in params.iter_mut().zip(grads).zip(&mut self.moments) {
-            let runs_of = |n: usize| n.div_ceil(CHUNK).max(1);
-            let k = runs_of(p.len());
-            let chunk = p.len().div_ceil(k).max(1);
+            // Equal runs of at most CHUNK (at least one element each).
+            let chunk = p.len().div_ceil(p.len().div_ceil(CHUNK).max(1)).max(1);
             runs.extend(
                 p.chunks_mut(chunk)
                     .zip(g.chunks(chunk))

@@ -304,17 +304,9 @@ pub(crate) unsafe fn pack_b(
 #[inline(always)]
 fn prefetch_plane(x: &[f32], plane: usize, (lo, hi): (i64, i64), ch: usize) {
     if ch < x.len() / plane.max(1) && lo <= hi {
-        let (a, b) = (
-            lo.max(0) as usize * 4,
-            (hi.max(0) as usize).min(plane - 1) * 4,
-        );
-        // SAFETY: `a..=b` lies within plane `ch` (clamped above), which
-        // lies within `x`; prefetches do not fault anyway.
-        let base = unsafe { x.as_ptr().add(ch * plane) } as *const i8;
-        let mut o = a & !63;
-        while o <= b {
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(o)) };
-            o += 64;
+        let (a, b) = (lo.max(0) as usize, (hi.max(0) as usize).min(plane - 1));
+        if a <= b {
+            crate::kernels::cpu::prefetch_l1(&x[ch * plane + a..=ch * plane + b]);
         }
     }
 }

@@ -33,24 +33,6 @@ fn six<T>(mut f: impl FnMut(usize) -> T) -> [T; 6] {
     [f(0), f(1), f(2), f(3), f(4), f(5)]
 }
 
-/// Prefetches rows `rows` of a plane `w` wide into L1.
-#[inline(always)]
-fn prefetch_rows(plane: &[f32], w: usize, rows: std::ops::Range<usize>) {
-    use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-    if rows.is_empty() {
-        return;
-    }
-    let (a, b) = (rows.start * w, (rows.end * w).min(plane.len()));
-    let base = plane.as_ptr() as *const i8;
-    // Every cache line of the span (floats a..b), its last included.
-    let mut o = (a * 4) & !63;
-    while o < b * 4 {
-        // SAFETY: a prefetch does not fault; the address lies within the plane.
-        unsafe { _mm_prefetch::<_MM_HINT_T0>(base.wrapping_add(o)) };
-        o += 64;
-    }
-}
-
 /// The enclosing module's vector type `V` of `L` floats and its
 /// elementwise operations, from the ISA's intrinsics, compiled for
 /// `$feature`.
@@ -345,8 +327,8 @@ macro_rules! kernels {
                 // The next tile row's four new rows, fetched ahead: six row
                 // streams at once are more than the hardware prefetcher
                 // follows, and their first loads waited on L3 or DRAM.
-                let next = (4 * ty + 5).min(h)..(4 * ty + 9).min(h);
-                super::prefetch_rows(plane, w, next);
+                let next = (4 * ty + 5).min(h) * w..(4 * ty + 9).min(h) * w;
+                crate::kernels::cpu::prefetch_l1(&plane[next]);
                 // The tile row's six input rows; zeros above and below the
                 // image.
                 let rows: [&[f32]; 6] = six(|i| {

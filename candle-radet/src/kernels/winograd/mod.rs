@@ -30,6 +30,7 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
+use super::cpu::prefetch_l2;
 use super::epilogue::Epilogue;
 use super::options::{KernelOptions, KernelPath};
 use super::ptr::SendPtr;
@@ -1034,26 +1035,6 @@ unsafe fn spread_planes<T: Transform<M, A>, const M: usize, const A: usize>(
             }
         }
     });
-}
-
-/// Prefetches every cache line of `s` into L2 (a no-op off x86-64).
-#[inline]
-fn prefetch_l2(s: &[f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
-        let base = s.as_ptr() as *const i8;
-        // From the line holding s[0] to the one holding the last float.
-        let mut at = base.wrapping_sub(base as usize & 63);
-        let end = base.wrapping_add(4 * s.len());
-        while at < end {
-            // SAFETY: a prefetch does not fault.
-            unsafe { _mm_prefetch::<_MM_HINT_T1>(at) };
-            at = at.wrapping_add(64);
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = s;
 }
 
 /// `f(ξ, o0, o1)` for the `p` GEMMs of rows `0..co` each, in parallel,
