@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run --release --example bop -- --weights W --dataset-dir D [--split test] [--targets FILE]
-//!     --out results.json [--fusion vote|global-vote|nms] [--eval] [--vis N] [--max-pixels N]
+//!     --out results.json [--fusion vote|global-vote|nms] [--clip-border true|false] [--eval] [--vis N] [--max-pixels N]
 //! bop ... --shard I/N --out results_I.json      # images of shard I of N (1 <= I <= N)
 //! bop --merge results_1.json ... results_N.json --out results.json [--eval --dataset-dir D | --eval --gt GT.json]
 //! bop --eval-only --gt GT.json --detections DETS.json [--json OUT.json]
@@ -67,6 +67,10 @@ struct Args {
     /// Fusion method (default: the checkpoint's).
     #[arg(long)]
     fusion: Option<candle_radet::Fusion>,
+    /// Clamp boxes to the image (`true`/`false`; default: the model's
+    /// `test.clip_border`, `true` in official checkpoints).
+    #[arg(long)]
+    clip_border: Option<bool>,
     /// After detection, evaluate against the split's ground truth; prints the
     /// table and writes `<out stem>_eval.json` next to the results.
     #[arg(long)]
@@ -338,6 +342,9 @@ fn detect_split(args: &Args) -> Result<()> {
         .with_context(|| format!("loading weights {}", weights.display()))?;
     if let Some(f) = args.fusion {
         det.set_fusion(f);
+    }
+    if let Some(c) = args.clip_border {
+        det.set_clip_border(c);
     }
     let cfg = det.config().clone();
     let dataset = args.dataset.as_deref().or(cfg.dataset.as_deref());

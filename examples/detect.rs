@@ -4,7 +4,7 @@
 //! cargo run --release --example detect
 //! cargo run --release --example detect -- [--weights W.safetensors] [--image I] \
 //!     [--json OUT.json] [--out DRAWN.png] [--fusion vote|global-vote|nms] [--score-thr F] \
-//!     [--draw-thr 0.25]
+//!     [--clip-border true|false] [--draw-thr 0.25]
 //! ```
 //!
 //! Without arguments it runs the shipped default model
@@ -55,6 +55,10 @@ struct Args {
     /// Candidate threshold on sigmoid(cls) (official 0.05).
     #[arg(long)]
     score_thr: Option<f32>,
+    /// Clamp boxes to the image (`true`/`false`; default: the model's
+    /// `test.clip_border`, `true` in official checkpoints).
+    #[arg(long)]
+    clip_border: Option<bool>,
     /// Draw only detections scoring at least this (all are printed and
     /// written to --json).
     #[arg(long, default_value_t = 0.25)]
@@ -116,6 +120,9 @@ fn main() -> Result<()> {
         .with_context(|| format!("loading weights {}", weights.display()))?;
     if let Some(f) = args.fusion {
         det.set_fusion(f.into());
+    }
+    if let Some(c) = args.clip_border {
+        det.set_clip_border(c);
     }
     if let Some(t) = args.score_thr {
         det.set_score_thr(t);

@@ -9,7 +9,8 @@
 //!     --init weights/lmo.safetensors --dataset lmo --sampling mask --iters 1000 --batch 2 \
 //!     [--val-data DIR --val-split test --eval-every 200] [--size 640x480] [--lr 4e-4] \
 //!     [--seed 0] [--threads N] [--backgrounds DIR --background-p 0.3] [--no-colour] \
-//!     [--no-flip] [--skip-bad] [--val-images 200] [--half] --out runs/lmo-r50 [--resume]
+//!     [--no-flip] [--zoom 0.8,1.25] [--unclipped-boxes] [--skip-bad] [--val-images 200] [--half] \
+//!     --out runs/lmo-r50 [--resume]
 //! ```
 //!
 //! Writes `RUN/last.safetensors` (weights, AdamW moments, iteration; for
@@ -167,6 +168,11 @@ struct Args {
     /// not in the official pipeline).
     #[arg(long)]
     zoom: Option<String>,
+    /// Keep boxes past the image border (amodal, as `synth` scores them)
+    /// instead of clipping them (mmdet's `bbox_clip_border`), and write
+    /// `clip_border = false` into the model so that it reports them.
+    #[arg(long)]
+    unclipped_boxes: bool,
     /// Skip unusable scenes, images and samples (counted, printed at the
     /// end) instead of stopping (default: stop at the first).
     #[arg(long)]
@@ -578,6 +584,7 @@ fn main() -> Result<()> {
         },
         flip_prob: if args.no_flip { 0.0 } else { 0.5 },
         zoom: args.zoom.as_deref().map(parse_zoom).transpose()?,
+        clip_boxes: !args.unclipped_boxes,
         ..AugmentConfig::default()
     };
     let data_cfg = TrainDataConfig {
@@ -642,6 +649,7 @@ fn main() -> Result<()> {
         None => size,
     };
     net.set_input_size(test_size);
+    net.set_clip_border(!args.unclipped_boxes);
     let val_ap = match (&args.val_data, &args.val_split) {
         (Some(d), Some(s)) if args.eval_every > 0 => {
             Some(ValAp::open(d, s, args.val_images, &cats)?)
@@ -665,6 +673,7 @@ fn main() -> Result<()> {
         // The checkpoint holds the weights; the metadata is this run's.
         trainer.net.set_classes(&cats, args.dataset.clone())?;
         trainer.net.set_input_size(test_size);
+        trainer.net.set_clip_border(!args.unclipped_boxes);
         (log, val_log) = truncate_log(&log_path, trainer.iter)?;
         eprintln!("resumed at iteration {}", trainer.iter);
     } else if log_path.exists() {

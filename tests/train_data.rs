@@ -221,6 +221,12 @@ fn reads_boxes_labels_and_masks() {
     assert_eq!(s.image.dimensions(), (40, 30));
     assert_eq!(s.boxes, vec![[30.0, 0.0, 40.0, 10.0]]);
     assert_eq!(s.labels, vec![0]);
+    // Unclipped (amodal) boxes keep their extent past the image.
+    let mut amodal = plain();
+    amodal.augment.clip_boxes = false;
+    let ds_amodal = BopTrainSet::open(&t.0, amodal).unwrap();
+    let s = ds_amodal.sample(1, 0).unwrap();
+    assert_eq!(s.boxes, vec![[30.0, -4.0, 50.0, 10.0]]);
     let st = ds.stats();
     assert_eq!(
         (
@@ -362,6 +368,22 @@ fn resize_scales_boxes_and_masks() {
     // Boxes are clipped to the resized image.
     let s = augment::augment(sample_with(200, 100), &AugmentConfig::none(), None, 1).unwrap();
     assert_eq!(s.boxes[1], [0.0, 0.0, 640.0, 25.6]);
+    // ... unless clipping is off: the box that ran past the border keeps
+    // its extent, and flipping mirrors it like any other.
+    let mut amodal = sample_with(200, 100);
+    amodal.boxes[1] = [-10.0, 0.0, 200.0, 8.0];
+    let cfg = AugmentConfig {
+        clip_boxes: false,
+        ..AugmentConfig::none()
+    };
+    let s = augment::augment(amodal.clone(), &cfg, None, 1).unwrap();
+    assert_eq!(s.boxes[1], [-32.0, 0.0, 640.0, 25.6]);
+    let flip = AugmentConfig {
+        flip_prob: 1.0,
+        ..cfg
+    };
+    let s = augment::augment(amodal, &flip, None, 1).unwrap();
+    assert_eq!(s.boxes[1], [0.0, 0.0, 672.0, 25.6]);
     // Nearest-neighbour masks stay binary.
     let mut odd = sample_with(90, 70);
     odd.masks.as_mut().unwrap()[0] = mask_of(90, 70, [3, 5, 41, 33]);

@@ -470,7 +470,7 @@ fn own_pipeline_and_sampler_match_the_official_sets() {
         .iter()
         .map(|m| load_gray(&c.dir.join(m.as_str().unwrap())))
         .collect();
-    let res = resize_keep_ratio(&rgb, &boxes_o, Some(&masks), (640, 480)).unwrap();
+    let res = resize_keep_ratio(&rgb, &boxes_o, Some(&masks), (640, 480), true).unwrap();
     let (h, w) = img_shape();
     assert_eq!(
         (res.image.height() as usize, res.image.width() as usize),

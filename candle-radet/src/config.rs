@@ -153,6 +153,12 @@ pub struct TestConfig {
     /// Keep the first this many fused detections (100; 0 keeps all).
     #[serde(default = "default_max_per_img")]
     pub max_per_img: usize,
+    /// Clamp decoded boxes to the resized image, as the official coder does
+    /// (mmdet's `clip_border`, default `true`). A model trained on amodal
+    /// boxes that run past the image border (objects cut by the frame) can
+    /// predict those extents; with `false` its boxes keep them.
+    #[serde(default = "default_clip_border")]
+    pub clip_border: bool,
     #[serde(default)]
     pub fusion: FusionConfig,
 }
@@ -167,6 +173,7 @@ impl Default for TestConfig {
             score_thr: default_score_thr(),
             nms_pre: default_nms_pre(),
             max_per_img: default_max_per_img(),
+            clip_border: default_clip_border(),
             fusion: FusionConfig::default(),
         }
     }
@@ -352,6 +359,10 @@ fn default_score_thr() -> f32 {
 fn default_nms_pre() -> usize {
     1000
 }
+fn default_clip_border() -> bool {
+    true
+}
+
 fn default_max_per_img() -> usize {
     100
 }

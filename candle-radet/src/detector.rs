@@ -171,6 +171,11 @@ impl Detector {
     pub fn set_score_thr(&mut self, thr: f32) {
         self.cfg.test.score_thr = thr;
     }
+    /// Whether boxes are clamped to the image (official: `true`; see
+    /// [`TestConfig::clip_border`]).
+    pub fn set_clip_border(&mut self, on: bool) {
+        self.cfg.test.clip_border = on;
+    }
     /// Images per forward pass in [`Detector::detect_batch`] on devices other
     /// than the CPU (default 4).
     pub fn set_batch_size(&mut self, n: usize) {

@@ -100,6 +100,7 @@ pub fn try_candidates(
 ) -> Result<Candidates> {
     let mut out = Candidates::default();
     let sf = meta.scale_factor;
+    let clip = test.clip_border.then_some(meta.img_shape);
     for (li, lv) in levels.iter().enumerate() {
         let hw = lv.height * lv.width;
         let bad = |what: String| Err(Error::LevelShape { level: li, what });
@@ -153,7 +154,7 @@ pub fn try_candidates(
             let (cell, c) = (flat / num_classes, flat % num_classes);
             let anchor = anchor_at(points[cell], lv.stride, head.octave_base_scale);
             let tblr = [0, 1, 2, 3].map(|k| lv.reg[k * hw + cell]);
-            let b = tblr_decode(anchor, tblr, head.normalizer, Some(meta.img_shape));
+            let b = tblr_decode(anchor, tblr, head.normalizer, clip);
             out.boxes
                 .push([b[0] / sf[0], b[1] / sf[1], b[2] / sf[2], b[3] / sf[3]]);
             out.anchors.push([
@@ -210,6 +211,28 @@ mod tests {
         let c = candidates(&[lv], 2, &meta(), &cfg.head, &test);
         assert_eq!(c.labels, vec![1, 0, 0, 1]);
         assert_eq!(c.anchors[2], [8.0 - 32.0, -32.0, 8.0 + 32.0, 32.0]);
+    }
+
+    #[test]
+    fn clip_border_off_keeps_boxes_past_the_image() {
+        let cfg = Config::with_widths(50, 16, 64, vec!["a".into()]);
+        // One cell at (0, 0), anchor side 64: deltas 1 reach 8 px past it.
+        let (cls, iou) = ([5.0f32], [0.0f32]);
+        let reg = [1.0f32, 10.0, 1.0, 10.0];
+        let lv = LevelOutput {
+            cls: &cls,
+            reg: &reg,
+            iou: &iou,
+            height: 1,
+            width: 1,
+            stride: 8,
+        };
+        let c = candidates(&[lv], 1, &meta(), &cfg.head, &cfg.test);
+        assert_eq!(c.boxes, vec![[0.0, 0.0, 64.0, 64.0]]);
+        let mut test = cfg.test.clone();
+        test.clip_border = false;
+        let c = candidates(&[lv], 1, &meta(), &cfg.head, &test);
+        assert_eq!(c.boxes, vec![[-8.0, -8.0, 80.0, 80.0]]);
     }
 
     #[test]

@@ -106,6 +106,14 @@ pub struct AugmentConfig {
     /// `(lo, hi)` ([`zoom_sample`]; default off, not in the official
     /// pipeline): objects at more scales than the resize alone gives.
     pub zoom: Option<(f64, f64)>,
+    /// Clip boxes to the image at each geometric stage (true), as mmdet's
+    /// `bbox_clip_border` in the official pipeline. Off, a box keeps its
+    /// amodal extent past the border, so a model learns where an object
+    /// cut by the frame ends: for ground truth scored amodally (as
+    /// `synth`'s); such a model runs with [`TestConfig::clip_border`] off.
+    ///
+    /// [`TestConfig::clip_border`]: crate::TestConfig::clip_border
+    pub clip_boxes: bool,
 }
 
 impl Default for AugmentConfig {
@@ -117,6 +125,7 @@ impl Default for AugmentConfig {
             color: Some(ColorAug::default()),
             flip_prob: 0.5,
             zoom: None,
+            clip_boxes: true,
         }
     }
 }
@@ -221,13 +230,13 @@ pub fn augment(
     seed: u64,
 ) -> Result<TrainSample> {
     if cfg.resize {
-        resize_sample(&mut s, cfg.size)?;
+        resize_sample(&mut s, cfg.size, cfg.clip_boxes)?;
     }
     if let Some(range) = cfg.zoom {
         let mut rng = stage_rng(seed, STAGE_ZOOM);
         let factor = uniform(&mut rng, range);
         let at = (rng.next_f64(), rng.next_f64());
-        zoom_sample(&mut s, factor, at)?;
+        zoom_sample(&mut s, factor, at, cfg.clip_boxes)?;
     }
     if let (Some(bg), Some(masks)) = (backgrounds, s.masks.as_ref()) {
         let mut rng = stage_rng(seed, STAGE_BACKGROUND);
@@ -250,14 +259,14 @@ pub fn augment(
 
 /// mmdet's keep-ratio `Resize` of a sample in place
 /// ([`super::prep::resize_keep_ratio`], shared with the fidelity test):
-/// OpenCV-exact bilinear image, boxes scaled and clipped, masks nearest.
-/// A sample already at its target size is left as it is.
-pub fn resize_sample(s: &mut TrainSample, size: (u32, u32)) -> Result<()> {
+/// OpenCV-exact bilinear image, boxes scaled (and clipped with `clip`),
+/// masks nearest. A sample already at its target size is left as it is.
+pub fn resize_sample(s: &mut TrainSample, size: (u32, u32), clip: bool) -> Result<()> {
     let (w, h) = (s.image.width() as usize, s.image.height() as usize);
     if w > 0 && h > 0 && crate::preprocess::rescale_size(w, h, size) == (w, h) {
         return Ok(());
     }
-    let r = super::prep::resize_keep_ratio(&s.image, &s.boxes, s.masks.as_deref(), size)?;
+    let r = super::prep::resize_keep_ratio(&s.image, &s.boxes, s.masks.as_deref(), size, clip)?;
     s.image = r.image;
     s.boxes = r.boxes;
     s.masks = r.masks;
@@ -268,9 +277,10 @@ pub fn resize_sample(s: &mut TrainSample, size: (u32, u32)) -> Result<()> {
 /// image (bilinear), boxes and masks (nearest) scaled, then a window of the
 /// canvas's size cropped from it (`factor` > 1) or it placed on black
 /// (`factor` < 1), at `at` (each in 0..1) of the slack on each axis. Boxes
-/// are clipped to the canvas; instances left without a box or without a
-/// visible pixel are dropped, and a sample that would lose all of them is
-/// left as it is.
+/// are clipped to the canvas with `clip` (else they keep their extent past
+/// it); instances whose box leaves the canvas or that keep no visible
+/// pixel are dropped, and a sample that would lose all of them is left as
+/// it is.
 ///
 /// ```
 /// use candle_radet::train::{augment::zoom_sample, TrainSample};
@@ -281,11 +291,14 @@ pub fn resize_sample(s: &mut TrainSample, size: (u32, u32)) -> Result<()> {
 ///     masks: None,
 ///     source: "example".into(),
 /// };
-/// zoom_sample(&mut s, 2.0, (0.0, 0.0)).unwrap(); // the top-left quarter
+/// let mut t = s.clone();
+/// zoom_sample(&mut s, 2.0, (0.0, 0.0), true).unwrap(); // the top-left quarter
 /// assert_eq!(s.image.dimensions(), (40, 30));
 /// assert_eq!(s.boxes[0], [20.0, 20.0, 40.0, 30.0]);
+/// zoom_sample(&mut t, 2.0, (0.0, 0.0), false).unwrap(); // amodal
+/// assert_eq!(t.boxes[0], [20.0, 20.0, 40.0, 32.0]);
 /// ```
-pub fn zoom_sample(s: &mut TrainSample, factor: f64, at: (f64, f64)) -> Result<()> {
+pub fn zoom_sample(s: &mut TrainSample, factor: f64, at: (f64, f64), clip: bool) -> Result<()> {
     let (w, h) = (s.image.width() as usize, s.image.height() as usize);
     if !(factor.is_finite() && factor > 0.0) {
         return Err(Error::Train(format!(
@@ -309,7 +322,8 @@ pub fn zoom_sample(s: &mut TrainSample, factor: f64, at: (f64, f64)) -> Result<(
     let (dx, dy) = (offset(zw, w, at.0), offset(zh, h, at.1));
     let (sx, sy) = (zw as f64 / w as f64, zh as f64 / h as f64);
     let map = |v: f32, scale: f64, d: isize, n: usize| {
-        (v as f64 * scale + d as f64).clamp(0.0, n as f64) as f32
+        let z = v as f64 * scale + d as f64;
+        (if clip { z.clamp(0.0, n as f64) } else { z }) as f32
     };
     let boxes: Vec<[f32; 4]> = s
         .boxes
@@ -335,8 +349,8 @@ pub fn zoom_sample(s: &mut TrainSample, factor: f64, at: (f64, f64)) -> Result<(
         .iter()
         .enumerate()
         .map(|(i, b)| {
-            b[2] > b[0]
-                && b[3] > b[1]
+            b[2].min(w as f32) > b[0].max(0.0)
+                && b[3].min(h as f32) > b[1].max(0.0)
                 && masks
                     .as_ref()
                     .is_none_or(|ms| ms.get(i).is_some_and(|m| m.iter().any(|&p| p != 0)))
@@ -668,7 +682,7 @@ mod tests {
             vec![[4.0, 2.0, 12.0, 10.0], [30.0, 20.0, 38.0, 28.0]],
         );
         // 2x, the window at the top left: the second object is cut away.
-        zoom_sample(&mut s, 2.0, (0.0, 0.0)).unwrap();
+        zoom_sample(&mut s, 2.0, (0.0, 0.0), true).unwrap();
         assert_eq!(s.image.dimensions(), (40, 30));
         assert_eq!(s.boxes, vec![[8.0, 4.0, 24.0, 20.0]]);
         assert_eq!(s.labels, vec![0]);
@@ -688,7 +702,7 @@ mod tests {
     fn zoom_out_pads_with_black_at_the_offset() {
         let mut s = sample(40, 30, vec![[4.0, 2.0, 12.0, 10.0]]);
         // Half size, placed at the far end of the slack (20 and 15 pixels).
-        zoom_sample(&mut s, 0.5, (1.0, 1.0)).unwrap();
+        zoom_sample(&mut s, 0.5, (1.0, 1.0), true).unwrap();
         assert_eq!(s.boxes, vec![[22.0, 16.0, 26.0, 20.0]]);
         assert_eq!(s.image.get_pixel(5, 5).0, [0, 0, 0]);
         let m = &s.masks.as_ref().unwrap()[0];
@@ -700,13 +714,13 @@ mod tests {
     fn zoom_keeps_a_sample_it_would_empty_and_one_as_is() {
         let orig = sample(40, 30, vec![[30.0, 20.0, 38.0, 28.0]]);
         let mut s = orig.clone();
-        zoom_sample(&mut s, 2.0, (0.0, 0.0)).unwrap();
+        zoom_sample(&mut s, 2.0, (0.0, 0.0), true).unwrap();
         assert_eq!(s.boxes, orig.boxes);
         assert_eq!(s.image, orig.image);
         let mut s = orig.clone();
-        zoom_sample(&mut s, 1.0, (0.3, 0.7)).unwrap();
+        zoom_sample(&mut s, 1.0, (0.3, 0.7), true).unwrap();
         assert_eq!(s.image, orig.image);
-        assert!(zoom_sample(&mut s, 0.0, (0.0, 0.0)).is_err());
+        assert!(zoom_sample(&mut s, 0.0, (0.0, 0.0), true).is_err());
     }
 
     #[test]

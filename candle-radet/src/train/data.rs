@@ -6,7 +6,8 @@
 //!
 //! - **Boxes** are the amodal `bbox_obj` of `scene_gt_info.json`. BOP writes
 //!   `[x, y, w, h]` in pixels; we use `[x1, y1, x2, y2] = [x, y, x + w, y + h]`
-//!   (mmdet's conversion, no +1), clipped to the image. Boxes with `w < 1` or
+//!   (mmdet's conversion, no +1), clipped to the image unless
+//!   [`AugmentConfig::clip_boxes`] is off. Boxes with `w < 1` or
 //!   `h < 1` are dropped when indexing (mmdet's rule); a box with no overlap
 //!   with the image is corrupt data: an error naming `scene_gt_info.json`.
 //! - **Filtering**: instances with `visib_fract < min_visib_frac` (0.1) are
@@ -380,12 +381,16 @@ impl BopTrainSet {
                     ),
                 });
             }
-            boxes.push([
-                b[0].clamp(0.0, wf),
-                b[1].clamp(0.0, hf),
-                b[2].clamp(0.0, wf),
-                b[3].clamp(0.0, hf),
-            ]);
+            boxes.push(if self.cfg.augment.clip_boxes {
+                [
+                    b[0].clamp(0.0, wf),
+                    b[1].clamp(0.0, hf),
+                    b[2].clamp(0.0, wf),
+                    b[3].clamp(0.0, hf),
+                ]
+            } else {
+                b
+            });
         }
         let masks = if self.cfg.with_masks {
             let mut v = Vec::with_capacity(item.insts.len());

@@ -251,6 +251,12 @@ impl TrainNet {
     pub fn set_input_size(&mut self, (w, h): (u32, u32)) {
         self.cfg.test.input_size = (w.max(h), w.min(h));
     }
+    /// Whether the saved model clamps its boxes to the image (its
+    /// [`TestConfig::clip_border`](crate::TestConfig::clip_border)); off
+    /// for a model trained on boxes past the border.
+    pub fn set_clip_border(&mut self, on: bool) {
+        self.cfg.test.clip_border = on;
+    }
 
     pub fn options(&self) -> &NetOptions {
         &self.opts

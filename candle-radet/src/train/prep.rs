@@ -38,13 +38,14 @@ pub struct Resized {
 }
 
 /// mmdet's `Resize(img_scale=size, keep_ratio=True)`: the image with
-/// OpenCV-exact bilinear, boxes times the f32 scale factor then clipped to
-/// the new size, masks nearest.
+/// OpenCV-exact bilinear, boxes times the f32 scale factor then (with
+/// `clip`, mmdet's `bbox_clip_border`) clipped to the new size, masks nearest.
 pub fn resize_keep_ratio(
     image: &image::RgbImage,
     boxes: &[[f32; 4]],
     masks: Option<&[image::GrayImage]>,
     size: (u32, u32),
+    clip: bool,
 ) -> Result<Resized> {
     let (w, h) = (image.width() as usize, image.height() as usize);
     if w == 0 || h == 0 {
@@ -59,14 +60,16 @@ pub fn resize_keep_ratio(
         .ok_or_else(|| Error::Train("resized image buffer".into()))?;
     let sx = (nw as f64 / w as f64) as f32;
     let sy = (nh as f64 / h as f64) as f32;
+    let (fw, fh) = (nw as f32, nh as f32);
+    let c = |v: f32, n: f32| if clip { v.clamp(0.0, n) } else { v };
     let boxes = boxes
         .iter()
         .map(|b| {
             [
-                (b[0] * sx).clamp(0.0, nw as f32),
-                (b[1] * sy).clamp(0.0, nh as f32),
-                (b[2] * sx).clamp(0.0, nw as f32),
-                (b[3] * sy).clamp(0.0, nh as f32),
+                c(b[0] * sx, fw),
+                c(b[1] * sy, fh),
+                c(b[2] * sx, fw),
+                c(b[3] * sy, fh),
             ]
         })
         .collect();
@@ -201,9 +204,14 @@ mod tests {
     #[test]
     fn resize_scales_and_clips_boxes() {
         let img = image::RgbImage::new(60, 40);
-        let r = resize_keep_ratio(&img, &[[0.0, 0.0, 61.0, 20.0]], None, (640, 480)).unwrap();
+        let r = resize_keep_ratio(&img, &[[0.0, 0.0, 61.0, 20.0]], None, (640, 480), true).unwrap();
         assert_eq!((r.image.width(), r.image.height()), (640, 427));
         assert_eq!(r.boxes[0][2], 640.0); // clipped
         assert!((r.boxes[0][3] - 20.0 * 427.0 / 40.0).abs() < 1e-3);
+        // Unclipped (bbox_clip_border=False): the box keeps its extent.
+        let b = [[-6.0, 0.0, 61.0, 20.0]];
+        let r = resize_keep_ratio(&img, &b, None, (640, 480), false).unwrap();
+        assert!((r.boxes[0][0] + 64.0).abs() < 1e-3);
+        assert!((r.boxes[0][2] - 61.0 * 640.0 / 60.0).abs() < 1e-3);
     }
 }

@@ -204,7 +204,15 @@ impl Trainer {
                 assign::mask_sampling(grid, &s.boxes, &refs, h, w, cfg, &mut rng)
             }
             Sampling::Mbd => {
-                let maps = box_maps(s.image.as_raw(), h, w, &s.boxes, &self.cfg.boxmap, &mut rng)?;
+                // The solver works inside the image: amodal boxes (unclipped
+                // augmentation) are cut to it for the maps.
+                let (wf, hf) = (w as f32, h as f32);
+                let inside: Vec<[f32; 4]> = s
+                    .boxes
+                    .iter()
+                    .map(|b| [b[0].max(0.0), b[1].max(0.0), b[2].min(wf), b[3].min(hf)])
+                    .collect();
+                let maps = box_maps(s.image.as_raw(), h, w, &inside, &self.cfg.boxmap, &mut rng)?;
                 let full: Vec<Vec<f32>> = maps.iter().map(|m| m.to_image_map(h, w)).collect();
                 let refs: Vec<&[f32]> = full.iter().map(|m| &m[..]).collect();
                 assign::visibility_sampling(grid, &s.boxes, &refs, h, w, cfg, &mut rng)
