@@ -741,8 +741,9 @@ fn floats(s: Option<&str>) -> Option<Vec<f32>> {
 /// Test settings from the mmcv config text: `test_cfg` (score threshold,
 /// pre-NMS top-k, max detections, fusion type / IoU threshold /
 /// `iou_enable` / `sima`), the test pipeline's `img_scale` and
-/// `size_divisor`, and `img_norm_cfg`. Settings it cannot find keep their
-/// official defaults. Returns the names of the settings it read.
+/// `size_divisor`, `img_norm_cfg`, and the box coder's `clip_border`.
+/// Settings it cannot find keep their official defaults. Returns the names
+/// of the settings it read.
 pub fn test_settings_from_config(
     text: &str,
     t: &mut candle_radet::TestConfig,
@@ -807,6 +808,16 @@ pub fn test_settings_from_config(
                 t.size_divisor = v;
                 read.push("size_divisor");
             }
+        }
+    }
+    if let Some(b) = dict_after(text, "bbox_coder=dict(") {
+        match field(b, "clip_border") {
+            Some("True") => t.clip_border = true,
+            Some("False") => t.clip_border = false,
+            _ => {}
+        }
+        if matches!(field(b, "clip_border"), Some("True" | "False")) {
+            read.push("bbox_coder.clip_border");
         }
     }
     if let Some(n) = dict_after(text, "\nimg_norm_cfg = dict(") {
@@ -898,14 +909,15 @@ mod tests {
     const TEXT: &str = "img_norm_cfg = dict(\n    mean=[1.5, 2.0, 3.0], std=[4.0, 5.0, 6.0], to_rgb=True)\n\
 train_pipeline = [dict(type='Pad', size_divisor=16)]\n\
 test_pipeline = [\n    dict(type='LoadImageFromFile'),\n    dict(\n        type='MultiScaleFlipAug',\n        img_scale=(720, 540),\n        flip=False,\n        transforms=[\n            dict(type='Pad', size_divisor=64),\n        ])\n]\n\
-model = dict(bbox_head=dict(type='RADetHead', norm_cfg=dict(type='GN', num_groups=16, requires_grad=True),\n    test_cfg=dict(score_thr=0.3)))\n\
+model = dict(bbox_head=dict(type='RADetHead', norm_cfg=dict(type='GN', num_groups=16, requires_grad=True),\n    bbox_coder=dict(type='TBLRBBoxCoder', normalizer=0.125, clip_border=False),\n    test_cfg=dict(score_thr=0.3)))\n\
 test_cfg = dict(\n    nms_pre=500,\n    min_bbox_size=0,\n    score_thr=0.1,\n    nms=dict(\n        type='nms',\n        iou_threshold=0.5,\n        cluster_score=['cls', 'iou'],\n        iou_enable=True,\n        sima=0.05),\n    max_per_img=0)\n";
 
     #[test]
     fn reads_test_settings_from_mmcv_text() {
         let mut t = candle_radet::TestConfig::default();
         let read = test_settings_from_config(TEXT, &mut t);
-        assert_eq!(read.len(), 11, "{read:?}");
+        assert_eq!(read.len(), 12, "{read:?}");
+        assert!(!t.clip_border);
         assert_eq!(t.score_thr, 0.1);
         assert_eq!(t.nms_pre, 500);
         assert_eq!(t.max_per_img, 0);
