@@ -643,6 +643,7 @@ fn main() -> Result<()> {
             names.len()
         );
     }
+    // The run's metadata (a resumed checkpoint holds only tensors).
     net.set_classes(&cats, args.dataset.clone())?;
     let test_size = match &args.test_size {
         Some(t) => parse_size(t, "--test-size")?,
@@ -670,10 +671,6 @@ fn main() -> Result<()> {
         trainer
             .resume(&last)
             .with_context(|| format!("resuming from {}", last.display()))?;
-        // The checkpoint holds the weights; the metadata is this run's.
-        trainer.net.set_classes(&cats, args.dataset.clone())?;
-        trainer.net.set_input_size(test_size);
-        trainer.net.set_clip_border(!args.unclipped_boxes);
         (log, val_log) = truncate_log(&log_path, trainer.iter)?;
         eprintln!("resumed at iteration {}", trainer.iter);
     } else if log_path.exists() {

@@ -27,16 +27,27 @@ pub fn tblr_decode(
     let bottom = tblr[1] * normalizer * h;
     let left = tblr[2] * normalizer * w;
     let right = tblr[3] * normalizer * w;
-    let mut b = [cx - left, cy - top, cx + right, cy + bottom];
-    if let Some((img_h, img_w)) = max_shape {
-        let (mw, mh) = (img_w as f32, img_h as f32);
-        // torch.clamp(min=0, max=m): max first, then min.
-        b[0] = b[0].max(0.0).min(mw);
-        b[2] = b[2].max(0.0).min(mw);
-        b[1] = b[1].max(0.0).min(mh);
-        b[3] = b[3].max(0.0).min(mh);
+    let b = [cx - left, cy - top, cx + right, cy + bottom];
+    match max_shape {
+        Some((img_h, img_w)) => clip_box(b, img_w as f32, img_h as f32),
+        None => b,
     }
-    b
+}
+
+/// `b` clamped to `[0, w] x [0, h]` as `torch.clamp(min=0, max=m)` does
+/// it (max first, then min).
+///
+/// ```
+/// use candle_radet::boxes::clip_box;
+/// assert_eq!(clip_box([-3.0, 2.0, 70.0, 9.0], 64.0, 48.0), [0.0, 2.0, 64.0, 9.0]);
+/// ```
+pub fn clip_box(b: [f32; 4], w: f32, h: f32) -> [f32; 4] {
+    [
+        b[0].max(0.0).min(w),
+        b[1].max(0.0).min(h),
+        b[2].max(0.0).min(w),
+        b[3].max(0.0).min(h),
+    ]
 }
 
 #[cfg(test)]

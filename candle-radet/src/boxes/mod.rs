@@ -6,5 +6,5 @@ pub mod coder;
 pub mod iou;
 
 pub use anchors::{anchors, grid_points};
-pub use coder::tblr_decode;
+pub use coder::{clip_box, tblr_decode};
 pub use iou::{area, iou};

@@ -20,6 +20,7 @@ use std::path::{Path, PathBuf};
 use image::{GrayImage, RgbImage};
 
 use super::{splitmix64, TrainSample};
+use crate::boxes::clip_box;
 use crate::visibility::Rng;
 use crate::{imgops, Error, Result};
 
@@ -321,20 +322,23 @@ pub fn zoom_sample(s: &mut TrainSample, factor: f64, at: (f64, f64), clip: bool)
     };
     let (dx, dy) = (offset(zw, w, at.0), offset(zh, h, at.1));
     let (sx, sy) = (zw as f64 / w as f64, zh as f64 / h as f64);
-    let map = |v: f32, scale: f64, d: isize, n: usize| {
-        let z = v as f64 * scale + d as f64;
-        (if clip { z.clamp(0.0, n as f64) } else { z }) as f32
-    };
+    let map = |v: f32, scale: f64, d: isize| (v as f64 * scale + d as f64) as f32;
+    let (wf, hf) = (w as f32, h as f32);
     let boxes: Vec<[f32; 4]> = s
         .boxes
         .iter()
         .map(|b| {
-            [
-                map(b[0], sx, dx, w),
-                map(b[1], sy, dy, h),
-                map(b[2], sx, dx, w),
-                map(b[3], sy, dy, h),
-            ]
+            let z = [
+                map(b[0], sx, dx),
+                map(b[1], sy, dy),
+                map(b[2], sx, dx),
+                map(b[3], sy, dy),
+            ];
+            if clip {
+                clip_box(z, wf, hf)
+            } else {
+                z
+            }
         })
         .collect();
     let masks: Option<Vec<Vec<u8>>> = s.masks.as_ref().map(|ms| {
@@ -348,9 +352,10 @@ pub fn zoom_sample(s: &mut TrainSample, factor: f64, at: (f64, f64), clip: bool)
     let keep: Vec<bool> = boxes
         .iter()
         .enumerate()
-        .map(|(i, b)| {
-            b[2].min(w as f32) > b[0].max(0.0)
-                && b[3].min(h as f32) > b[1].max(0.0)
+        .map(|(i, &b)| {
+            let c = clip_box(b, wf, hf);
+            c[2] > c[0]
+                && c[3] > c[1]
                 && masks
                     .as_ref()
                     .is_none_or(|ms| ms.get(i).is_some_and(|m| m.iter().any(|&p| p != 0)))

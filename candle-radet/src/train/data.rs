@@ -41,6 +41,7 @@ use serde::Deserialize;
 use super::augment::{augment, AugmentConfig, Backgrounds};
 use super::{batch_indices, sample_seed, splitmix64, SampleSource, TrainSample};
 use crate::bop::{BopDataset, BopScene};
+use crate::boxes::clip_box;
 use crate::{Error, Result};
 
 /// The classes of a training run, in label order.
@@ -382,12 +383,7 @@ impl BopTrainSet {
                 });
             }
             boxes.push(if self.cfg.augment.clip_boxes {
-                [
-                    b[0].clamp(0.0, wf),
-                    b[1].clamp(0.0, hf),
-                    b[2].clamp(0.0, wf),
-                    b[3].clamp(0.0, hf),
-                ]
+                clip_box(b, wf, hf)
             } else {
                 b
             });

@@ -2,6 +2,7 @@
 //! (`configs/base/datasets/bop_detection.py`): keep-ratio resize of image,
 //! boxes and masks, normalisation and padding to a multiple of 16.
 
+use crate::boxes::clip_box;
 use crate::error::{Error, Result};
 use crate::imgops;
 use crate::preprocess::rescale_size;
@@ -60,17 +61,15 @@ pub fn resize_keep_ratio(
         .ok_or_else(|| Error::Train("resized image buffer".into()))?;
     let sx = (nw as f64 / w as f64) as f32;
     let sy = (nh as f64 / h as f64) as f32;
-    let (fw, fh) = (nw as f32, nh as f32);
-    let c = |v: f32, n: f32| if clip { v.clamp(0.0, n) } else { v };
     let boxes = boxes
         .iter()
         .map(|b| {
-            [
-                c(b[0] * sx, fw),
-                c(b[1] * sy, fh),
-                c(b[2] * sx, fw),
-                c(b[3] * sy, fh),
-            ]
+            let s = [b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy];
+            if clip {
+                clip_box(s, nw as f32, nh as f32)
+            } else {
+                s
+            }
         })
         .collect();
     let masks = match masks {

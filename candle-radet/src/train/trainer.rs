@@ -17,6 +17,7 @@ use super::prep::{normalize_pad_into, pad_to, TRAIN_SIZE_DIVISOR};
 use super::targets::{image_targets, BatchTargets};
 use super::{splitmix64, TrainSample};
 use crate::assign::{self, AssignConfig, Grid, Rng};
+use crate::boxes::clip_box;
 use crate::config::{FORMAT_KEY, FORMAT_VERSION, METADATA_KEY};
 use crate::error::{Error, Result};
 use crate::visibility::boxmap::{box_maps, BoxMapConfig};
@@ -206,11 +207,10 @@ impl Trainer {
             Sampling::Mbd => {
                 // The solver works inside the image: amodal boxes (unclipped
                 // augmentation) are cut to it for the maps.
-                let (wf, hf) = (w as f32, h as f32);
                 let inside: Vec<[f32; 4]> = s
                     .boxes
                     .iter()
-                    .map(|b| [b[0].max(0.0), b[1].max(0.0), b[2].min(wf), b[3].min(hf)])
+                    .map(|&b| clip_box(b, w as f32, h as f32))
                     .collect();
                 let maps = box_maps(s.image.as_raw(), h, w, &inside, &self.cfg.boxmap, &mut rng)?;
                 let full: Vec<Vec<f32>> = maps.iter().map(|m| m.to_image_map(h, w)).collect();
